@@ -1,0 +1,55 @@
+"""Maps between the agent's action in [-1, 1]^3 and PID gains (Kp, Ki, Kd) within ``GainBounds``.
+
+``"log"`` (default): ``g = lo + (hi - lo) (10^(d u) - 1) / (10^d - 1)`` with ``u = (a + 1) / 2`` and ``d``
+decades per gain. It reaches both bounds exactly and gives fine resolution near the low end, where the
+stable gains are: the unfiltered derivative is unstable above Kd ~ 0.05 (physics-notes.md), which a linear
+map over (0, 10) would leave to 0.25 % of the action range. ``"linear"``: ``g = lo + (hi - lo) u``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dcmotor_env.params import GainBounds
+
+ACTION_MAPS = ("log", "linear")
+
+
+@dataclass(frozen=True)
+class ActionMap:
+    bounds: GainBounds = GainBounds()
+    kind: str = "log"
+    decades: tuple[float, float, float] = (3.0, 3.0, 4.0)
+
+    def __post_init__(self) -> None:
+        if self.kind not in ACTION_MAPS:
+            raise ValueError(f"ActionMap.kind = {self.kind!r}: must be one of {ACTION_MAPS}")
+        d = tuple(float(x) for x in self.decades)
+        if len(d) != 3 or not all(np.isfinite(x) and x > 0 for x in d):
+            raise ValueError(f"ActionMap.decades = {self.decades!r}: must be 3 finite numbers > 0")
+        object.__setattr__(self, "decades", d)
+
+    def to_gains(self, action: np.ndarray) -> np.ndarray:
+        """Gains for actions of shape (..., 3); actions are clipped to [-1, 1] first."""
+        u = (np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) + 1.0) * 0.5
+        lo = np.asarray(self.bounds.low)
+        hi = np.asarray(self.bounds.high)
+        if self.kind == "linear":
+            return lo + (hi - lo) * u
+        d = np.asarray(self.decades)
+        return lo + (hi - lo) * np.expm1(d * np.log(10.0) * u) / np.expm1(d * np.log(10.0))
+
+    def to_action(self, gains: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`to_gains` (gains outside the bounds are clipped), as float32."""
+        lo = np.asarray(self.bounds.low)
+        hi = np.asarray(self.bounds.high)
+        g = np.clip(np.asarray(gains, dtype=np.float64), lo, hi)
+        f = (g - lo) / (hi - lo)
+        if self.kind == "linear":
+            u = f
+        else:
+            d = np.asarray(self.decades)
+            u = np.log1p(f * np.expm1(d * np.log(10.0))) / (d * np.log(10.0))
+        return np.clip(2.0 * u - 1.0, -1.0, 1.0).astype(np.float32)

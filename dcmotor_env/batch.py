@@ -1,0 +1,205 @@
+"""A batch of B motors with their scenarios and PID state, stepped by the one kernel.
+
+The env is a batch of one, the vector env a batch of N; ``simulate`` and the GA use it for a batch of
+gains. This layer only turns scenarios into the kernel's arrays and reads results back.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from dcmotor_env import kernel as kn
+from dcmotor_env import metrics as mt
+from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, MotorParams, PlantConfig
+from dcmotor_env.plant import NCOEF, zoh_coefficients
+from dcmotor_env.scenario import Profile, Scenario
+
+
+def _events(p: Profile, dt: float, scale: float) -> tuple[list[int], list[float]]:
+    return [round(t / dt) for t, _ in p], [x * scale for _, x in p]
+
+
+class MotorBatch:
+    """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
+
+    ``motor_params`` may differ per motor (robustness studies); the rest of the plant config is shared.
+    """
+
+    def __init__(self, plant: PlantConfig, n: int, *, stats: bool = True) -> None:
+        if n < 1:
+            raise ValueError(f"n = {n!r}: a batch needs at least one motor")
+        self.plant = plant
+        self.n = n
+        self.stats = stats
+        self.x = np.zeros((n, kn.NX))
+        self.ks = np.zeros((n, kn.NK), dtype=np.int64)
+        self.coef = np.tile(zoh_coefficients(plant.motor, plant.dt_s), (n, 1))
+        self.kt = np.full(n, plant.motor.kt)
+        self.b = np.full(n, plant.motor.b)
+        self.gains = np.zeros((n, 3))
+        self._alloc_profiles(1, 1)
+        self.n_segments = np.ones(n, dtype=np.int64)
+        self.n_substeps = np.zeros(n, dtype=np.int64)
+        self._no_rec = np.zeros((3, n, 0))
+
+    def _alloc_profiles(self, p: int, q: int) -> None:
+        n = self.n
+        self.sp_t = np.full((n, p), kn.NEVER, dtype=np.int64)
+        self.sp_v = np.zeros((n, p))
+        self.tl_t = np.full((n, q), kn.NEVER, dtype=np.int64)
+        self.tl_v = np.zeros((n, q))
+        self.acc = np.zeros((n, p if self.stats else 0, mt.NACC))
+
+    def _grow(self, p: int, q: int) -> None:
+        old = (self.sp_t, self.sp_v, self.tl_t, self.tl_v, self.acc)
+        p0, q0 = self.sp_t.shape[1], self.tl_t.shape[1]
+        if p <= p0 and q <= q0:
+            return
+        self._alloc_profiles(max(p, p0), max(q, q0))
+        self.sp_t[:, :p0], self.sp_v[:, :p0], self.tl_t[:, :q0], self.tl_v[:, :q0] = old[:4]
+        if self.stats:
+            self.acc[:, :p0] = old[4]
+
+    def reset(
+        self,
+        scenarios: Sequence[Scenario],
+        idx: np.ndarray | Sequence[int] | None = None,
+        motor_params: Sequence[MotorParams] | None = None,
+    ) -> None:
+        """(Re)start motors ``idx`` (default: all) on ``scenarios``: steady state at omega0, PID at rest."""
+        ids = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
+        if len(scenarios) != ids.size:
+            raise ValueError(f"got {len(scenarios)} scenarios for {ids.size} motors")
+        dt = self.plant.dt_s
+        self._grow(
+            max(len(s.setpoint_profile) for s in scenarios), max(len(s.load_profile) for s in scenarios)
+        )
+        for j, (b, s) in enumerate(zip(ids, scenarios, strict=True)):
+            spt, spv = _events(s.setpoint_profile, dt, RAD_S_PER_RPM)
+            tlt, tlv = _events(s.load_profile, dt, 1.0)
+            self.sp_t[b] = kn.NEVER
+            self.sp_t[b, : len(spt)] = spt
+            self.sp_v[b] = 0.0
+            self.sp_v[b, : len(spv)] = spv
+            self.tl_t[b] = kn.NEVER
+            self.tl_t[b, : len(tlt)] = tlt
+            self.tl_v[b] = 0.0
+            self.tl_v[b, : len(tlv)] = tlv
+            self.n_segments[b] = len(spt)
+            self.n_substeps[b] = s.n_substeps
+            if motor_params is not None:
+                mp = motor_params[j]
+                self.coef[b] = zoh_coefficients(mp, dt)
+                self.kt[b], self.b[b] = mp.kt, mp.b
+        w0 = np.array([s.omega0_rpm for s in scenarios]) * RAD_S_PER_RPM
+        tl0 = self.tl_v[ids, 0]
+        x, ks = kn.initial_state(w0, tl0, self.sp_v[ids, 0], self.kt[ids], self.b[ids])
+        self.x[ids] = x
+        self.ks[ids] = ks
+        self.gains[ids] = 0.0
+        if self.stats:
+            acc = np.zeros((ids.size, self.acc.shape[1], mt.NACC))
+            kn.init_accumulators(acc, self.sp_v[ids], w0)
+            self.acc[ids] = acc
+
+    def advance(
+        self, gains: np.ndarray, n_sub: int, rec: np.ndarray | None = None, rec_every: int = 1
+    ) -> None:
+        """Hold ``gains`` (n, 3) for ``n_sub`` substeps; optionally record into ``rec`` (3, n, R)."""
+        self.gains[:] = gains
+        p = self.plant
+        kn.advance(
+            self.x,
+            self.ks,
+            self.coef,
+            self.gains,
+            self.sp_t,
+            self.sp_v,
+            self.tl_t,
+            self.tl_v,
+            self.acc,
+            self._no_rec if rec is None else rec,
+            rec_every,
+            int(n_sub),
+            p.dt_s,
+            p.vmax,
+            p.anti_windup,
+            p.derivative_alpha,
+            p.omega_limit_rpm * RAD_S_PER_RPM,
+        )
+
+    # -- read-outs -----------------------------------------------------------------------------------
+    @property
+    def step_index(self) -> np.ndarray:
+        return self.ks[:, kn.K_STEP]
+
+    @property
+    def time_s(self) -> np.ndarray:
+        return self.ks[:, kn.K_STEP] * self.plant.dt_s
+
+    def _current(self, t: np.ndarray, v: np.ndarray) -> np.ndarray:
+        ptr = (t <= self.ks[:, kn.K_STEP : kn.K_STEP + 1]).sum(axis=1) - 1
+        return v[np.arange(self.n), ptr]
+
+    @property
+    def setpoint_rad_s(self) -> np.ndarray:
+        """Set-point in force from the current time on."""
+        return self._current(self.sp_t, self.sp_v)
+
+    @property
+    def load_nm(self) -> np.ndarray:
+        return self._current(self.tl_t, self.tl_v)
+
+    @property
+    def omega_rad_s(self) -> np.ndarray:
+        return self.x[:, kn.X_W]
+
+    @property
+    def current_a(self) -> np.ndarray:
+        return self.x[:, kn.X_I]
+
+    @property
+    def voltage_v(self) -> np.ndarray:
+        """Voltage applied over the last substep."""
+        return self.x[:, kn.X_V]
+
+    @property
+    def diverged(self) -> np.ndarray:
+        return kn.diverged(self.x)
+
+    @property
+    def done(self) -> np.ndarray:
+        return self.ks[:, kn.K_STEP] >= self.n_substeps
+
+    def features(self) -> np.ndarray:
+        """The paper's PID features per motor (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
+        f = np.empty((self.n, 3))
+        f[:, 0] = self.setpoint_rad_s - self.x[:, kn.X_W]
+        f[:, 1] = self.x[:, kn.X_INT]
+        f[:, 2] = self.x[:, kn.X_D]
+        return f
+
+    def segment_metrics(self, b: int) -> list[dict[str, Any]]:
+        if not self.stats:
+            raise RuntimeError("this batch was built with stats=False")
+        return [mt.finalize(self.acc[b, p]) for p in range(int(self.n_segments[b]))]
+
+    def segments_started(self) -> np.ndarray:
+        # segment p is begun by the kernel once it executes substep sp_t[p]
+        begun = (self.sp_t < self.ks[:, kn.K_STEP : kn.K_STEP + 1]).sum(axis=1)
+        return np.clip(begun, 1, self.n_segments)
+
+    def objective(self, weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False) -> np.ndarray:
+        """Eq.-21 objective of each motor's run so far: the mean over the set-point segments it has begun.
+
+        ``partial=True``: pending rise/settling times count as the time elapsed (see ``objective_from_acc``).
+        """
+        if not self.stats:
+            raise RuntimeError("this batch was built with stats=False")
+        return mt.objective_from_acc(self.acc, self.segments_started(), weights, partial=partial)
+
+
+__all__ = ["RPM_PER_RAD_S", "MotorBatch"]

@@ -1,0 +1,290 @@
+"""The Gymnasium env ``DCMotorPID-v0``: choose PID gains every 0.01 s for a DC motor simulated every 1e-4 s."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from dcmotor_env import metrics as mt
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.batch import MotorBatch
+from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig, get_preset
+from dcmotor_env.scenario import Scenario, as_scenario
+
+#: Observation layout and the scale s of each entry: obs = clip(asinh(x / s), -OBS_LIMIT, OBS_LIMIT).
+OBS_NAMES = ("error", "integral", "derivative", "speed", "setpoint")
+OBS_SCALES = np.array([10.0, 0.1, 1000.0, 100.0, 100.0])
+OBS_LIMIT = 25.0
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Everything that defines the task (shared by the single and the vector env)."""
+
+    plant: PlantConfig
+    action_map: ActionMap
+    weights: tuple[float, float, float, float]
+    scenario: Scenario | None
+
+    @classmethod
+    def build(
+        cls,
+        preset: str | PlantConfig,
+        gain_bounds: GainBounds | Sequence[Sequence[float]] | None,
+        action_map: str,
+        action_decades: Sequence[float],
+        weights: Sequence[float],
+        scenario: Scenario | Mapping[str, Any] | str | None,
+    ) -> EnvConfig:
+        if gain_bounds is None:
+            gb = GainBounds()
+        elif isinstance(gain_bounds, GainBounds):
+            gb = gain_bounds
+        else:
+            lo, hi = gain_bounds
+            gb = GainBounds(tuple(lo), tuple(hi))  # type: ignore[arg-type]
+        return cls(
+            plant=get_preset(preset),
+            action_map=ActionMap(gb, action_map, tuple(action_decades)),  # type: ignore[arg-type]
+            weights=mt.check_weights(weights),
+            scenario=None if scenario is None else as_scenario(scenario),
+        )
+
+    def observation_space(self) -> spaces.Box:
+        return spaces.Box(-OBS_LIMIT, OBS_LIMIT, shape=(len(OBS_NAMES),), dtype=np.float32)
+
+    def action_space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, shape=(3,), dtype=np.float32)
+
+    def pick_scenario(self, options: Mapping[str, Any] | None, rng: np.random.Generator) -> Scenario:
+        if options is None or len(options) == 0:
+            return self.scenario if self.scenario is not None else Scenario.sample(rng)
+        return Scenario.from_dict(options, rng=rng)
+
+
+def observe(mb: MotorBatch) -> np.ndarray:
+    """(n, 5) float32 observations of a batch (layout ``OBS_NAMES``)."""
+    raw = np.empty((mb.n, len(OBS_NAMES)))
+    raw[:, :3] = mb.features()
+    raw[:, 3] = mb.omega_rad_s
+    raw[:, 4] = mb.setpoint_rad_s
+    return np.clip(np.arcsinh(raw / OBS_SCALES), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+
+
+def potential(mb: MotorBatch, weights: Sequence[float], final: np.ndarray) -> np.ndarray:
+    """log1p of the run's objective so far: partial (pending times = elapsed) unless ``final``."""
+    j_partial = mb.objective(weights, partial=True)
+    if final.any():
+        j_partial = np.where(final, mb.objective(weights), j_partial)
+    return np.log1p(j_partial)
+
+
+def check_action(action: Any, n: int | None = None) -> np.ndarray:
+    """Validate and clip an action (3,) or, for a vector env, (n, 3); NaN, inf or a bad shape raise."""
+    try:
+        a = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"action {action!r}: must be numeric") from None
+    want = (3,) if n is None else (n, 3)
+    if a.shape != want:
+        raise ValueError(f"action has shape {a.shape}: must be {want}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"action {a.tolist()}: must be finite (got NaN or inf)")
+    return np.clip(a, -1.0, 1.0)
+
+
+class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
+    """
+    ## Description
+
+    A permanent-magnet DC motor (the paper's 0.5 HP, 6000 rpm model: Ra = 0.027 ohm, La = 2 mH,
+    Ke = Kt = 0.0382, J = 5e-5 kg m^2, b = 5e-3 N m s/rad) runs under a discrete PID speed controller,
+    ``V = Kp e + Ki int(e) + Kd de/dt`` with e = set-point - speed in rad/s, evaluated every 1e-4 s. The
+    agent is the gain scheduler: every 0.01 s it picks (Kp, Ki, Kd) for the next 100 controller steps.
+    The motor is integrated exactly (zero-order hold) by the package's one batched kernel.
+
+    ## Action Space
+
+    ``Box(-1, 1, (3,), float32)``, mapped to (Kp, Ki, Kd) within ``gain_bounds`` (default (0, 10) each,
+    the paper's GA box). The default ``action_map="log"`` spreads 3, 3 and 4 decades over the range of
+    Kp, Ki and Kd (``dcmotor_env.actions``), so that the stable region (Kd below about 0.05) is a large
+    share of the action box; ``"linear"`` is the plain map. ``env.unwrapped.action_to_gains(a)`` and
+    ``gains_to_action(g)`` convert. Actions outside the box are clipped; NaN, inf or a wrong shape raise
+    ``ValueError``.
+
+    ## Observation Space
+
+    ``Box(-25, 25, (5,), float32)``: ``asinh(x / s)`` of
+
+    | index | quantity                 | unit    | scale s |
+    |-------|--------------------------|---------|---------|
+    | 0     | error e = set-point - w  | rad/s   | 10      |
+    | 1     | integral of e (the PID's)| rad     | 0.1     |
+    | 2     | de/dt (the PID's)        | rad/s^2 | 1000    |
+    | 3     | speed w                  | rad/s   | 100     |
+    | 4     | set-point                | rad/s   | 100     |
+
+    Entries 0-2 are the paper's three LSTM features; their raw SI values are in ``info["features"]``.
+
+    ## Rewards
+
+    Dense and potential-based: ``r_t = Phi_{t-1} - Phi_t`` with ``Phi_t = log(1 + J_t)``, where ``J_t``
+    is the paper's eq.-21 objective (``dcmotor_env.metrics.objective``, weights ``weights``) of the run so
+    far, a rise or settling time still pending counting as the time elapsed; on the last step ``J`` is the
+    final objective. The return is ``log(1 + J_0) - log(1 + J)``: for a given scenario a lower objective
+    always means a higher return.
+
+    ## Starting State
+
+    The motor runs in steady state at ``omega0_rpm`` under the initial load (i0 = (T_L + b w0) / Kt); the
+    PID integral is 0 and the first derivative sample is 0. The scenario comes from ``reset(options=...)``
+    (keys of ``dcmotor_env.Scenario``: ``omega0_rpm``, ``setpoint_rpm``, ``load_torque_nm``,
+    ``duration_s``, or ``{"scenario": "trial1" | "trial2" | "trial3", "seed": s}``; missing keys are drawn
+    at random), else the ``scenario`` argument, else a random condition from the paper's ranges
+    (w0 in [500, 3000] rpm, set-point in [0, 3000] rpm, T_L in [0, 0.5] N m), using ``self.np_random``.
+
+    ## Episode End
+
+    ``truncated`` when the scenario's ``duration_s`` has elapsed (1.5 s = 150 steps by default, 500 for
+    Trial 3); ``terminated`` when the motor diverges (non-finite state or |w| above the plant's
+    ``omega_limit_rpm``), which costs the finite divergence penalty in the objective.
+    ``info`` holds ``time_s``, ``omega_rpm``, ``setpoint_rpm``, ``voltage_v``, ``current_a``,
+    ``load_torque_nm``, ``gains`` and ``features`` after every step, and ``metrics`` (for a multi-step
+    profile: the mean over segments, with ``metrics["segments"]``) and ``objective`` on the last one.
+
+    ## Arguments
+
+    ``gym.make("DCMotorPID-v0", preset="paper", gain_bounds=None, action_map="log",
+    action_decades=(3, 3, 4), weights=(1, 1, 1, 1), scenario=None, render_mode=None)``;
+    ``preset`` is ``"paper"`` (no voltage limit), ``"realistic"`` (+-24 V, anti-windup) or a
+    ``PlantConfig``. Unknown keywords raise ``TypeError``.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012
+
+    def __init__(
+        self,
+        preset: str | PlantConfig = "paper",
+        gain_bounds: GainBounds | Sequence[Sequence[float]] | None = None,
+        action_map: str = "log",
+        action_decades: Sequence[float] = (3.0, 3.0, 4.0),
+        weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+        scenario: Scenario | Mapping[str, Any] | str | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode = {render_mode!r}: must be None or one of {self.metadata['render_modes']}")
+        self.render_mode = render_mode
+        self.observation_space = self.config.observation_space()
+        self.action_space = self.config.action_space()
+        self._mb = MotorBatch(self.config.plant, 1)
+        self._per = self.config.plant.substeps_per_control
+        self._scenario: Scenario | None = None
+        self._phi = 0.0
+        self._done = True
+        self._history: list[tuple[float, float, float, float, float, float, float]] = []
+
+    # -- action map ----------------------------------------------------------------------------------
+    def action_to_gains(self, action: Any) -> np.ndarray:
+        """(Kp, Ki, Kd) for an action (clipped to the box)."""
+        return self.config.action_map.to_gains(np.asarray(action, dtype=np.float64))
+
+    def gains_to_action(self, gains: Any) -> np.ndarray:
+        """The action whose gains are ``gains`` (clipped to the gain bounds)."""
+        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64))
+
+    @property
+    def plant(self) -> PlantConfig:
+        return self.config.plant
+
+    @property
+    def scenario(self) -> Scenario | None:
+        """The current episode's scenario."""
+        return self._scenario
+
+    # -- gym API -------------------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        sc = self.config.pick_scenario(options, self.np_random)
+        self._scenario = sc
+        self._mb.reset([sc])
+        self._phi = float(potential(self._mb, self.config.weights, np.zeros(1, dtype=bool))[0])
+        self._done = False
+        self._history = []
+        info = self._info(np.zeros(3))
+        if self.render_mode is not None:
+            self._remember(np.zeros(3))
+        return observe(self._mb)[0], info
+
+    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        if self._done:
+            raise RuntimeError("the episode has ended: call reset() before step()")
+        a = check_action(action)
+        gains = self.config.action_map.to_gains(a)
+        mb = self._mb
+        mb.advance(gains[None, :], self._per)
+        terminated = bool(mb.diverged[0])
+        truncated = bool(mb.done[0]) and not terminated
+        end = terminated or truncated
+        phi = float(potential(mb, self.config.weights, np.array([end]))[0])
+        reward = self._phi - phi
+        self._phi = phi
+        info = self._info(gains)
+        if end:
+            self._done = True
+            segs = mb.segment_metrics(0)
+            info["metrics"] = mt.aggregate(segs)
+            info["objective"] = mt.episode_objective(segs, self.config.weights)
+        if self.render_mode is not None:
+            self._remember(gains)
+        return observe(mb)[0], reward, terminated, truncated, info
+
+    def _info(self, gains: np.ndarray) -> dict[str, Any]:
+        mb = self._mb
+        return {
+            "time_s": float(mb.time_s[0]),
+            "omega_rpm": float(mb.omega_rad_s[0]) * RPM_PER_RAD_S,
+            "setpoint_rpm": float(mb.setpoint_rad_s[0]) * RPM_PER_RAD_S,
+            "voltage_v": float(mb.voltage_v[0]),
+            "current_a": float(mb.current_a[0]),
+            "load_torque_nm": float(mb.load_nm[0]),
+            "gains": np.array(gains, dtype=np.float64),
+            "features": mb.features()[0],
+        }
+
+    def _remember(self, gains: np.ndarray) -> None:
+        mb = self._mb
+        self._history.append(
+            (
+                float(mb.time_s[0]),
+                float(mb.omega_rad_s[0]) * RPM_PER_RAD_S,
+                float(mb.setpoint_rad_s[0]) * RPM_PER_RAD_S,
+                float(mb.voltage_v[0]),
+                *(float(g) for g in gains),
+            )
+        )
+
+    def render(self) -> np.ndarray | None:  # type: ignore[override]
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
+            return None
+        from dcmotor_env.render import render_history
+
+        h = np.asarray(self._history, dtype=float).reshape(-1, 7)
+        return render_history(h[:, 0], h[:, 1], h[:, 2], h[:, 3], h[:, 4:7])
+
+
+__all__ = ["OBS_NAMES", "DCMotorPIDEnv", "EnvConfig"]

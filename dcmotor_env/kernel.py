@@ -1,0 +1,255 @@
+"""The one simulation kernel: B motors under the discrete PID law, advanced K substeps of dt.
+
+This is the only copy of the plant and the control law in the package; the env, the vector env,
+:func:`dcmotor_env.simulate`, the GA fitness and the benchmark all call :func:`advance`.
+
+Per substep k (paper-summary.md, "The discrete law, exactly"), with e in rad/s::
+
+    e_k = sp(t_k) - w_k
+    I_k = I_{k-1} + e_k dt                      (frozen while the unclipped V is beyond the limit, if anti-windup)
+    D_k = a D_{k-1} + (1 - a) (e_k - e_{k-1}) / dt   (a = 0: the paper's backward difference; D_0 = 0)
+    V_k = clip(Kp e_k + Ki I_k + Kd D_k, -Vmax, Vmax)
+    x_{k+1} = Ad x_k + Bd (V_k, T_L(t_k))       (exact zero-order hold)
+
+Set-point and load are piecewise-constant profiles given as (substep index, value) event lists per motor.
+Each set-point segment gets its own metrics accumulator row (``dcmotor_env.metrics``), so metrics are
+streamed in O(1) memory per motor and segment. Motors are processed in chunks: threads across chunks, the
+substep loop outside and the motor loop inside, so the motor loop vectorises (SIMD).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+from dcmotor_env.metrics import A_DIV, NACC, acc_begin, acc_update
+from dcmotor_env.params import RPM_PER_RAD_S
+
+# Float state per motor.
+X_I, X_W, X_INT, X_EP, X_D, X_V, X_DIV = range(7)
+NX = 7
+# Integer state per motor: global substep index, current set-point and load profile positions.
+K_STEP, K_SP, K_TL = range(3)
+NK = 3
+
+CHUNK = 64
+NEVER = np.iinfo(np.int64).max // 4
+
+
+def _advance_impl(
+    x: np.ndarray,  # (B, NX) float64, updated in place
+    ks: np.ndarray,  # (B, NK) int64, updated in place
+    coef: np.ndarray,  # (B, 8) ZOH coefficients (plant.COEF_NAMES)
+    gains: np.ndarray,  # (B, 3) Kp, Ki, Kd held over this call
+    sp_t: np.ndarray,  # (B, P) int64 substep where each set-point value starts; padded with NEVER
+    sp_v: np.ndarray,  # (B, P) float64 set-point [rad/s]
+    tl_t: np.ndarray,  # (B, Q) int64
+    tl_v: np.ndarray,  # (B, Q) float64 load torque [N m]
+    acc: np.ndarray,  # (B, P, NACC) metrics accumulators, or (B, 0, NACC) for none
+    rec: np.ndarray,  # (3, B, R) recorded (w [rpm], i [A], V [V]), or (3, B, 0) for none
+    rec_every: int,
+    n_sub: int,
+    dt: float,
+    vmax: float,
+    anti_windup: bool,
+    alpha: float,
+    w_lim: float,
+) -> None:
+    n_b = x.shape[0]
+    n_p = sp_t.shape[1]
+    n_q = tl_t.shape[1]
+    stats = acc.shape[1] > 0
+    n_rec = rec.shape[2]
+    record = n_rec > 0
+    inv_dt = 1.0 / dt
+    n_chunks = (n_b + CHUNK - 1) // CHUNK
+    for c in nb.prange(n_chunks):
+        b0 = c * CHUNK
+        n_m = min(n_b, b0 + CHUNK) - b0
+        ci = np.empty(n_m)
+        cw = np.empty(n_m)
+        cint = np.empty(n_m)
+        cep = np.empty(n_m)
+        cd = np.empty(n_m)
+        cv = np.empty(n_m)
+        cdiv = np.empty(n_m)
+        kp = np.empty(n_m)
+        ki = np.empty(n_m)
+        kd = np.empty(n_m)
+        sp = np.empty(n_m)
+        tl = np.empty(n_m)
+        k0 = np.empty(n_m, dtype=np.int64)
+        kseg = np.empty(n_m, dtype=np.int64)
+        cf = np.empty((8, n_m))
+        la = np.empty((NACC, n_m))
+        for m in range(n_m):
+            b = b0 + m
+            ci[m] = x[b, X_I]
+            cw[m] = x[b, X_W]
+            cint[m] = x[b, X_INT]
+            cep[m] = x[b, X_EP]
+            cd[m] = x[b, X_D]
+            cv[m] = x[b, X_V]
+            cdiv[m] = x[b, X_DIV]
+            kp[m] = gains[b, 0]
+            ki[m] = gains[b, 1]
+            kd[m] = gains[b, 2]
+            for r in range(8):
+                cf[r, m] = coef[b, r]
+            if stats:
+                p = ks[b, K_SP]
+                for r in range(NACC):
+                    la[r, m] = acc[b, p, r]
+        done = 0
+        while done < n_sub:
+            # Events: advance profile pointers; cut the run at the chunk's next event.
+            run = n_sub - done
+            for m in range(n_m):
+                b = b0 + m
+                k = ks[b, K_STEP]
+                p = ks[b, K_SP]
+                while p + 1 < n_p and sp_t[b, p + 1] <= k:
+                    if stats:
+                        for r in range(NACC):
+                            acc[b, p, r] = la[r, m]
+                    p += 1
+                    if stats:
+                        acc_begin(la, m, sp_v[b, p] * RPM_PER_RAD_S, cw[m] * RPM_PER_RAD_S, k * dt)
+                        la[A_DIV, m] = cdiv[m]  # divergence carries over
+                ks[b, K_SP] = p
+                if p + 1 < n_p:
+                    run = min(run, sp_t[b, p + 1] - k)
+                q = ks[b, K_TL]
+                while q + 1 < n_q and tl_t[b, q + 1] <= k:
+                    q += 1
+                ks[b, K_TL] = q
+                if q + 1 < n_q:
+                    run = min(run, tl_t[b, q + 1] - k)
+                sp[m] = sp_v[b, p]
+                tl[m] = tl_v[b, q]
+                k0[m] = k
+                kseg[m] = sp_t[b, p]
+            for j in range(run):
+                for m in range(n_m):
+                    w = cw[m]
+                    cur = ci[m]
+                    e = sp[m] - w
+                    integ = cint[m] + e * dt
+                    dd = alpha * cd[m] + (1.0 - alpha) * (e - cep[m]) * inv_dt
+                    vu = kp[m] * e + ki[m] * integ + kd[m] * dd
+                    if anti_windup and abs(vu) > vmax:
+                        integ = cint[m]
+                        vu = kp[m] * e + ki[m] * integ + kd[m] * dd
+                    v = min(max(vu, -vmax), vmax)
+                    i_n = cf[0, m] * cur + cf[1, m] * w + cf[4, m] * v + cf[6, m] * tl[m]
+                    w_n = cf[2, m] * cur + cf[3, m] * w + cf[5, m] * v + cf[7, m] * tl[m]
+                    # a non-finite value fails these comparisons too
+                    ok = abs(w_n) < w_lim and abs(i_n) < 1e12 and cdiv[m] == 0.0
+                    if ok:
+                        ci[m] = i_n
+                        cw[m] = w_n
+                        cint[m] = integ
+                        cep[m] = e
+                        cd[m] = dd
+                        cv[m] = v
+                        if stats:
+                            kk = k0[m] + j + 1 - kseg[m]
+                            acc_update(la, m, kk * dt, dt, w_n * RPM_PER_RAD_S, v, i_n)
+                    else:
+                        cdiv[m] = 1.0
+                        if stats:
+                            la[A_DIV, m] = 1.0
+                    if record:
+                        kg = k0[m] + j + 1
+                        if kg % rec_every == 0:
+                            idx = kg // rec_every - 1
+                            if idx < n_rec:
+                                b = b0 + m
+                                rec[0, b, idx] = cw[m] * RPM_PER_RAD_S
+                                rec[1, b, idx] = ci[m]
+                                rec[2, b, idx] = cv[m]
+            done += run
+            for m in range(n_m):
+                ks[b0 + m, K_STEP] += run
+        for m in range(n_m):
+            b = b0 + m
+            x[b, X_I] = ci[m]
+            x[b, X_W] = cw[m]
+            x[b, X_INT] = cint[m]
+            x[b, X_EP] = cep[m]
+            x[b, X_D] = cd[m]
+            x[b, X_V] = cv[m]
+            x[b, X_DIV] = cdiv[m]
+            if stats:
+                p = ks[b, K_SP]
+                for r in range(NACC):
+                    acc[b, p, r] = la[r, m]
+
+
+_advance_serial = nb.njit(cache=True, fastmath=False, error_model="numpy")(_advance_impl)
+_advance_parallel = nb.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)(_advance_impl)
+PARALLEL_MIN_MOTORS = 2 * CHUNK
+
+
+def advance(
+    x: np.ndarray,
+    ks: np.ndarray,
+    coef: np.ndarray,
+    gains: np.ndarray,
+    sp_t: np.ndarray,
+    sp_v: np.ndarray,
+    tl_t: np.ndarray,
+    tl_v: np.ndarray,
+    acc: np.ndarray,
+    rec: np.ndarray,
+    rec_every: int,
+    n_sub: int,
+    dt: float,
+    vmax: float,
+    anti_windup: bool,
+    alpha: float,
+    w_lim: float,
+) -> None:
+    """Advance every motor ``n_sub`` substeps in place (see the module docstring for the arrays)."""
+    fn = _advance_parallel if x.shape[0] >= PARALLEL_MIN_MOTORS else _advance_serial
+    fn(x, ks, coef, gains, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub, dt, vmax, anti_windup, alpha, w_lim)
+
+
+@nb.njit(cache=True)
+def _init_acc(acc: np.ndarray, sp_v: np.ndarray, w_rpm: np.ndarray) -> None:
+    tmp = np.empty((NACC, 1))
+    for b in range(acc.shape[0]):
+        acc_begin(tmp, 0, sp_v[b, 0] * RPM_PER_RAD_S, w_rpm[b], 0.0)
+        for r in range(NACC):
+            acc[b, 0, r] = tmp[r, 0]
+        for p in range(1, acc.shape[1]):
+            for r in range(NACC):
+                acc[b, p, r] = 0.0
+
+
+def initial_state(
+    omega0_rad_s: np.ndarray, load0_nm: np.ndarray, sp0_rad_s: np.ndarray, kt: np.ndarray, b: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Float and int state of motors in steady state at omega0 under the initial load; PID at rest.
+
+    The integral starts at 0 and e_{-1} = e_0, so the first derivative sample is 0 (no kick).
+    """
+    n = omega0_rad_s.shape[0]
+    x = np.zeros((n, NX))
+    x[:, X_I] = (load0_nm + b * omega0_rad_s) / kt
+    x[:, X_W] = omega0_rad_s
+    x[:, X_EP] = sp0_rad_s - omega0_rad_s
+    ks = np.zeros((n, NK), dtype=np.int64)
+    return x, ks
+
+
+def init_accumulators(acc: np.ndarray, sp_v: np.ndarray, omega0_rad_s: np.ndarray) -> None:
+    """Begin segment 0 of every motor's accumulators (the step from omega0 to the first set-point)."""
+    _init_acc(acc, sp_v, omega0_rad_s * RPM_PER_RAD_S)
+
+
+def diverged(x: np.ndarray) -> np.ndarray:
+    return x[:, X_DIV] != 0.0
+
+
+__all__ = ["NEVER", "NK", "NX", "advance", "diverged", "init_accumulators", "initial_state"]

@@ -1,0 +1,379 @@
+"""Step-response metrics (the paper's eq. 14-18, generalised) and the objective (eq. 21).
+
+One definition serves everyone: the same streaming accumulator (``acc_begin``/``acc_update``, compiled
+with numba) runs inside the simulation kernel, where it needs O(1) memory per motor, and over a recorded
+trace in :func:`step_metrics`. :func:`finalize` turns an accumulator row into the metrics dict and
+:func:`objective` is the only objective in the package (GA fitness, env summary, benchmark score).
+
+Conventions (paper-summary.md, "Decision" items). For a step from ``omega0`` to ``setpoint`` with
+``s = sign(setpoint - omega0)`` (+1 when equal) and ``ref = |setpoint|`` (``|setpoint - omega0|`` when the
+set-point is 0, 1 rpm when both are 0):
+
+* ``rise_time_s``: first sample with ``|w - sp| <= 0.1 ref`` (for an upward step: reaches 90 % of sp);
+* ``settling_time_s``: first sample of the final stretch with ``|w - sp| <= 0.02 ref`` (inf if outside
+  at the end);
+* ``overshoot_pct``: ``max s (w - sp) / ref * 100`` (negative when sp is never reached);
+* ``peak_time_s``: time of that maximum; ``down_time_s``: first sample with ``s (w - sp) >= 0``;
+* ``steady_state_error_rpm``: ``|w - sp|`` at the last sample;
+* ``damping_ratio`` / ``natural_frequency_rad_s``: eq. 16-17 with ``|Mp|`` (as the paper's Table 1);
+* standard ones: ``rise_time_10_90_s`` (10 % to 90 % of the step from omega0), ``settling_time_step_s``
+  and ``overshoot_step_pct`` (relative to the step size), ``iae`` [rpm s], ``ise`` [rpm^2 s],
+  ``itae`` [rpm s^2], ``energy_j`` (electrical input, sum of V i dt), ``peak_voltage_v``, ``peak_current_a``.
+
+Times are sample times measured from the step's start (t0 = 0 unless given); the initial state counts as a
+sample at t0, so a response that starts inside a band has a time of 0 for it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numba as nb
+import numpy as np
+
+# Accumulator layout: one row of NACC floats per (motor, set-point segment).
+A_SP, A_REF, A_S, A_W0, A_RISE, A_SETTLE, A_DOWN, A_PEAK, A_TPEAK = range(9)
+A_T10, A_T90, A_SETTLE_STEP, A_IAE, A_ISE, A_ITAE, A_ENERGY, A_VPEAK, A_IPEAK = range(9, 18)
+A_ERR, A_T, A_N, A_DIV, A_T0 = range(18, 23)
+NACC = 23
+
+RISE_BAND = 0.1
+SETTLE_BAND = 0.02
+REF_FLOOR_RPM = 1.0
+
+#: eq. 21 terms that are undefined (never rose, never settled, NaN) cost this much each (s, %, rpm).
+UNDEFINED_TERM_PENALTY = 1e3
+#: a diverged rollout (non-finite state or |w| past the plant's limit) costs this, whatever its metrics.
+DIVERGENCE_PENALTY = 1e6
+
+METRIC_KEYS = (
+    "rise_time_s",
+    "settling_time_s",
+    "down_time_s",
+    "overshoot_pct",
+    "steady_state_error_rpm",
+    "peak_time_s",
+    "damping_ratio",
+    "natural_frequency_rad_s",
+    "rise_time_10_90_s",
+    "settling_time_step_s",
+    "overshoot_step_pct",
+    "iae",
+    "ise",
+    "itae",
+)
+
+
+@nb.njit(cache=True, inline="always")
+def acc_begin(acc: np.ndarray, m: int, sp: float, y0: float, t0: float) -> None:
+    """Start a segment for column ``m`` of ``acc`` (shape (NACC, M)): step from ``y0`` to ``sp`` (rpm)."""
+    d = sp - y0
+    s = 1.0 if d >= 0.0 else -1.0
+    ref = abs(sp)
+    if ref == 0.0:
+        ref = abs(d)
+    if ref == 0.0:
+        ref = REF_FLOOR_RPM
+    e0 = y0 - sp
+    a0 = abs(e0)
+    acc[A_SP, m] = sp
+    acc[A_REF, m] = ref
+    acc[A_S, m] = s
+    acc[A_W0, m] = y0
+    acc[A_RISE, m] = 0.0 if a0 <= RISE_BAND * ref else -1.0
+    acc[A_SETTLE, m] = 0.0 if a0 <= SETTLE_BAND * ref else -1.0
+    acc[A_DOWN, m] = 0.0 if s * e0 >= 0.0 else -1.0
+    acc[A_PEAK, m] = -np.inf
+    acc[A_TPEAK, m] = 0.0
+    acc[A_T10, m] = 0.0 if d == 0.0 else -1.0
+    acc[A_T90, m] = 0.0 if d == 0.0 else -1.0
+    acc[A_SETTLE_STEP, m] = 0.0 if d == 0.0 else -1.0
+    acc[A_IAE, m] = 0.0
+    acc[A_ISE, m] = 0.0
+    acc[A_ITAE, m] = 0.0
+    acc[A_ENERGY, m] = 0.0
+    acc[A_VPEAK, m] = 0.0
+    acc[A_IPEAK, m] = 0.0
+    acc[A_ERR, m] = e0
+    acc[A_T, m] = 0.0
+    acc[A_N, m] = 0.0
+    acc[A_DIV, m] = 0.0
+    acc[A_T0, m] = t0
+
+
+@nb.njit(cache=True, inline="always")
+def acc_update(acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float) -> None:
+    """Feed one sample: time ``t`` since the segment start, spacing ``h``, speed ``y`` [rpm], V, i."""
+    sp = acc[A_SP, m]
+    ref = acc[A_REF, m]
+    s = acc[A_S, m]
+    e = y - sp
+    a = abs(e)
+    if acc[A_RISE, m] < 0.0 and a <= RISE_BAND * ref:
+        acc[A_RISE, m] = t
+    if a > SETTLE_BAND * ref:
+        acc[A_SETTLE, m] = -1.0
+    elif acc[A_SETTLE, m] < 0.0:
+        acc[A_SETTLE, m] = t
+    se = s * e
+    if acc[A_DOWN, m] < 0.0 and se >= 0.0:
+        acc[A_DOWN, m] = t
+    if se > acc[A_PEAK, m]:
+        acc[A_PEAK, m] = se
+        acc[A_TPEAK, m] = t
+    d = sp - acc[A_W0, m]
+    if acc[A_T10, m] < 0.0 and s * (e + 0.9 * d) >= 0.0:
+        acc[A_T10, m] = t
+    if acc[A_T90, m] < 0.0 and s * (e + 0.1 * d) >= 0.0:
+        acc[A_T90, m] = t
+    step_band = SETTLE_BAND * (abs(d) if d != 0.0 else ref)
+    if a > step_band:
+        acc[A_SETTLE_STEP, m] = -1.0
+    elif acc[A_SETTLE_STEP, m] < 0.0:
+        acc[A_SETTLE_STEP, m] = t
+    acc[A_IAE, m] += a * h
+    acc[A_ISE, m] += e * e * h
+    acc[A_ITAE, m] += t * a * h
+    acc[A_ENERGY, m] += volt * cur * h
+    av = abs(volt)
+    if av > acc[A_VPEAK, m]:
+        acc[A_VPEAK, m] = av
+    ac = abs(cur)
+    if ac > acc[A_IPEAK, m]:
+        acc[A_IPEAK, m] = ac
+    acc[A_ERR, m] = e
+    acc[A_T, m] = t
+    acc[A_N, m] += 1.0
+
+
+@nb.njit(cache=True)
+def _acc_trace(acc: np.ndarray, t: np.ndarray, y: np.ndarray, volt: np.ndarray, cur: np.ndarray) -> None:
+    tp = 0.0
+    for j in range(t.shape[0]):
+        if not (math.isfinite(y[j]) and math.isfinite(volt[j]) and math.isfinite(cur[j])):
+            acc[A_DIV, 0] = 1.0
+            return
+        acc_update(acc, 0, t[j], t[j] - tp, y[j], volt[j], cur[j])
+        tp = t[j]
+
+
+def _time(x: float) -> float:
+    return float(x) if x >= 0.0 else math.inf
+
+
+def damping_ratio(overshoot_pct: float) -> float:
+    """Eq. 16 with |Mp| (the paper's Table 1): zeta = -ln(|Mp|/100) / sqrt(pi^2 + ln^2(|Mp|/100))."""
+    x = abs(float(overshoot_pct)) / 100.0
+    if not math.isfinite(x):
+        return 0.0
+    if x == 0.0:
+        return 1.0
+    lx = math.log(x)
+    return -lx / math.sqrt(math.pi**2 + lx * lx)
+
+
+def natural_frequency(damping: float, peak_time_s: float) -> float:
+    """Eq. 17: wn = pi / (tp sqrt(1 - zeta^2)) [rad/s]; inf where undefined (tp = 0 or zeta >= 1)."""
+    q = 1.0 - float(damping) ** 2
+    if not (peak_time_s > 0.0) or not (q > 0.0) or not math.isfinite(peak_time_s):
+        return math.inf
+    return math.pi / (peak_time_s * math.sqrt(q))
+
+
+def finalize(row: np.ndarray) -> dict[str, Any]:
+    """Metrics dict from one accumulator row (length NACC)."""
+    ref = float(row[A_REF])
+    sp = float(row[A_SP])
+    w0 = float(row[A_W0])
+    d = sp - w0
+    step_ref = abs(d) if d != 0.0 else ref
+    peak = float(row[A_PEAK])
+    if row[A_N] == 0:  # no sample yet: only the initial state is known
+        peak = float(row[A_S]) * (w0 - sp)
+    mp = peak / ref * 100.0
+    zeta = damping_ratio(mp)
+    tp = float(row[A_TPEAK])
+    t10, t90 = row[A_T10], row[A_T90]
+    return {
+        "rise_time_s": _time(row[A_RISE]),
+        "settling_time_s": _time(row[A_SETTLE]),
+        "down_time_s": _time(row[A_DOWN]),
+        "overshoot_pct": mp,
+        "steady_state_error_rpm": abs(float(row[A_ERR])),
+        "peak_time_s": tp,
+        "damping_ratio": zeta,
+        "natural_frequency_rad_s": natural_frequency(zeta, tp),
+        "rise_time_10_90_s": float(t90 - t10) if (t10 >= 0.0 and t90 >= 0.0) else math.inf,
+        "settling_time_step_s": _time(row[A_SETTLE_STEP]),
+        "overshoot_step_pct": max(0.0, peak) / step_ref * 100.0,
+        "iae": float(row[A_IAE]),
+        "ise": float(row[A_ISE]),
+        "itae": float(row[A_ITAE]),
+        "energy_j": float(row[A_ENERGY]),
+        "peak_voltage_v": float(row[A_VPEAK]),
+        "peak_current_a": float(row[A_IPEAK]),
+        "setpoint_rpm": sp,
+        "omega0_rpm": w0,
+        "final_speed_rpm": sp + float(row[A_ERR]),
+        "start_time_s": float(row[A_T0]),
+        "duration_s": float(row[A_T]),
+        "diverged": bool(row[A_DIV] != 0.0),
+    }
+
+
+def step_metrics(
+    t_s: Sequence[float] | np.ndarray,
+    omega_rpm: Sequence[float] | np.ndarray,
+    setpoint_rpm: float,
+    omega0_rpm: float,
+    *,
+    voltage_v: Sequence[float] | np.ndarray | None = None,
+    current_a: Sequence[float] | np.ndarray | None = None,
+    t0_s: float = 0.0,
+) -> dict[str, Any]:
+    """Metrics of one step response sampled at ``t_s`` (from ``omega0_rpm`` at ``t0_s`` to ``setpoint_rpm``).
+
+    A non-finite sample marks the run as diverged; the metrics then cover the samples before it.
+    ``energy_j``, ``peak_voltage_v`` and ``peak_current_a`` are 0 unless voltage and current are given.
+    """
+    t = np.asarray(t_s, dtype=np.float64).ravel() - float(t0_s)
+    y = np.asarray(omega_rpm, dtype=np.float64).ravel()
+    if t.shape != y.shape:
+        raise ValueError(f"t_s and omega_rpm must have the same length, got {t.shape[0]} and {y.shape[0]}")
+    if t.size and (not np.all(np.isfinite(t)) or np.any(np.diff(t) <= 0) or t[0] < 0):
+        raise ValueError("t_s must be finite, strictly increasing and not before t0_s")
+    sp = float(setpoint_rpm)
+    w0 = float(omega0_rpm)
+    if not (math.isfinite(sp) and math.isfinite(w0)):
+        raise ValueError(f"setpoint_rpm = {setpoint_rpm!r}, omega0_rpm = {omega0_rpm!r}: must be finite")
+    zeros = np.zeros_like(y)
+    volt = zeros if voltage_v is None else np.asarray(voltage_v, dtype=np.float64).ravel()
+    cur = zeros if current_a is None else np.asarray(current_a, dtype=np.float64).ravel()
+    if volt.shape != y.shape or cur.shape != y.shape:
+        raise ValueError("voltage_v and current_a must have the same length as omega_rpm")
+    acc = np.empty((NACC, 1))
+    acc_begin(acc, 0, sp, w0, float(t0_s))
+    _acc_trace(acc, t, y, volt, cur)
+    return finalize(acc[:, 0])
+
+
+def segment_metrics(
+    t_s: np.ndarray,
+    omega_rpm: np.ndarray,
+    setpoint_profile: Sequence[tuple[float, float]],
+    omega0_rpm: float,
+    **traces: np.ndarray,
+) -> list[dict[str, Any]]:
+    """Per-segment metrics of a piecewise-constant set-point profile ``[(t_start, sp), ...]``.
+
+    Each segment starts from the speed it inherits (the last sample before its start, or omega0) and its
+    times are measured from the segment's start.
+    """
+    t = np.asarray(t_s, dtype=np.float64)
+    y = np.asarray(omega_rpm, dtype=np.float64)
+    out = []
+    starts = [float(a) for a, _ in setpoint_profile]
+    eps = 1e-9
+    for k, (t_start, sp) in enumerate(setpoint_profile):
+        t_end = starts[k + 1] if k + 1 < len(starts) else math.inf
+        sel = (t > t_start + eps) & (t <= t_end + eps)
+        before = np.nonzero(t <= t_start + eps)[0]
+        y0 = float(y[before[-1]]) if before.size else float(omega0_rpm)
+        seg_traces = {name: np.asarray(a)[sel] for name, a in traces.items()}
+        out.append(step_metrics(t[sel], y[sel], float(sp), y0, t0_s=float(t_start), **seg_traces))
+    return out
+
+
+def objective_terms(
+    rise_time_s: Any, settling_time_s: Any, overshoot_pct: Any, steady_state_error_rpm: Any
+) -> np.ndarray:
+    """The four eq.-21 terms as a (..., 4) array; undefined ones (inf, NaN) replaced by the penalty."""
+    terms = np.stack(
+        np.broadcast_arrays(
+            np.asarray(rise_time_s, dtype=np.float64),
+            np.asarray(settling_time_s, dtype=np.float64),
+            np.abs(np.asarray(overshoot_pct, dtype=np.float64)),
+            np.abs(np.asarray(steady_state_error_rpm, dtype=np.float64)),
+        ),
+        axis=-1,
+    )
+    return np.where(np.isfinite(terms), terms, UNDEFINED_TERM_PENALTY)
+
+
+def check_weights(weights: Sequence[float]) -> tuple[float, float, float, float]:
+    w = tuple(float(x) for x in weights)
+    if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
+        raise ValueError(f"weights = {weights!r}: must be 4 finite numbers >= 0 (rise, settling, overshoot, sse)")
+    return w  # type: ignore[return-value]
+
+
+def objective(metrics: Mapping[str, Any], weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)) -> float:
+    """Eq. 21: ``J = w1 rise_time + w2 settling_time + w3 |overshoot| + w4 |steady_state_error|``.
+
+    Units s, s, %, rpm. Lower is better. Always finite: an undefined term (never rose, never settled)
+    costs ``UNDEFINED_TERM_PENALTY``; a diverged run costs ``DIVERGENCE_PENALTY``.
+    """
+    w = np.asarray(check_weights(weights))
+    if metrics.get("diverged", False):
+        return DIVERGENCE_PENALTY
+    terms = objective_terms(
+        metrics["rise_time_s"],
+        metrics["settling_time_s"],
+        metrics["overshoot_pct"],
+        metrics["steady_state_error_rpm"],
+    )
+    return float(terms @ w)
+
+
+def aggregate(segments: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """One metrics dict for a multi-segment profile: the mean of each metric over the segments
+    (inf if any segment's is inf), ``diverged`` if any segment diverged, and the segments themselves."""
+    if len(segments) == 1:
+        return dict(segments[0])
+    out: dict[str, Any] = {}
+    for key, val in segments[0].items():
+        if isinstance(val, bool):
+            out[key] = any(bool(s[key]) for s in segments)
+        elif isinstance(val, (int, float)):
+            out[key] = float(np.mean([float(s[key]) for s in segments]))
+    out["start_time_s"] = float(segments[0]["start_time_s"])
+    out["duration_s"] = float(sum(float(s["duration_s"]) for s in segments))
+    out["segments"] = [dict(s) for s in segments]
+    return out
+
+
+def episode_objective(segments: Sequence[Mapping[str, Any]], weights: Sequence[float] = (1, 1, 1, 1)) -> float:
+    """Objective of a whole (possibly multi-segment) run: the mean of eq. 21 over its set-point segments."""
+    return float(np.mean([objective(s, weights) for s in segments]))
+
+
+def objective_from_acc(
+    acc: np.ndarray,
+    n_segments: np.ndarray,
+    weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+    *,
+    partial: bool = False,
+) -> np.ndarray:
+    """Vectorised :func:`episode_objective` straight from kernel accumulators ``acc`` (B, P, NACC).
+
+    ``n_segments`` (B,) says how many set-point segments of each motor to include (the rest is padding or
+    not reached yet). ``partial=True`` scores a run still under way: a rise or settling time that is still
+    pending counts as the time elapsed so far instead of the penalty.
+    """
+    w = np.asarray(check_weights(weights))
+    pending_rise = np.inf
+    pending_settle = np.inf
+    if partial:
+        pending_rise = pending_settle = acc[..., A_T]
+    rise = np.where(acc[..., A_RISE] >= 0.0, acc[..., A_RISE], pending_rise)
+    settle = np.where(acc[..., A_SETTLE] >= 0.0, acc[..., A_SETTLE], pending_settle)
+    peak = np.where(acc[..., A_N] > 0, acc[..., A_PEAK], acc[..., A_S] * (acc[..., A_W0] - acc[..., A_SP]))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        over = peak / acc[..., A_REF] * 100.0
+        j = objective_terms(rise, settle, over, acc[..., A_ERR]) @ w
+    j = np.where(acc[..., A_DIV] != 0.0, DIVERGENCE_PENALTY, j)
+    n_seg = np.asarray(n_segments)
+    valid = np.arange(acc.shape[1])[None, :] < n_seg[:, None]
+    return np.where(valid, j, 0.0).sum(axis=1) / np.maximum(n_seg, 1)

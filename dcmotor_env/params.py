@@ -1,0 +1,179 @@
+"""Motor constants, plant presets and gain bounds.
+
+Everything here is a frozen dataclass validated at construction: a bad value raises ``ValueError`` naming
+the field, the value and the rule. Presets are plain instances, so an artifact can record exactly the
+configuration it used (``PlantConfig.to_dict``) and a loader can compare it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from dcmotor_env import _validate as v
+
+#: rad/s -> rpm
+RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)
+#: rpm -> rad/s
+RAD_S_PER_RPM = 2.0 * math.pi / 60.0
+
+SIM_DT_S = 1e-4
+CONTROL_DT_S = 0.01
+
+
+@dataclass(frozen=True)
+class MotorParams:
+    """Linear DC motor (paper Section V.A-B): ``La di/dt = V - Ra i - Ke w``; ``J dw/dt = Kt i - T_L - b w``.
+
+    Units: Ra in ohm, La in H, Ke in V s/rad, Kt in N m/A, J in kg m^2, b in N m s/rad.
+    """
+
+    ra: float = 0.027
+    la: float = 0.002
+    ke: float = 0.0382
+    kt: float = 0.0382
+    j: float = 5e-5
+    b: float = 5e-3
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "b":
+                object.__setattr__(self, f.name, v.non_negative("MotorParams", f.name, value))
+            else:
+                object.__setattr__(self, f.name, v.positive("MotorParams", f.name, value))
+
+    def scaled(self, **factors: float) -> MotorParams:
+        """A copy with some constants multiplied, e.g. ``p.scaled(j=1.2, ra=0.8)`` (robustness studies)."""
+        v.reject_unknown("MotorParams.scaled", factors, {f.name for f in dataclasses.fields(self)})
+        return dataclasses.replace(self, **{k: getattr(self, k) * float(x) for k, x in factors.items()})
+
+    def steady_current_a(self, omega_rad_s: float, load_nm: float) -> float:
+        """Armature current holding ``omega`` against ``load`` (dw/dt = 0)."""
+        return (load_nm + self.b * omega_rad_s) / self.kt
+
+    def steady_voltage_v(self, omega_rad_s: float, load_nm: float) -> float:
+        return self.ra * self.steady_current_a(omega_rad_s, load_nm) + self.ke * omega_rad_s
+
+    def steady_speed_rad_s(self, voltage_v: float, load_nm: float) -> float:
+        """Closed-form steady state ``w = (Kt V - Ra T_L) / (Ra b + Kt Ke)``."""
+        return (self.kt * voltage_v - self.ra * load_nm) / (self.ra * self.b + self.kt * self.ke)
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """Motor plus the things around it that change the closed loop: supply limit, anti-windup, filter.
+
+    ``voltage_limit_v``: ``None`` is the paper's ideal amplifier (no limit); a number clips V to +-limit.
+    ``anti_windup``: conditional integration (the integral is frozen while the unclipped V is beyond the
+    limit); requires a voltage limit. ``derivative_filter_tau_s``: first-order filter on de/dt
+    (0 = off, the paper's law). ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as
+    divergence; the motor is frozen there and the env terminates the episode.
+    """
+
+    name: str = "paper"
+    motor: MotorParams = field(default_factory=MotorParams)
+    dt_s: float = SIM_DT_S
+    control_dt_s: float = CONTROL_DT_S
+    voltage_limit_v: float | None = None
+    anti_windup: bool = False
+    derivative_filter_tau_s: float = 0.0
+    omega_limit_rpm: float = 60000.0
+
+    def __post_init__(self) -> None:
+        o = "PlantConfig"
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"{o}.name = {self.name!r}: must be a non-empty string")
+        if not isinstance(self.motor, MotorParams):
+            raise ValueError(f"{o}.motor = {self.motor!r}: must be a MotorParams")
+        object.__setattr__(self, "dt_s", v.positive(o, "dt_s", self.dt_s))
+        object.__setattr__(self, "control_dt_s", v.positive(o, "control_dt_s", self.control_dt_s))
+        ratio = self.control_dt_s / self.dt_s
+        if abs(ratio - round(ratio)) > 1e-9 * ratio or round(ratio) < 1:
+            raise ValueError(
+                f"{o}.control_dt_s = {self.control_dt_s!r}: must be a whole multiple of dt_s = {self.dt_s!r}"
+            )
+        if self.voltage_limit_v is not None:
+            object.__setattr__(self, "voltage_limit_v", v.positive(o, "voltage_limit_v", self.voltage_limit_v))
+        if not isinstance(self.anti_windup, bool):
+            raise ValueError(f"{o}.anti_windup = {self.anti_windup!r}: must be a bool")
+        if self.anti_windup and self.voltage_limit_v is None:
+            raise ValueError(f"{o}.anti_windup = True: needs a voltage_limit_v (got None)")
+        object.__setattr__(
+            self, "derivative_filter_tau_s", v.non_negative(o, "derivative_filter_tau_s", self.derivative_filter_tau_s)
+        )
+        object.__setattr__(self, "omega_limit_rpm", v.positive(o, "omega_limit_rpm", self.omega_limit_rpm))
+
+    @property
+    def substeps_per_control(self) -> int:
+        return round(self.control_dt_s / self.dt_s)
+
+    @property
+    def vmax(self) -> float:
+        return math.inf if self.voltage_limit_v is None else self.voltage_limit_v
+
+    @property
+    def derivative_alpha(self) -> float:
+        """Weight of the previous filtered derivative (0 = unfiltered)."""
+        tau = self.derivative_filter_tau_s
+        return tau / (tau + self.dt_s)
+
+    def replace(self, **changes: Any) -> PlantConfig:
+        v.reject_unknown("PlantConfig", changes, {f.name for f in dataclasses.fields(self)})
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PlantConfig:
+        v.reject_unknown("PlantConfig", d, {f.name for f in dataclasses.fields(cls)})
+        d = dict(d)
+        if isinstance(d.get("motor"), dict):
+            v.reject_unknown("MotorParams", d["motor"], {f.name for f in dataclasses.fields(MotorParams)})
+            d["motor"] = MotorParams(**d["motor"])
+        return cls(**d)
+
+
+PRESETS: dict[str, PlantConfig] = {
+    # Exactly the paper: ideal amplifier, no limits.
+    "paper": PlantConfig(name="paper"),
+    # A +-24 V supply (the motor's rated back-EMF at 6000 rpm) with conditional-integration anti-windup.
+    "realistic": PlantConfig(name="realistic", voltage_limit_v=24.0, anti_windup=True),
+}
+
+
+def get_preset(preset: str | PlantConfig) -> PlantConfig:
+    """Resolve a preset name (``"paper"``, ``"realistic"``) or pass a ``PlantConfig`` through."""
+    if isinstance(preset, PlantConfig):
+        return preset
+    if isinstance(preset, str) and preset in PRESETS:
+        return PRESETS[preset]
+    raise ValueError(f"preset = {preset!r}: must be one of {sorted(PRESETS)} or a PlantConfig")
+
+
+@dataclass(frozen=True)
+class GainBounds:
+    """Box of admissible (Kp, Ki, Kd); the paper's GA searches (0, 10) for each gain."""
+
+    low: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    high: tuple[float, float, float] = (10.0, 10.0, 10.0)
+
+    def __post_init__(self) -> None:
+        for name in ("low", "high"):
+            val = getattr(self, name)
+            try:
+                vals = tuple(float(x) for x in val)
+            except TypeError:
+                raise ValueError(f"GainBounds.{name} = {val!r}: must be 3 numbers (Kp, Ki, Kd)") from None
+            if len(vals) != 3:
+                raise ValueError(f"GainBounds.{name} = {val!r}: must be 3 numbers (Kp, Ki, Kd)")
+            for g, x in zip(("kp", "ki", "kd"), vals, strict=True):
+                if not math.isfinite(x) or x < 0:
+                    raise ValueError(f"GainBounds.{name}[{g}] = {x!r}: must be finite and >= 0")
+            object.__setattr__(self, name, vals)
+        for g, lo, hi in zip(("kp", "ki", "kd"), self.low, self.high, strict=True):
+            if not hi > lo:
+                raise ValueError(f"GainBounds.high[{g}] = {hi!r}: must be > low[{g}] = {lo!r}")

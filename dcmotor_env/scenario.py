@@ -1,0 +1,236 @@
+"""Operating conditions: initial speed, set-point and load (constants or piecewise-constant profiles).
+
+JSON form (the same keys are ``env.reset(options=...)`` keys)::
+
+    {"omega0_rpm": 500, "setpoint_rpm": 1500, "load_torque_nm": 0.2, "duration_s": 1.5}
+    {"omega0_rpm": 500, "setpoint_rpm": [[0, 1500], [1, 2000]], "load_torque_nm": [[0, 0.1], [1, 0.4]],
+     "duration_s": 2.0}
+    {"scenario": "trial3", "seed": 7}
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dcmotor_env import _validate as v
+from dcmotor_env.params import CONTROL_DT_S, SIM_DT_S
+
+Profile = tuple[tuple[float, float], ...]
+ProfileLike = float | int | Sequence[Sequence[float]] | Profile
+
+#: The paper's sampling ranges (Section V.F).
+OMEGA0_RANGE_RPM = (500.0, 3000.0)
+SETPOINT_RANGE_RPM = (0.0, 3000.0)
+LOAD_RANGE_NM = (0.0, 0.5)
+DEFAULT_DURATION_S = 1.5
+MAX_DURATION_S = 3600.0
+
+#: Trial 3 (Section VI): set-points on [0,1), [1,2), ... s, loads redrawn at t = 0 and each change.
+TRIAL3_SETPOINTS_RPM = (1500.0, 2000.0, 2500.0, 2100.0, 1700.0)
+TRIAL3_LOAD_RANGE_NM = (0.05, 0.5)
+
+KEYS = frozenset({"omega0_rpm", "setpoint_rpm", "load_torque_nm", "duration_s"})
+NAMED_KEYS = frozenset({"scenario", "seed"})
+
+
+def _on_grid(x: float, step: float) -> bool:
+    r = x / step
+    return abs(r - round(r)) <= 1e-6
+
+
+def _profile(name: str, value: Any, duration: float) -> Profile:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return ((0.0, v.finite("Scenario", name, value)),)
+    if isinstance(value, np.ndarray):
+        value = value.tolist()
+    if not isinstance(value, (list, tuple)) or len(value) == 0:
+        raise ValueError(
+            f"Scenario.{name} = {value!r}: must be a number or a non-empty list of [t_s, value] pairs"
+        )
+    out: list[tuple[float, float]] = []
+    for item in value:
+        if not isinstance(item, (list, tuple)) or len(item) != 2:
+            raise ValueError(f"Scenario.{name}: entry {item!r} must be a [t_s, value] pair")
+        t = v.finite("Scenario", f"{name}[t]", item[0])
+        x = v.finite("Scenario", f"{name}[value]", item[1])
+        out.append((t, x))
+    if out[0][0] != 0.0:
+        raise ValueError(f"Scenario.{name}: the profile must start at t = 0, got t = {out[0][0]!r}")
+    for (t0, _), (t1, _) in zip(out, out[1:], strict=False):
+        if not t1 > t0:
+            raise ValueError(f"Scenario.{name}: profile times must increase strictly, got {t0!r} then {t1!r}")
+    for t, _ in out:
+        if t >= duration:
+            raise ValueError(f"Scenario.{name}: change at t = {t!r} s is not before duration_s = {duration!r}")
+        if not _on_grid(t, SIM_DT_S):
+            raise ValueError(f"Scenario.{name}: change at t = {t!r} s is not on the {SIM_DT_S} s simulation grid")
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One operating condition. Speeds in rpm, torque in N m, time in s.
+
+    ``setpoint_rpm`` and ``load_torque_nm`` are numbers or piecewise-constant profiles
+    ``((t_s, value), ...)`` starting at t = 0; they are stored as profiles. ``duration_s`` must be a whole
+    number of 0.01 s control intervals. ``name``/``seed`` record where a named trial came from.
+    """
+
+    omega0_rpm: float
+    setpoint_rpm: ProfileLike
+    load_torque_nm: ProfileLike
+    duration_s: float = DEFAULT_DURATION_S
+    name: str | None = None
+    seed: int | None = None
+
+    def __post_init__(self) -> None:
+        d = v.positive("Scenario", "duration_s", self.duration_s)
+        if d > MAX_DURATION_S:
+            raise ValueError(f"Scenario.duration_s = {self.duration_s!r}: must be <= {MAX_DURATION_S}")
+        if not _on_grid(d, CONTROL_DT_S):
+            raise ValueError(
+                f"Scenario.duration_s = {self.duration_s!r}: must be a whole number of {CONTROL_DT_S} s steps"
+            )
+        object.__setattr__(self, "duration_s", round(d / CONTROL_DT_S) * CONTROL_DT_S)
+        object.__setattr__(self, "omega0_rpm", v.finite("Scenario", "omega0_rpm", self.omega0_rpm))
+        object.__setattr__(self, "setpoint_rpm", _profile("setpoint_rpm", self.setpoint_rpm, d))
+        object.__setattr__(self, "load_torque_nm", _profile("load_torque_nm", self.load_torque_nm, d))
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))):
+            raise ValueError(f"Scenario.seed = {self.seed!r}: must be an int or None")
+
+    # -- views ---------------------------------------------------------------------------------------
+    @property
+    def setpoint_profile(self) -> Profile:
+        return self.setpoint_rpm  # type: ignore[return-value]
+
+    @property
+    def load_profile(self) -> Profile:
+        return self.load_torque_nm  # type: ignore[return-value]
+
+    @property
+    def n_steps(self) -> int:
+        """Number of 0.01 s control intervals."""
+        return round(self.duration_s / CONTROL_DT_S)
+
+    @property
+    def n_substeps(self) -> int:
+        return round(self.duration_s / SIM_DT_S)
+
+    @property
+    def is_step(self) -> bool:
+        """A single set-point (one metrics segment)."""
+        return len(self.setpoint_profile) == 1
+
+    def setpoint_at(self, t_s: float) -> float:
+        return _value_at(self.setpoint_profile, t_s)
+
+    def load_at(self, t_s: float) -> float:
+        return _value_at(self.load_profile, t_s)
+
+    # -- construction ---------------------------------------------------------------------------------
+    @classmethod
+    def trial(cls, n: int | str, seed: int | None = None) -> Scenario:
+        """The paper's trials: 1 (low speed), 2 (high speed), 3 (variable speed and load, seeded loads).
+
+        Trial 3 draws its five loads from ``np.random.default_rng(seed)`` (seed 0 when None).
+        """
+        key = str(n).removeprefix("trial")
+        if key == "1":
+            return cls(500.0, 1500.0, 0.2, 1.5, name="trial1")
+        if key == "2":
+            return cls(1000.0, 2000.0, 0.05, 1.5, name="trial2")
+        if key == "3":
+            s = 0 if seed is None else seed
+            if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+                raise ValueError(f"seed = {seed!r}: must be a non-negative int or None")
+            loads = np.random.default_rng(int(s)).uniform(*TRIAL3_LOAD_RANGE_NM, size=len(TRIAL3_SETPOINTS_RPM))
+            sp = tuple((float(k), x) for k, x in enumerate(TRIAL3_SETPOINTS_RPM))
+            tl = tuple((float(k), float(x)) for k, x in enumerate(loads))
+            return cls(500.0, sp, tl, 5.0, name="trial3", seed=int(s))
+        raise ValueError(f"trial = {n!r}: must be 1, 2, 3 or 'trial1' | 'trial2' | 'trial3'")
+
+    @classmethod
+    def sample(cls, rng: np.random.Generator, duration_s: float = DEFAULT_DURATION_S) -> Scenario:
+        """A random condition from the paper's ranges (omega0, then set-point, then load)."""
+        w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
+        sp = float(rng.uniform(*SETPOINT_RANGE_RPM))
+        tl = float(rng.uniform(*LOAD_RANGE_NM))
+        return cls(w0, sp, tl, duration_s)
+
+    @classmethod
+    def heldout(cls, n: int, seed: int) -> list[Scenario]:
+        """``n`` random conditions; condition i depends only on (seed, i), not on n."""
+        if n < 0:
+            raise ValueError(f"n = {n!r}: must be >= 0")
+        root = np.random.SeedSequence(seed)
+        return [cls.sample(np.random.default_rng(s)) for s in root.spawn(n)]
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], rng: np.random.Generator | None = None) -> Scenario:
+        """Parse the JSON form. Keys missing from an explicit condition are drawn from ``rng`` (paper ranges);
+        without ``rng`` they are an error (``duration_s`` defaults to 1.5)."""
+        if not isinstance(d, Mapping):
+            raise ValueError(f"scenario must be a mapping, got {type(d).__name__}")
+        if "scenario" in d:
+            v.reject_unknown("scenario", d, NAMED_KEYS)
+            return cls.trial(d["scenario"], seed=d.get("seed"))
+        v.reject_unknown("scenario", d, KEYS | {"name", "seed"})
+        missing = [k for k in ("omega0_rpm", "setpoint_rpm", "load_torque_nm") if k not in d]
+        if missing:
+            if rng is None:
+                raise ValueError(f"scenario: missing key(s) {missing}")
+            drawn = cls.sample(rng).to_dict()
+            d = {**{k: drawn[k] for k in missing}, **d}
+        return cls(
+            d["omega0_rpm"],
+            d["setpoint_rpm"],
+            d["load_torque_nm"],
+            d.get("duration_s", DEFAULT_DURATION_S),
+            name=d.get("name"),
+            seed=d.get("seed"),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form: numbers for constants, ``[[t, value], ...]`` for profiles."""
+
+        def enc(p: Profile) -> float | list[list[float]]:
+            return p[0][1] if len(p) == 1 else [[t, x] for t, x in p]
+
+        out: dict[str, Any] = {
+            "omega0_rpm": self.omega0_rpm,
+            "setpoint_rpm": enc(self.setpoint_profile),
+            "load_torque_nm": enc(self.load_profile),
+            "duration_s": self.duration_s,
+        }
+        if self.name is not None:
+            out["name"] = self.name
+        if self.seed is not None:
+            out["seed"] = int(self.seed)
+        return out
+
+
+def _value_at(p: Profile, t_s: float) -> float:
+    val = p[0][1]
+    for t, x in p:
+        if t <= t_s + 1e-12:
+            val = x
+    return val
+
+
+def as_scenario(s: Scenario | Mapping[str, Any] | str | int) -> Scenario:
+    """Accept a Scenario, its dict form, or a trial name/number."""
+    if isinstance(s, Scenario):
+        return s
+    if isinstance(s, Mapping):
+        return Scenario.from_dict(s)
+    if isinstance(s, (str, int)) and not isinstance(s, bool):
+        return Scenario.trial(s)
+    raise ValueError(f"scenario = {s!r}: must be a Scenario, a dict or a trial name")
+
+
+__all__ = ["Scenario", "as_scenario"]
