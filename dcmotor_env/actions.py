@@ -30,16 +30,22 @@ class ActionMap:
         if len(d) != 3 or not all(np.isfinite(x) and x > 0 for x in d):
             raise ValueError(f"ActionMap.decades = {self.decades!r}: must be 3 finite numbers > 0")
         object.__setattr__(self, "decades", d)
+        lo = np.asarray(self.bounds.low)
+        span = np.asarray(self.bounds.high) - lo
+        c = np.asarray(d) * np.log(10.0)
+        # precomputed: the env maps an action every step
+        object.__setattr__(self, "_lo", lo)
+        object.__setattr__(self, "_span", span)
+        object.__setattr__(self, "_c", c)
+        object.__setattr__(self, "_scale", span / np.expm1(c))
 
     def to_gains(self, action: np.ndarray) -> np.ndarray:
         """Gains for actions of shape (..., 3); actions are clipped to [-1, 1] first."""
-        u = (np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) + 1.0) * 0.5
-        lo = np.asarray(self.bounds.low)
-        hi = np.asarray(self.bounds.high)
+        a = np.asarray(action, dtype=np.float64)
+        u = (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * 0.5
         if self.kind == "linear":
-            return lo + (hi - lo) * u
-        d = np.asarray(self.decades)
-        return lo + (hi - lo) * np.expm1(d * np.log(10.0) * u) / np.expm1(d * np.log(10.0))
+            return self._lo + self._span * u  # type: ignore[attr-defined]
+        return self._lo + self._scale * np.expm1(self._c * u)  # type: ignore[attr-defined]
 
     def to_action(self, gains: np.ndarray) -> np.ndarray:
         """Inverse of :meth:`to_gains` (gains outside the bounds are clipped), as float32."""

@@ -18,6 +18,13 @@ from dcmotor_env.plant import NCOEF, zoh_coefficients
 from dcmotor_env.scenario import Profile, Scenario
 
 
+def feature_rows(x: np.ndarray) -> np.ndarray:
+    """(n, 3) features from kernel state rows: e = sp - w, the PID integral, the PID derivative."""
+    f = x[:, kn.X_SP : kn.X_D + 1].copy()
+    f[:, 0] -= x[:, kn.X_W]
+    return f
+
+
 def _events(p: Profile, dt: float, scale: float) -> tuple[list[int], list[float]]:
     return [round(t / dt) for t, _ in p], [x * scale for _, x in p]
 
@@ -140,18 +147,14 @@ class MotorBatch:
     def time_s(self) -> np.ndarray:
         return self.ks[:, kn.K_STEP] * self.plant.dt_s
 
-    def _current(self, t: np.ndarray, v: np.ndarray) -> np.ndarray:
-        ptr = (t <= self.ks[:, kn.K_STEP : kn.K_STEP + 1]).sum(axis=1) - 1
-        return v[np.arange(self.n), ptr]
-
     @property
     def setpoint_rad_s(self) -> np.ndarray:
         """Set-point in force from the current time on."""
-        return self._current(self.sp_t, self.sp_v)
+        return self.x[:, kn.X_SP]
 
     @property
     def load_nm(self) -> np.ndarray:
-        return self._current(self.tl_t, self.tl_v)
+        return self.x[:, kn.X_TL]
 
     @property
     def omega_rad_s(self) -> np.ndarray:
@@ -176,11 +179,7 @@ class MotorBatch:
 
     def features(self) -> np.ndarray:
         """The paper's PID features per motor (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
-        f = np.empty((self.n, 3))
-        f[:, 0] = self.setpoint_rad_s - self.x[:, kn.X_W]
-        f[:, 1] = self.x[:, kn.X_INT]
-        f[:, 2] = self.x[:, kn.X_D]
-        return f
+        return feature_rows(self.x)
 
     def segment_metrics(self, b: int) -> list[dict[str, Any]]:
         if not self.stats:
@@ -188,9 +187,7 @@ class MotorBatch:
         return [mt.finalize(self.acc[b, p]) for p in range(int(self.n_segments[b]))]
 
     def segments_started(self) -> np.ndarray:
-        # segment p is begun by the kernel once it executes substep sp_t[p]
-        begun = (self.sp_t < self.ks[:, kn.K_STEP : kn.K_STEP + 1]).sum(axis=1)
-        return np.clip(begun, 1, self.n_segments)
+        return self.ks[:, kn.K_SP] + 1
 
     def objective(self, weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False) -> np.ndarray:
         """Eq.-21 objective of each motor's run so far: the mean over the set-point segments it has begun.
@@ -199,7 +196,8 @@ class MotorBatch:
         """
         if not self.stats:
             raise RuntimeError("this batch was built with stats=False")
-        return mt.objective_from_acc(self.acc, self.segments_started(), weights, partial=partial)
+        w = weights if isinstance(weights, np.ndarray) else np.asarray(mt.check_weights(weights))
+        return mt.objective_rows(self.acc, self.ks[:, kn.K_SP] + 1, w, partial)
 
 
 __all__ = ["RPM_PER_RAD_S", "MotorBatch"]

@@ -11,6 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
@@ -70,14 +71,20 @@ class EnvConfig:
 
 def observe(mb: MotorBatch) -> np.ndarray:
     """(n, 5) float32 observations of a batch (layout ``OBS_NAMES``)."""
+    x = mb.x
     raw = np.empty((mb.n, len(OBS_NAMES)))
-    raw[:, :3] = mb.features()
-    raw[:, 3] = mb.omega_rad_s
-    raw[:, 4] = mb.setpoint_rad_s
-    return np.clip(np.arcsinh(raw / OBS_SCALES), -OBS_LIMIT, OBS_LIMIT).astype(np.float32)
+    raw[:, :3] = x[:, kn.X_SP : kn.X_D + 1]
+    raw[:, 0] -= x[:, kn.X_W]
+    raw[:, 3] = x[:, kn.X_W]
+    raw[:, 4] = x[:, kn.X_SP]
+    raw /= OBS_SCALES
+    np.arcsinh(raw, out=raw)
+    np.minimum(raw, OBS_LIMIT, out=raw)
+    np.maximum(raw, -OBS_LIMIT, out=raw)
+    return raw.astype(np.float32)
 
 
-def potential(mb: MotorBatch, weights: Sequence[float], final: np.ndarray) -> np.ndarray:
+def potential(mb: MotorBatch, weights: np.ndarray, final: np.ndarray) -> np.ndarray:
     """log1p of the run's objective so far: partial (pending times = elapsed) unless ``final``."""
     j_partial = mb.objective(weights, partial=True)
     if final.any():
@@ -94,9 +101,9 @@ def check_action(action: Any, n: int | None = None) -> np.ndarray:
     want = (3,) if n is None else (n, 3)
     if a.shape != want:
         raise ValueError(f"action has shape {a.shape}: must be {want}")
-    if not np.all(np.isfinite(a)):
+    if not np.isfinite(a).all():
         raise ValueError(f"action {a.tolist()}: must be finite (got NaN or inf)")
-    return np.clip(a, -1.0, 1.0)
+    return np.minimum(np.maximum(a, -1.0), 1.0)
 
 
 class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
@@ -189,6 +196,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         self.observation_space = self.config.observation_space()
         self.action_space = self.config.action_space()
         self._mb = MotorBatch(self.config.plant, 1)
+        self._w = np.asarray(self.config.weights)
         self._per = self.config.plant.substeps_per_control
         self._scenario: Scenario | None = None
         self._phi = 0.0
@@ -221,7 +229,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         sc = self.config.pick_scenario(options, self.np_random)
         self._scenario = sc
         self._mb.reset([sc])
-        self._phi = float(potential(self._mb, self.config.weights, np.zeros(1, dtype=bool))[0])
+        self._phi = float(potential(self._mb, self._w, np.zeros(1, dtype=bool))[0])
         self._done = False
         self._history = []
         info = self._info(np.zeros(3))
@@ -236,10 +244,10 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         gains = self.config.action_map.to_gains(a)
         mb = self._mb
         mb.advance(gains[None, :], self._per)
-        terminated = bool(mb.diverged[0])
-        truncated = bool(mb.done[0]) and not terminated
+        terminated = bool(mb.x[0, kn.X_DIV] != 0.0)
+        truncated = bool(mb.ks[0, kn.K_STEP] >= mb.n_substeps[0]) and not terminated
         end = terminated or truncated
-        phi = float(potential(mb, self.config.weights, np.array([end]))[0])
+        phi = float(potential(mb, self._w, np.array([end]))[0])
         reward = self._phi - phi
         self._phi = phi
         info = self._info(gains)
@@ -254,15 +262,18 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _info(self, gains: np.ndarray) -> dict[str, Any]:
         mb = self._mb
+        x = mb.x[0].tolist()
+        f = mb.x[0, kn.X_SP : kn.X_D + 1].copy()
+        f[0] -= x[kn.X_W]
         return {
-            "time_s": float(mb.time_s[0]),
-            "omega_rpm": float(mb.omega_rad_s[0]) * RPM_PER_RAD_S,
-            "setpoint_rpm": float(mb.setpoint_rad_s[0]) * RPM_PER_RAD_S,
-            "voltage_v": float(mb.voltage_v[0]),
-            "current_a": float(mb.current_a[0]),
-            "load_torque_nm": float(mb.load_nm[0]),
+            "time_s": int(mb.ks[0, kn.K_STEP]) * mb.plant.dt_s,
+            "omega_rpm": x[kn.X_W] * RPM_PER_RAD_S,
+            "setpoint_rpm": x[kn.X_SP] * RPM_PER_RAD_S,
+            "voltage_v": x[kn.X_V],
+            "current_a": x[kn.X_I],
+            "load_torque_nm": x[kn.X_TL],
             "gains": np.array(gains, dtype=np.float64),
-            "features": mb.features()[0],
+            "features": f,
         }
 
     def _remember(self, gains: np.ndarray) -> None:

@@ -26,8 +26,10 @@ from dcmotor_env.metrics import A_DIV, NACC, acc_begin, acc_update
 from dcmotor_env.params import RPM_PER_RAD_S
 
 # Float state per motor.
-X_I, X_W, X_INT, X_EP, X_D, X_V, X_DIV = range(7)
-NX = 7
+# X_SP and X_TL are the set-point [rad/s] and load in force from the current time on.
+# The layout keeps (set-point, integral, derivative) adjacent: the PID features are one slice.
+X_I, X_W, X_SP, X_INT, X_D, X_EP, X_V, X_DIV, X_TL = range(9)
+NX = 9
 # Integer state per motor: global substep index, current set-point and load profile positions.
 K_STEP, K_SP, K_TL = range(3)
 NK = 3
@@ -101,8 +103,9 @@ def _advance_impl(
                 for r in range(NACC):
                     la[r, m] = acc[b, p, r]
         done = 0
-        while done < n_sub:
-            # Events: advance profile pointers; cut the run at the chunk's next event.
+        while True:
+            # Events: advance profile pointers (a new set-point begins a metrics segment from the speed it
+            # inherits); cut the run at the chunk's next event.
             run = n_sub - done
             for m in range(n_m):
                 b = b0 + m
@@ -129,6 +132,8 @@ def _advance_impl(
                 tl[m] = tl_v[b, q]
                 k0[m] = k
                 kseg[m] = sp_t[b, p]
+            if done >= n_sub:
+                break
             for j in range(run):
                 for m in range(n_m):
                     w = cw[m]
@@ -180,6 +185,8 @@ def _advance_impl(
             x[b, X_D] = cd[m]
             x[b, X_V] = cv[m]
             x[b, X_DIV] = cdiv[m]
+            x[b, X_SP] = sp[m]
+            x[b, X_TL] = tl[m]
             if stats:
                 p = ks[b, K_SP]
                 for r in range(NACC):
@@ -239,6 +246,8 @@ def initial_state(
     x[:, X_I] = (load0_nm + b * omega0_rad_s) / kt
     x[:, X_W] = omega0_rad_s
     x[:, X_EP] = sp0_rad_s - omega0_rad_s
+    x[:, X_SP] = sp0_rad_s
+    x[:, X_TL] = load0_nm
     ks = np.zeros((n, NK), dtype=np.int64)
     return x, ks
 

@@ -286,20 +286,19 @@ def segment_metrics(
     return out
 
 
-def objective_terms(
-    rise_time_s: Any, settling_time_s: Any, overshoot_pct: Any, steady_state_error_rpm: Any
-) -> np.ndarray:
-    """The four eq.-21 terms as a (..., 4) array; undefined ones (inf, NaN) replaced by the penalty."""
-    terms = np.stack(
-        np.broadcast_arrays(
-            np.asarray(rise_time_s, dtype=np.float64),
-            np.asarray(settling_time_s, dtype=np.float64),
-            np.abs(np.asarray(overshoot_pct, dtype=np.float64)),
-            np.abs(np.asarray(steady_state_error_rpm, dtype=np.float64)),
-        ),
-        axis=-1,
-    )
-    return np.where(np.isfinite(terms), terms, UNDEFINED_TERM_PENALTY)
+@nb.njit(cache=True)
+def eq21(
+    rise: float, settle: float, over: float, sse: float, w: np.ndarray, diverged: bool
+) -> float:
+    """The one implementation of eq. 21 (scalar; ``w`` = 4 weights). Undefined terms cost the penalty."""
+    if diverged:
+        return DIVERGENCE_PENALTY
+    terms = (rise, settle, abs(over), abs(sse))
+    j = 0.0
+    for k in range(4):
+        t = terms[k]
+        j += w[k] * (t if math.isfinite(t) else UNDEFINED_TERM_PENALTY)
+    return j
 
 
 def check_weights(weights: Sequence[float]) -> tuple[float, float, float, float]:
@@ -316,15 +315,16 @@ def objective(metrics: Mapping[str, Any], weights: Sequence[float] = (1.0, 1.0, 
     costs ``UNDEFINED_TERM_PENALTY``; a diverged run costs ``DIVERGENCE_PENALTY``.
     """
     w = np.asarray(check_weights(weights))
-    if metrics.get("diverged", False):
-        return DIVERGENCE_PENALTY
-    terms = objective_terms(
-        metrics["rise_time_s"],
-        metrics["settling_time_s"],
-        metrics["overshoot_pct"],
-        metrics["steady_state_error_rpm"],
+    return float(
+        eq21(
+            float(metrics["rise_time_s"]),
+            float(metrics["settling_time_s"]),
+            float(metrics["overshoot_pct"]),
+            float(metrics["steady_state_error_rpm"]),
+            w,
+            bool(metrics.get("diverged", False)),
+        )
     )
-    return float(terms @ w)
 
 
 def aggregate(segments: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -349,6 +349,22 @@ def episode_objective(segments: Sequence[Mapping[str, Any]], weights: Sequence[f
     return float(np.mean([objective(s, weights) for s in segments]))
 
 
+@nb.njit(cache=True)
+def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: bool) -> np.ndarray:
+    out = np.zeros(acc.shape[0])
+    for b in range(acc.shape[0]):
+        n = max(n_seg[b], 1)
+        for p in range(n):
+            r = acc[b, p]
+            pending = r[A_T] if partial else np.inf
+            rise = r[A_RISE] if r[A_RISE] >= 0.0 else pending
+            settle = r[A_SETTLE] if r[A_SETTLE] >= 0.0 else pending
+            peak = r[A_PEAK] if r[A_N] > 0 else r[A_S] * (r[A_W0] - r[A_SP])
+            out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, r[A_ERR], w, r[A_DIV] != 0.0)
+        out[b] /= n
+    return out
+
+
 def objective_from_acc(
     acc: np.ndarray,
     n_segments: np.ndarray,
@@ -363,17 +379,4 @@ def objective_from_acc(
     pending counts as the time elapsed so far instead of the penalty.
     """
     w = np.asarray(check_weights(weights))
-    pending_rise = np.inf
-    pending_settle = np.inf
-    if partial:
-        pending_rise = pending_settle = acc[..., A_T]
-    rise = np.where(acc[..., A_RISE] >= 0.0, acc[..., A_RISE], pending_rise)
-    settle = np.where(acc[..., A_SETTLE] >= 0.0, acc[..., A_SETTLE], pending_settle)
-    peak = np.where(acc[..., A_N] > 0, acc[..., A_PEAK], acc[..., A_S] * (acc[..., A_W0] - acc[..., A_SP]))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        over = peak / acc[..., A_REF] * 100.0
-        j = objective_terms(rise, settle, over, acc[..., A_ERR]) @ w
-    j = np.where(acc[..., A_DIV] != 0.0, DIVERGENCE_PENALTY, j)
-    n_seg = np.asarray(n_segments)
-    valid = np.arange(acc.shape[1])[None, :] < n_seg[:, None]
-    return np.where(valid, j, 0.0).sum(axis=1) / np.maximum(n_seg, 1)
+    return objective_rows(acc, np.asarray(n_segments, dtype=np.int64), w, partial)
