@@ -1,0 +1,167 @@
+"""``DCMotorPIDVectorEnv``: N copies of ``DCMotorPID-v0`` stepped by one kernel call.
+
+``gym.make_vec("DCMotorPID-v0", num_envs=N, vectorization_mode="vector_entry_point", **env_kwargs)``.
+Semantics match ``gym.vector.SyncVectorEnv`` over N single envs: seeds ``seed + i``, next-step autoreset
+(the step after an episode ends returns the reset observation with reward 0), infos as dicts of arrays with
+``_key`` masks.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+
+from dcmotor_env import kernel as kn
+from dcmotor_env import metrics as mt
+from dcmotor_env.batch import MotorBatch
+from dcmotor_env.env import EnvConfig, check_action, observe, potential
+from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig
+from dcmotor_env.scenario import Scenario
+
+
+class DCMotorPIDVectorEnv(gym.vector.VectorEnv):  # type: ignore[type-arg]
+    """N DC motors under PID gain scheduling; see ``DCMotorPIDEnv`` for the task. One kernel call per step."""
+
+    metadata: dict[str, Any] = {  # noqa: RUF012
+        "render_modes": [],
+        "autoreset_mode": AutoresetMode.NEXT_STEP,
+    }
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        preset: str | PlantConfig = "paper",
+        gain_bounds: GainBounds | Sequence[Sequence[float]] | None = None,
+        action_map: str = "log",
+        action_decades: Sequence[float] = (3.0, 3.0, 4.0),
+        weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+        scenario: Scenario | Mapping[str, Any] | str | None = None,
+        render_mode: str | None = None,
+    ) -> None:
+        if not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs = {num_envs!r}: must be an int >= 1")
+        if render_mode is not None:
+            raise ValueError(f"render_mode = {render_mode!r}: the vector env does not render; use the single env")
+        self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
+        self.num_envs = num_envs
+        self.render_mode = None
+        self.single_observation_space = self.config.observation_space()
+        self.single_action_space = self.config.action_space()
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self._mb = MotorBatch(self.config.plant, num_envs)
+        self._w = np.asarray(self.config.weights)
+        self._per = self.config.plant.substeps_per_control
+        self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(num_envs)]
+        self._phi = np.zeros(num_envs)
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+        self._gains = np.zeros((num_envs, 3))
+        self._scenarios: list[Scenario | None] = [None] * num_envs
+
+    def action_to_gains(self, action: Any) -> np.ndarray:
+        return self.config.action_map.to_gains(np.asarray(action, dtype=np.float64))
+
+    def gains_to_action(self, gains: Any) -> np.ndarray:
+        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64))
+
+    @property
+    def scenarios(self) -> list[Scenario | None]:
+        return list(self._scenarios)
+
+    def _reset_envs(self, ids: np.ndarray, options: Mapping[str, Any] | None) -> None:
+        scens = [self.config.pick_scenario(options, self._rngs[i]) for i in ids]
+        for i, s in zip(ids, scens, strict=True):
+            self._scenarios[i] = s
+        self._mb.reset(scens, ids)
+        self._phi[ids] = potential(self._mb, self._w, np.zeros(self.num_envs, dtype=bool))[ids]
+        self._gains[ids] = 0.0
+        self._autoreset[ids] = False
+
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * n
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + i for i in range(n)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != n:
+                raise ValueError(f"seed list has length {len(seeds)}: must match num_envs = {n}")
+        opts = dict(options) if options else {}
+        mask = opts.pop("reset_mask", None)
+        if mask is None:
+            ids = np.arange(n)
+        else:
+            mask = np.asarray(mask, dtype=bool)
+            if mask.shape != (n,):
+                raise ValueError(f"options['reset_mask'] has shape {mask.shape}: must be ({n},)")
+            ids = np.nonzero(mask)[0]
+        for i in ids:
+            if seeds[i] is not None or mask is None:
+                self._rngs[i] = seeding.np_random(seeds[i])[0]
+        self._reset_envs(ids, opts or None)
+        return observe(self._mb), self._infos(np.zeros(n, dtype=bool))
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        a = check_action(actions, self.num_envs)
+        mb = self._mb
+        gains = self.config.action_map.to_gains(a)
+        self._gains[:] = gains
+        mb.advance(gains, self._per)
+        terminated = mb.x[:, kn.X_DIV] != 0.0
+        truncated = (mb.ks[:, kn.K_STEP] >= mb.n_substeps) & ~terminated
+        end = terminated | truncated
+        phi = potential(mb, self._w, end)
+        reward = self._phi - phi
+        self._phi = phi
+        ended = end & ~self._autoreset
+        infos = self._infos(ended)
+        if self._autoreset.any():
+            ids = np.nonzero(self._autoreset)[0]
+            self._reset_envs(ids, None)
+            reward[ids] = 0.0
+            terminated[ids] = False
+            truncated[ids] = False
+            fresh = self._infos(np.zeros(self.num_envs, dtype=bool))
+            for key, arr in fresh.items():
+                if not key.startswith("_") and key in infos:
+                    infos[key][ids] = arr[ids]
+        obs = observe(mb)
+        self._autoreset = terminated | truncated
+        return obs, reward, terminated, truncated, infos
+
+    def _infos(self, ended: np.ndarray) -> dict[str, Any]:
+        mb = self._mb
+        n = self.num_envs
+        on = np.ones(n, dtype=bool)
+        x = mb.x
+        info: dict[str, Any] = {
+            "time_s": mb.ks[:, kn.K_STEP] * mb.plant.dt_s,
+            "omega_rpm": x[:, kn.X_W] * RPM_PER_RAD_S,
+            "setpoint_rpm": x[:, kn.X_SP] * RPM_PER_RAD_S,
+            "voltage_v": x[:, kn.X_V].copy(),
+            "current_a": x[:, kn.X_I].copy(),
+            "load_torque_nm": x[:, kn.X_TL].copy(),
+            "gains": self._gains.copy(),
+            "features": mb.features(),
+        }
+        for key in list(info):
+            info["_" + key] = on
+        if ended.any():
+            mets = np.full(n, None, dtype=object)
+            objs = np.zeros(n)
+            for i in np.nonzero(ended)[0]:
+                segs = mb.segment_metrics(int(i))
+                mets[i] = mt.aggregate(segs)
+                objs[i] = mt.episode_objective(segs, self.config.weights)
+            info["metrics"], info["_metrics"] = mets, ended.copy()
+            info["objective"], info["_objective"] = objs, ended.copy()
+        return info

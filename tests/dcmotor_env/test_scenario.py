@@ -1,0 +1,71 @@
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dcmotor_env import Scenario
+
+
+def test_trials() -> None:
+    t1, t2, t3 = Scenario.trial(1), Scenario.trial("trial2"), Scenario.trial(3, seed=7)
+    assert (t1.omega0_rpm, t1.setpoint_at(0), t1.load_at(0), t1.duration_s) == (500, 1500, 0.2, 1.5)
+    assert (t2.omega0_rpm, t2.setpoint_at(0), t2.load_at(0)) == (1000, 2000, 0.05)
+    assert t3.duration_s == 5.0 and t3.n_steps == 500
+    assert [t3.setpoint_at(t + 0.5) for t in range(5)] == [1500, 2000, 2500, 2100, 1700]
+    loads = [x for _, x in t3.load_profile]
+    assert [t for t, _ in t3.load_profile] == [0, 1, 2, 3, 4]
+    assert all(0.05 <= x <= 0.5 for x in loads)
+    assert Scenario.trial(3, seed=7) == t3 and Scenario.trial(3, seed=8) != t3
+
+
+def test_dict_round_trip_and_json() -> None:
+    for sc in (Scenario.trial(1), Scenario.trial(3, seed=2), Scenario(700, [[0, 100], [0.5, 0]], 0.1, 1.0)):
+        d = json.loads(json.dumps(sc.to_dict()))
+        assert Scenario.from_dict(d) == sc
+    assert Scenario.from_dict({"scenario": "trial3", "seed": 7}) == Scenario.trial(3, seed=7)
+    d = {"omega0_rpm": 500, "setpoint_rpm": [[0, 1500], [1, 2000]], "load_torque_nm": [[0, 0.1], [1, 0.4]],
+         "duration_s": 2.0}
+    sc = Scenario.from_dict(d)
+    assert sc.setpoint_at(1.0) == 2000 and sc.load_at(0.99) == 0.1 and sc.n_substeps == 20000
+    assert Scenario.from_dict({"omega0_rpm": 1, "setpoint_rpm": 2, "load_torque_nm": 0}).duration_s == 1.5
+
+
+@pytest.mark.parametrize(
+    ("d", "needle"),
+    [
+        ({"omega0_rpm": 1, "setpoint_rpm": 2, "load_torque_nm": 0, "speed": 3}, "unknown key"),
+        ({"omega0_rpm": 1, "setpoint_rpm": 2}, "missing"),
+        ({"omega0_rpm": float("nan"), "setpoint_rpm": 2, "load_torque_nm": 0}, "omega0_rpm"),
+        ({"omega0_rpm": 1, "setpoint_rpm": 2, "load_torque_nm": 0, "duration_s": 0.015}, "duration_s"),
+        ({"omega0_rpm": 1, "setpoint_rpm": 2, "load_torque_nm": 0, "duration_s": -1}, "duration_s"),
+        ({"omega0_rpm": 1, "setpoint_rpm": [[0.1, 2]], "load_torque_nm": 0}, "start at t = 0"),
+        ({"omega0_rpm": 1, "setpoint_rpm": [[0, 2], [0, 3]], "load_torque_nm": 0}, "strictly"),
+        ({"omega0_rpm": 1, "setpoint_rpm": [[0, 2], [2, 3]], "load_torque_nm": 0}, "not before duration"),
+        ({"omega0_rpm": 1, "setpoint_rpm": [[0, 2], [0.00005, 3]], "load_torque_nm": 0}, "grid"),
+        ({"omega0_rpm": 1, "setpoint_rpm": [], "load_torque_nm": 0}, "setpoint_rpm"),
+        ({"scenario": "trial9"}, "trial"),
+        ({"scenario": "trial3", "seed": 1, "x": 2}, "unknown key"),
+    ],
+)
+def test_bad_dicts_name_the_problem(d: dict, needle: str) -> None:
+    with pytest.raises(ValueError, match=needle):
+        Scenario.from_dict(d)
+
+
+def test_sampler_ranges_and_seeding() -> None:
+    rng = np.random.default_rng(0)
+    scs = [Scenario.sample(rng) for _ in range(500)]
+    w0 = np.array([s.omega0_rpm for s in scs])
+    sp = np.array([s.setpoint_at(0) for s in scs])
+    tl = np.array([s.load_at(0) for s in scs])
+    assert w0.min() >= 500 and w0.max() <= 3000 and sp.min() >= 0 and sp.max() <= 3000
+    assert tl.min() >= 0 and tl.max() <= 0.5
+    assert Scenario.heldout(5, 3) == Scenario.heldout(10, 3)[:5]
+    assert Scenario.heldout(5, 3) != Scenario.heldout(5, 4)
+
+
+def test_missing_keys_drawn_from_rng() -> None:
+    sc = Scenario.from_dict({"setpoint_rpm": 1234.0}, rng=np.random.default_rng(1))
+    assert sc.setpoint_at(0) == 1234.0 and 500 <= sc.omega0_rpm <= 3000
