@@ -29,18 +29,26 @@ def _events(p: Profile, dt: float, scale: float) -> tuple[list[int], list[float]
     return [round(t / dt) for t, _ in p], [x * scale for _, x in p]
 
 
+#: ``"full"``: every metric; ``"objective"``: only what eq. 21 needs (faster: the GA's choice); ``"none"``.
+STATS_LEVELS = {"none": kn.STATS_NONE, "objective": kn.STATS_OBJECTIVE, "full": kn.STATS_FULL}
+
+
 class MotorBatch:
     """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
 
     ``motor_params`` may differ per motor (robustness studies); the rest of the plant config is shared.
+    ``stats`` picks how much the kernel accumulates (``STATS_LEVELS``).
     """
 
-    def __init__(self, plant: PlantConfig, n: int, *, stats: bool = True) -> None:
+    def __init__(self, plant: PlantConfig, n: int, *, stats: str = "full") -> None:
         if n < 1:
             raise ValueError(f"n = {n!r}: a batch needs at least one motor")
+        if stats not in STATS_LEVELS:
+            raise ValueError(f"stats = {stats!r}: must be one of {sorted(STATS_LEVELS)}")
         self.plant = plant
         self.n = n
-        self.stats = stats
+        self.level = STATS_LEVELS[stats]
+        self.stats = self.level > kn.STATS_NONE
         self.x = np.zeros((n, kn.NX))
         self.ks = np.zeros((n, kn.NK), dtype=np.int64)
         self.coef = np.tile(zoh_coefficients(plant.motor, plant.dt_s), (n, 1))
@@ -136,6 +144,7 @@ class MotorBatch:
             p.anti_windup,
             p.derivative_alpha,
             p.omega_limit_rpm * RAD_S_PER_RPM,
+            self.level,
         )
 
     # -- read-outs -----------------------------------------------------------------------------------
@@ -182,9 +191,10 @@ class MotorBatch:
         return feature_rows(self.x)
 
     def segment_metrics(self, b: int) -> list[dict[str, Any]]:
-        if not self.stats:
-            raise RuntimeError("this batch was built with stats=False")
-        return [mt.finalize(self.acc[b, p]) for p in range(int(self.n_segments[b]))]
+        """Metrics of motor ``b``'s set-point segments begun so far (``stats="full"`` only)."""
+        if self.level != kn.STATS_FULL:
+            raise RuntimeError('segment metrics need a batch built with stats="full"')
+        return [mt.finalize(self.acc[b, p]) for p in range(int(self.ks[b, kn.K_SP]) + 1)]
 
     def segments_started(self) -> np.ndarray:
         return self.ks[:, kn.K_SP] + 1
@@ -195,7 +205,7 @@ class MotorBatch:
         ``partial=True``: pending rise/settling times count as the time elapsed (see ``objective_from_acc``).
         """
         if not self.stats:
-            raise RuntimeError("this batch was built with stats=False")
+            raise RuntimeError('this batch was built with stats="none"')
         w = weights if isinstance(weights, np.ndarray) else np.asarray(mt.check_weights(weights))
         return mt.objective_rows(self.acc, self.ks[:, kn.K_SP] + 1, w, partial)
 

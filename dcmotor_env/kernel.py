@@ -19,10 +19,12 @@ substep loop outside and the motor loop inside, so the motor loop vectorises (SI
 
 from __future__ import annotations
 
+import types
+
 import numba as nb
 import numpy as np
 
-from dcmotor_env.metrics import A_DIV, NACC, acc_begin, acc_update
+from dcmotor_env.metrics import A_DIV, NACC, acc_begin, acc_events, acc_peak, acc_rise_settle, acc_sums
 from dcmotor_env.params import RPM_PER_RAD_S
 
 # Float state per motor.
@@ -38,163 +40,211 @@ CHUNK = 64
 NEVER = np.iinfo(np.int64).max // 4
 
 
-def _advance_impl(
-    x: np.ndarray,  # (B, NX) float64, updated in place
-    ks: np.ndarray,  # (B, NK) int64, updated in place
-    coef: np.ndarray,  # (B, 8) ZOH coefficients (plant.COEF_NAMES)
-    gains: np.ndarray,  # (B, 3) Kp, Ki, Kd held over this call
-    sp_t: np.ndarray,  # (B, P) int64 substep where each set-point value starts; padded with NEVER
-    sp_v: np.ndarray,  # (B, P) float64 set-point [rad/s]
-    tl_t: np.ndarray,  # (B, Q) int64
-    tl_v: np.ndarray,  # (B, Q) float64 load torque [N m]
-    acc: np.ndarray,  # (B, P, NACC) metrics accumulators, or (B, 0, NACC) for none
-    rec: np.ndarray,  # (3, B, R) recorded (w [rpm], i [A], V [V]), or (3, B, 0) for none
-    rec_every: int,
-    n_sub: int,
-    dt: float,
-    vmax: float,
-    anti_windup: bool,
-    alpha: float,
-    w_lim: float,
-) -> None:
-    n_b = x.shape[0]
-    n_p = sp_t.shape[1]
-    n_q = tl_t.shape[1]
-    stats = acc.shape[1] > 0
-    n_rec = rec.shape[2]
-    record = n_rec > 0
-    inv_dt = 1.0 / dt
-    n_chunks = (n_b + CHUNK - 1) // CHUNK
-    for c in nb.prange(n_chunks):
-        b0 = c * CHUNK
-        n_m = min(n_b, b0 + CHUNK) - b0
-        ci = np.empty(n_m)
-        cw = np.empty(n_m)
-        cint = np.empty(n_m)
-        cep = np.empty(n_m)
-        cd = np.empty(n_m)
-        cv = np.empty(n_m)
-        cdiv = np.empty(n_m)
-        kp = np.empty(n_m)
-        ki = np.empty(n_m)
-        kd = np.empty(n_m)
-        sp = np.empty(n_m)
-        tl = np.empty(n_m)
-        k0 = np.empty(n_m, dtype=np.int64)
-        kseg = np.empty(n_m, dtype=np.int64)
-        cf = np.empty((8, n_m))
-        la = np.empty((NACC, n_m))
-        for m in range(n_m):
-            b = b0 + m
-            ci[m] = x[b, X_I]
-            cw[m] = x[b, X_W]
-            cint[m] = x[b, X_INT]
-            cep[m] = x[b, X_EP]
-            cd[m] = x[b, X_D]
-            cv[m] = x[b, X_V]
-            cdiv[m] = x[b, X_DIV]
-            kp[m] = gains[b, 0]
-            ki[m] = gains[b, 1]
-            kd[m] = gains[b, 2]
-            for r in range(8):
-                cf[r, m] = coef[b, r]
-            if stats:
-                p = ks[b, K_SP]
-                for r in range(NACC):
-                    la[r, m] = acc[b, p, r]
-        done = 0
-        while True:
-            # Events: advance profile pointers (a new set-point begins a metrics segment from the speed it
-            # inherits); cut the run at the chunk's next event.
-            run = n_sub - done
+#: Metrics levels: nothing, the eq.-21 terms only (what the GA needs), everything in ``metrics``.
+STATS_NONE, STATS_OBJECTIVE, STATS_FULL = 0, 1, 2
+
+
+def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
+    """Compile one variant. ``level`` is a compile-time constant, so the accumulator code it does not need
+    is not in the motor loops at all (even untaken, it would keep them from vectorising)."""
+    stats = level > STATS_NONE
+    full = level == STATS_FULL
+
+    def _advance_impl(
+        x: np.ndarray,  # (B, NX) float64, updated in place
+        ks: np.ndarray,  # (B, NK) int64, updated in place
+        coef: np.ndarray,  # (B, 8) ZOH coefficients (plant.COEF_NAMES)
+        gains: np.ndarray,  # (B, 3) Kp, Ki, Kd held over this call
+        sp_t: np.ndarray,  # (B, P) int64 substep where each set-point value starts; padded with NEVER
+        sp_v: np.ndarray,  # (B, P) float64 set-point [rad/s]
+        tl_t: np.ndarray,  # (B, Q) int64
+        tl_v: np.ndarray,  # (B, Q) float64 load torque [N m]
+        acc: np.ndarray,  # (B, P, NACC) metrics accumulators, or (B, 0, NACC) for none
+        rec: np.ndarray,  # (3, B, R) recorded (w [rpm], i [A], V [V]), or (3, B, 0); all motors share k
+        rec_every: int,
+        n_sub: int,
+        dt: float,
+        vmax: float,
+        anti_windup: bool,
+        alpha: float,
+        w_lim: float,
+    ) -> None:
+        n_b = x.shape[0]
+        n_p = sp_t.shape[1]
+        n_q = tl_t.shape[1]
+        n_rec = rec.shape[2]
+        record = n_rec > 0
+        inv_dt = 1.0 / dt
+        one_m_alpha = 1.0 - alpha
+        n_chunks = (n_b + CHUNK - 1) // CHUNK
+        for c in nb.prange(n_chunks):
+            b0 = c * CHUNK
+            n_m = min(n_b, b0 + CHUNK) - b0
+            # chunk-local structure of arrays: the motor loop below reads and writes these contiguously
+            ci = np.empty(n_m)
+            cw = np.empty(n_m)
+            cint = np.empty(n_m)
+            cep = np.empty(n_m)
+            cd = np.empty(n_m)
+            cv = np.empty(n_m)
+            live = np.empty(n_m)  # 1.0 / 0.0: float flags vectorise better than bools
+            kp = np.empty(n_m)
+            ki = np.empty(n_m)
+            kd = np.empty(n_m)
+            sp = np.empty(n_m)
+            tl = np.empty(n_m)
+            a11 = np.empty(n_m)
+            a12 = np.empty(n_m)
+            a21 = np.empty(n_m)
+            a22 = np.empty(n_m)
+            bv1 = np.empty(n_m)
+            bv2 = np.empty(n_m)
+            f1 = np.empty(n_m)  # bt1 * T_L, constant between events
+            f2 = np.empty(n_m)
+            # substeps from the segment start to this run's first sample; integers held exactly in floats,
+            # so sample times do not depend on how a run is split into calls
+            tbase = np.empty(n_m)
+            la = np.empty((NACC, n_m))
             for m in range(n_m):
                 b = b0 + m
-                k = ks[b, K_STEP]
-                p = ks[b, K_SP]
-                while p + 1 < n_p and sp_t[b, p + 1] <= k:
-                    if stats:
-                        for r in range(NACC):
-                            acc[b, p, r] = la[r, m]
-                    p += 1
-                    if stats:
-                        acc_begin(la, m, sp_v[b, p] * RPM_PER_RAD_S, cw[m] * RPM_PER_RAD_S, k * dt)
-                        la[A_DIV, m] = cdiv[m]  # divergence carries over
-                ks[b, K_SP] = p
-                if p + 1 < n_p:
-                    run = min(run, sp_t[b, p + 1] - k)
-                q = ks[b, K_TL]
-                while q + 1 < n_q and tl_t[b, q + 1] <= k:
-                    q += 1
-                ks[b, K_TL] = q
-                if q + 1 < n_q:
-                    run = min(run, tl_t[b, q + 1] - k)
-                sp[m] = sp_v[b, p]
-                tl[m] = tl_v[b, q]
-                k0[m] = k
-                kseg[m] = sp_t[b, p]
-            if done >= n_sub:
-                break
-            for j in range(run):
+                ci[m] = x[b, X_I]
+                cw[m] = x[b, X_W]
+                cint[m] = x[b, X_INT]
+                cep[m] = x[b, X_EP]
+                cd[m] = x[b, X_D]
+                cv[m] = x[b, X_V]
+                live[m] = 1.0 if x[b, X_DIV] == 0.0 else 0.0
+                kp[m] = gains[b, 0]
+                ki[m] = gains[b, 1]
+                kd[m] = gains[b, 2]
+                a11[m] = coef[b, 0]
+                a12[m] = coef[b, 1]
+                a21[m] = coef[b, 2]
+                a22[m] = coef[b, 3]
+                bv1[m] = coef[b, 4]
+                bv2[m] = coef[b, 5]
+                if stats:
+                    p = ks[b, K_SP]
+                    for r in range(NACC):
+                        la[r, m] = acc[b, p, r]
+            done = 0
+            while True:
+                # Events: advance profile pointers (a new set-point begins a metrics segment from the speed it
+                # inherits); cut the run at the chunk's next event.
+                run = n_sub - done
                 for m in range(n_m):
-                    w = cw[m]
-                    cur = ci[m]
-                    e = sp[m] - w
-                    integ = cint[m] + e * dt
-                    dd = alpha * cd[m] + (1.0 - alpha) * (e - cep[m]) * inv_dt
-                    vu = kp[m] * e + ki[m] * integ + kd[m] * dd
-                    if anti_windup and abs(vu) > vmax:
-                        integ = cint[m]
-                        vu = kp[m] * e + ki[m] * integ + kd[m] * dd
-                    v = min(max(vu, -vmax), vmax)
-                    i_n = cf[0, m] * cur + cf[1, m] * w + cf[4, m] * v + cf[6, m] * tl[m]
-                    w_n = cf[2, m] * cur + cf[3, m] * w + cf[5, m] * v + cf[7, m] * tl[m]
-                    # a non-finite value fails these comparisons too
-                    ok = abs(w_n) < w_lim and abs(i_n) < 1e12 and cdiv[m] == 0.0
-                    if ok:
-                        ci[m] = i_n
-                        cw[m] = w_n
-                        cint[m] = integ
-                        cep[m] = e
-                        cd[m] = dd
-                        cv[m] = v
+                    b = b0 + m
+                    k = ks[b, K_STEP]
+                    p = ks[b, K_SP]
+                    while p + 1 < n_p and sp_t[b, p + 1] <= k:
                         if stats:
-                            kk = k0[m] + j + 1 - kseg[m]
-                            acc_update(la, m, kk * dt, dt, w_n * RPM_PER_RAD_S, v, i_n)
-                    else:
-                        cdiv[m] = 1.0
+                            for r in range(NACC):
+                                acc[b, p, r] = la[r, m]
+                        p += 1
                         if stats:
-                            la[A_DIV, m] = 1.0
+                            acc_begin(la, m, sp_v[b, p] * RPM_PER_RAD_S, cw[m] * RPM_PER_RAD_S, k * dt)
+                            la[A_DIV, m] = 1.0 - live[m]  # divergence carries over
+                    ks[b, K_SP] = p
+                    if p + 1 < n_p:
+                        run = min(run, sp_t[b, p + 1] - k)
+                    q = ks[b, K_TL]
+                    while q + 1 < n_q and tl_t[b, q + 1] <= k:
+                        q += 1
+                    ks[b, K_TL] = q
+                    if q + 1 < n_q:
+                        run = min(run, tl_t[b, q + 1] - k)
+                    sp[m] = sp_v[b, p]
+                    tl[m] = tl_v[b, q]
+                    f1[m] = coef[b, 6] * tl[m]
+                    f2[m] = coef[b, 7] * tl[m]
+                    tbase[m] = float(k - sp_t[b, p] + 1)
+                if done >= n_sub:
+                    break
+                k_rec = ks[b0, K_STEP]
+                for j in range(run):
+                    # Branch-free body (selects only), so that the loop over motors vectorises.
+                    for m in range(n_m):
+                        w = cw[m]
+                        cur = ci[m]
+                        i_old = cint[m]
+                        e = sp[m] - w
+                        dd = alpha * cd[m] + one_m_alpha * (e - cep[m]) * inv_dt
+                        pd = kp[m] * e + kd[m] * dd
+                        integ = i_old + e * dt
+                        vu = pd + ki[m] * integ
+                        frozen_i = anti_windup & (abs(vu) > vmax)
+                        integ = i_old if frozen_i else integ
+                        vu = pd + ki[m] * integ
+                        v = min(max(vu, -vmax), vmax)
+                        i_n = a11[m] * cur + a12[m] * w + bv1[m] * v + f1[m]
+                        w_n = a21[m] * cur + a22[m] * w + bv2[m] * v + f2[m]
+                        # a non-finite value fails these comparisons too
+                        ok = (live[m] > 0.0) & (abs(w_n) < w_lim) & (abs(i_n) < 1e12)
+                        ci[m] = i_n if ok else cur
+                        cw[m] = w_n if ok else w
+                        cint[m] = integ if ok else i_old
+                        cep[m] = e if ok else cep[m]
+                        cd[m] = dd if ok else cd[m]
+                        cv[m] = v if ok else cv[m]
+                        live[m] = 1.0 if ok else 0.0
+                    if stats:
+                        # metrics of the new sample, read back from the state (a frozen motor's row is left
+                        # unchanged, so its stale state is never used)
+                        fj = float(j)
+                        for m in range(n_m):
+                            acc_rise_settle(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
+                        for m in range(n_m):
+                            acc_peak(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
+                        if full:
+                            for m in range(n_m):
+                                acc_events(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
+                            for m in range(n_m):
+                                acc_sums(la, m, (tbase[m] + fj) * dt, dt, cw[m] * RPM_PER_RAD_S, cv[m], ci[m], live[m])
+                        for m in range(n_m):
+                            la[A_DIV, m] = 1.0 - live[m]
                     if record:
-                        kg = k0[m] + j + 1
+                        kg = k_rec + j + 1
                         if kg % rec_every == 0:
                             idx = kg // rec_every - 1
                             if idx < n_rec:
-                                b = b0 + m
-                                rec[0, b, idx] = cw[m] * RPM_PER_RAD_S
-                                rec[1, b, idx] = ci[m]
-                                rec[2, b, idx] = cv[m]
-            done += run
+                                for m in range(n_m):
+                                    rec[0, b0 + m, idx] = cw[m] * RPM_PER_RAD_S
+                                    rec[1, b0 + m, idx] = ci[m]
+                                    rec[2, b0 + m, idx] = cv[m]
+                done += run
+                for m in range(n_m):
+                    ks[b0 + m, K_STEP] += run
             for m in range(n_m):
-                ks[b0 + m, K_STEP] += run
-        for m in range(n_m):
-            b = b0 + m
-            x[b, X_I] = ci[m]
-            x[b, X_W] = cw[m]
-            x[b, X_INT] = cint[m]
-            x[b, X_EP] = cep[m]
-            x[b, X_D] = cd[m]
-            x[b, X_V] = cv[m]
-            x[b, X_DIV] = cdiv[m]
-            x[b, X_SP] = sp[m]
-            x[b, X_TL] = tl[m]
-            if stats:
-                p = ks[b, K_SP]
-                for r in range(NACC):
-                    acc[b, p, r] = la[r, m]
+                b = b0 + m
+                x[b, X_I] = ci[m]
+                x[b, X_W] = cw[m]
+                x[b, X_INT] = cint[m]
+                x[b, X_EP] = cep[m]
+                x[b, X_D] = cd[m]
+                x[b, X_V] = cv[m]
+                x[b, X_DIV] = 1.0 - live[m]
+                x[b, X_SP] = sp[m]
+                x[b, X_TL] = tl[m]
+                if stats:
+                    p = ks[b, K_SP]
+                    for r in range(NACC):
+                        acc[b, p, r] = la[r, m]
+
+    # Each variant gets its own name: numba's on-disk cache is keyed by the function's qualified name and
+    # source line, so variants sharing one name would load each other's machine code.
+    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}"
+    impl = types.FunctionType(
+        _advance_impl.__code__.replace(co_name=name, co_qualname=name),
+        _advance_impl.__globals__,
+        name,
+        None,
+        _advance_impl.__closure__,
+    )
+    impl.__qualname__ = name
+    return nb.njit(cache=True, error_model="numpy", parallel=parallel)(impl)
 
 
-_advance_serial = nb.njit(cache=True, fastmath=False, error_model="numpy")(_advance_impl)
-_advance_parallel = nb.njit(cache=True, fastmath=False, error_model="numpy", parallel=True)(_advance_impl)
+_KERNELS = {(lv, par): _make_kernel(lv, par) for lv in (0, 1, 2) for par in (False, True)}
 PARALLEL_MIN_MOTORS = 2 * CHUNK
 
 
@@ -216,9 +266,15 @@ def advance(
     anti_windup: bool,
     alpha: float,
     w_lim: float,
+    level: int = STATS_FULL,
 ) -> None:
-    """Advance every motor ``n_sub`` substeps in place (see the module docstring for the arrays)."""
-    fn = _advance_parallel if x.shape[0] >= PARALLEL_MIN_MOTORS else _advance_serial
+    """Advance every motor ``n_sub`` substeps in place (see the module docstring for the arrays).
+
+    Recording (``rec`` with R > 0) requires all motors to be at the same substep.
+    """
+    if rec.shape[2] > 0 and x.shape[0] > 1 and np.any(ks[:, K_STEP] != ks[0, K_STEP]):
+        raise ValueError("recording needs every motor of the batch at the same substep")
+    fn = _KERNELS[(level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS)]
     fn(x, ks, coef, gains, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub, dt, vmax, anti_windup, alpha, w_lim)
 
 

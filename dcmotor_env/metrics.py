@@ -103,49 +103,92 @@ def acc_begin(acc: np.ndarray, m: int, sp: float, y0: float, t0: float) -> None:
     acc[A_T0, m] = t0
 
 
+# The update is split in groups: the kernel runs each in its own loop over motors, because LLVM vectorises
+# each small loop but not one loop with all of them, and the GA needs only the eq.-21 groups (rise and
+# settling, extreme and final error). ``acc_update`` is all of them in order. ``live`` is 1.0, or 0.0 for
+# a frozen (diverged) motor, whose row then stays unchanged; the bodies use selects only, no branches.
 @nb.njit(cache=True, inline="always")
-def acc_update(acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float) -> None:
-    """Feed one sample: time ``t`` since the segment start, spacing ``h``, speed ``y`` [rpm], V, i."""
+def acc_rise_settle(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
+    """Rise: first sample inside the 10 % band. Settling: first sample of the final stretch in the 2 % band."""
     sp = acc[A_SP, m]
     ref = acc[A_REF, m]
+    a = abs(y - sp)
+    on = live > 0.0
+    rise = acc[A_RISE, m]
+    acc[A_RISE, m] = t if (on & (rise < 0.0) & (a <= RISE_BAND * ref)) else rise
+    settle = acc[A_SETTLE, m]
+    new_settle = -1.0 if a > SETTLE_BAND * ref else (t if settle < 0.0 else settle)
+    acc[A_SETTLE, m] = new_settle if on else settle
+
+
+@nb.njit(cache=True, inline="always")
+def acc_peak(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
+    """Extreme of s (w - sp) and its time; the last error and time; the sample count."""
+    e = y - acc[A_SP, m]
+    se = acc[A_S, m] * e
+    on = live > 0.0
+    peak = acc[A_PEAK, m]
+    higher = on & (se > peak)
+    acc[A_PEAK, m] = se if higher else peak
+    tpeak = acc[A_TPEAK, m]
+    acc[A_TPEAK, m] = t if higher else tpeak
+    err = acc[A_ERR, m]
+    acc[A_ERR, m] = e if on else err
+    tl = acc[A_T, m]
+    acc[A_T, m] = t if on else tl
+    acc[A_N, m] += live
+
+
+@nb.njit(cache=True, inline="always")
+def acc_events(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
+    """Down time (set-point crossing), 10 % / 90 % of the step, settling in 2 % of the step."""
+    sp = acc[A_SP, m]
     s = acc[A_S, m]
-    e = y - sp
-    a = abs(e)
-    if acc[A_RISE, m] < 0.0 and a <= RISE_BAND * ref:
-        acc[A_RISE, m] = t
-    if a > SETTLE_BAND * ref:
-        acc[A_SETTLE, m] = -1.0
-    elif acc[A_SETTLE, m] < 0.0:
-        acc[A_SETTLE, m] = t
-    se = s * e
-    if acc[A_DOWN, m] < 0.0 and se >= 0.0:
-        acc[A_DOWN, m] = t
-    if se > acc[A_PEAK, m]:
-        acc[A_PEAK, m] = se
-        acc[A_TPEAK, m] = t
     d = sp - acc[A_W0, m]
-    if acc[A_T10, m] < 0.0 and s * (e + 0.9 * d) >= 0.0:
-        acc[A_T10, m] = t
-    if acc[A_T90, m] < 0.0 and s * (e + 0.1 * d) >= 0.0:
-        acc[A_T90, m] = t
-    step_band = SETTLE_BAND * (abs(d) if d != 0.0 else ref)
-    if a > step_band:
-        acc[A_SETTLE_STEP, m] = -1.0
-    elif acc[A_SETTLE_STEP, m] < 0.0:
-        acc[A_SETTLE_STEP, m] = t
-    acc[A_IAE, m] += a * h
-    acc[A_ISE, m] += e * e * h
-    acc[A_ITAE, m] += t * a * h
-    acc[A_ENERGY, m] += volt * cur * h
+    e = y - sp
+    se = s * e
+    on = live > 0.0
+    down = acc[A_DOWN, m]
+    acc[A_DOWN, m] = t if (on & (down < 0.0) & (se >= 0.0)) else down
+    t10 = acc[A_T10, m]
+    acc[A_T10, m] = t if (on & (t10 < 0.0) & (se + 0.9 * s * d >= 0.0)) else t10
+    t90 = acc[A_T90, m]
+    acc[A_T90, m] = t if (on & (t90 < 0.0) & (se + 0.1 * s * d >= 0.0)) else t90
+    ad = abs(d)
+    step_band = SETTLE_BAND * (ad if ad != 0.0 else acc[A_REF, m])
+    ss = acc[A_SETTLE_STEP, m]
+    new_ss = -1.0 if abs(e) > step_band else (t if ss < 0.0 else ss)
+    acc[A_SETTLE_STEP, m] = new_ss if on else ss
+
+
+@nb.njit(cache=True, inline="always")
+def acc_sums(acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float, live: float) -> None:
+    """IAE, ISE, ITAE, electrical energy (rectangle rule over the sample spacing h), peak |V| and |i|."""
+    e = y - acc[A_SP, m]
+    a = abs(e)
+    hl = h * live
+    on = live > 0.0
+    acc[A_IAE, m] += a * hl
+    acc[A_ISE, m] += e * e * hl
+    acc[A_ITAE, m] += t * a * hl
+    acc[A_ENERGY, m] += volt * cur * hl
+    vp = acc[A_VPEAK, m]
     av = abs(volt)
-    if av > acc[A_VPEAK, m]:
-        acc[A_VPEAK, m] = av
+    acc[A_VPEAK, m] = av if (on & (av > vp)) else vp
+    ip = acc[A_IPEAK, m]
     ac = abs(cur)
-    if ac > acc[A_IPEAK, m]:
-        acc[A_IPEAK, m] = ac
-    acc[A_ERR, m] = e
-    acc[A_T, m] = t
-    acc[A_N, m] += 1.0
+    acc[A_IPEAK, m] = ac if (on & (ac > ip)) else ip
+
+
+@nb.njit(cache=True, inline="always")
+def acc_update(
+    acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float, live: float
+) -> None:
+    """Feed one sample: time ``t`` since the segment start, spacing ``h``, speed ``y`` [rpm], V, i."""
+    acc_rise_settle(acc, m, t, y, live)
+    acc_peak(acc, m, t, y, live)
+    acc_events(acc, m, t, y, live)
+    acc_sums(acc, m, t, h, y, volt, cur, live)
 
 
 @nb.njit(cache=True)
@@ -155,7 +198,7 @@ def _acc_trace(acc: np.ndarray, t: np.ndarray, y: np.ndarray, volt: np.ndarray, 
         if not (math.isfinite(y[j]) and math.isfinite(volt[j]) and math.isfinite(cur[j])):
             acc[A_DIV, 0] = 1.0
             return
-        acc_update(acc, 0, t[j], t[j] - tp, y[j], volt[j], cur[j])
+        acc_update(acc, 0, t[j], t[j] - tp, y[j], volt[j], cur[j], 1.0)
         tp = t[j]
 
 

@@ -4,19 +4,20 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any, Literal
 
 import numpy as np
 
 from dcmotor_env import metrics as mt
-from dcmotor_env.batch import MotorBatch
+from dcmotor_env.batch import STATS_LEVELS, MotorBatch
 from dcmotor_env.params import MotorParams, PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario, as_scenario
 
 Record = Literal["substep", "control", "none"]
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False)
 class SimResult:
     """Traces and summary of a simulation. Trace arrays are (n,) or, batched, (B, n).
 
@@ -36,11 +37,27 @@ class SimResult:
     load_torque_nm: np.ndarray
     gains: np.ndarray
     features: np.ndarray | None
-    segments: list[dict[str, Any]] | list[list[dict[str, Any]]]
-    metrics: dict[str, Any] | list[dict[str, Any]]
     objective: float | np.ndarray
     diverged: bool | np.ndarray
     weights: tuple[float, float, float, float] = field(default=(1.0, 1.0, 1.0, 1.0))
+    batch: bool = False
+    _batch: MotorBatch | None = field(default=None, repr=False)
+
+    @cached_property
+    def segments(self) -> list[dict[str, Any]] | list[list[dict[str, Any]]]:
+        """Per set-point segment metrics (a list per motor when batched); built on first access."""
+        mb = self._batch
+        if mb is None or mb.level != STATS_LEVELS["full"]:
+            raise RuntimeError('metrics need simulate(..., stats="full")')
+        segs = [mb.segment_metrics(b) for b in range(mb.n)]
+        return segs if self.batch else segs[0]
+
+    @cached_property
+    def metrics(self) -> dict[str, Any] | list[dict[str, Any]]:
+        """``metrics.aggregate`` of the segments (one dict, or a list when batched)."""
+        segs = self.segments if self.batch else [self.segments]
+        mets = [mt.aggregate(s) for s in segs]  # type: ignore[arg-type]
+        return mets if self.batch else mets[0]
 
 
 def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> np.ndarray:
@@ -80,6 +97,7 @@ def simulate(
     weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
     motor_params: Sequence[MotorParams] | None = None,
     features: bool = True,
+    stats: str = "full",
 ) -> SimResult:
     """Simulate the PID-controlled motor on ``scenario`` with ``gains`` (Kp, Ki, Kd).
 
@@ -88,6 +106,7 @@ def simulate(
     ``"substep"`` samples every 1e-4 s, ``"control"`` only at the 0.01 s boundaries, ``"none"`` keeps no
     trace (metrics are streamed in the kernel either way). ``features=False`` with constant gains runs the
     whole horizon in one kernel call. ``motor_params``: per-motor constants (batch only).
+    ``stats="objective"`` streams only the eq.-21 terms (faster; ``metrics`` is then unavailable).
     """
     plant = get_preset(preset)
     w = mt.check_weights(weights)
@@ -110,7 +129,9 @@ def simulate(
     if record not in ("substep", "control", "none"):
         raise ValueError(f"record = {record!r}: must be 'substep', 'control' or 'none'")
 
-    mb = MotorBatch(plant, n_b)
+    if stats not in ("full", "objective"):
+        raise ValueError(f"stats = {stats!r}: must be 'full' or 'objective'")
+    mb = MotorBatch(plant, n_b, stats=stats)
     mb.reset(scens, motor_params=motor_params)
     rec_every = 1 if record == "substep" else per
     n_rec = 0 if record == "none" else sc0.n_substeps // rec_every
@@ -131,8 +152,6 @@ def simulate(
     j = (np.arange(n_rec) + 1) * rec_every - 1
     sp = np.array([_profile_trace(s.setpoint_profile, j, dt) for s in scens]).reshape(n_b, n_rec)
     tl = np.array([_profile_trace(s.load_profile, j, dt) for s in scens]).reshape(n_b, n_rec)
-    segs = [mb.segment_metrics(b) for b in range(n_b)]
-    mets = [mt.aggregate(s) for s in segs]
     obj = mb.objective(w)
     div = mb.diverged.copy()
     rec_arr = rec if rec is not None else np.zeros((3, n_b, 0))
@@ -151,9 +170,9 @@ def simulate(
         load_torque_nm=pick(tl),
         gains=pick(np.array(sched)),
         features=None if feats is None else pick(feats),
-        segments=segs if batch else segs[0],
-        metrics=mets if batch else mets[0],
         objective=obj if batch else float(obj[0]),
         diverged=div if batch else bool(div[0]),
         weights=w,
+        batch=batch,
+        _batch=mb,
     )

@@ -1,0 +1,44 @@
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dcmotor_env  # noqa: F401
+
+
+@pytest.mark.parametrize("preset", ["paper", "realistic"])
+def test_vector_env_equals_n_single_envs(preset: str) -> None:
+    n = 5
+    venv = gym.make_vec("DCMotorPID-v0", num_envs=n, vectorization_mode="vector_entry_point", preset=preset)
+    ref = gym.vector.SyncVectorEnv([lambda: gym.make("DCMotorPID-v0", preset=preset) for _ in range(n)])
+    o1, i1 = venv.reset(seed=11)
+    o2, i2 = ref.reset(seed=11)
+    assert o1.tobytes() == o2.tobytes()
+    np.testing.assert_array_equal(i1["omega_rpm"], i2["omega_rpm"])
+    rng = np.random.default_rng(0)
+    ended = 0
+    for t in range(320):  # crosses two autoresets
+        a = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        x, y = venv.step(a), ref.step(a)
+        for k in range(4):
+            np.testing.assert_array_equal(x[k], y[k], err_msg=f"step {t}, item {k}")
+        for key in ("omega_rpm", "voltage_v", "gains", "time_s"):
+            np.testing.assert_array_equal(x[4][key], y[4][key], err_msg=key)
+        if "objective" in y[4]:
+            ended += int(y[4]["_objective"].sum())
+            np.testing.assert_array_equal(x[4]["_objective"], y[4]["_objective"])
+            np.testing.assert_allclose(x[4]["objective"], y[4]["objective"], rtol=1e-12)
+    assert ended >= n
+
+
+def test_vector_env_contract() -> None:
+    venv = gym.make_vec("DCMotorPID-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        venv.step(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="finite"):
+        venv.step(np.full((3, 3), np.nan))
+    obs, info = venv.reset(seed=0, options={"scenario": "trial3", "seed": 1})
+    assert obs.shape == (3, 5) and venv.observation_space.contains(obs)
+    assert all(s == dcmotor_env.Scenario.trial(3, seed=1) for s in venv.unwrapped.scenarios)
