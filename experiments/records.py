@@ -1,0 +1,66 @@
+"""Result records (``interface.md``): ``{"controller", "scenario", "metrics", "objective"}``, written atomically.
+
+JSON note: metrics that are undefined by definition (never rose, never settled) are infinite; they are
+written as JSON ``Infinity`` (Python's ``json`` default), which ``json.load`` reads back as ``float("inf")``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, Mapping):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _plain(x.tolist())
+    if isinstance(x, (np.floating, np.integer, np.bool_)):
+        return x.item()
+    return x
+
+
+def record(controller: str, scenario: Mapping[str, Any], metrics: Mapping[str, Any], objective: float) -> dict:
+    return {
+        "controller": controller,
+        "scenario": _plain(scenario),
+        "metrics": _plain(metrics),
+        "objective": float(objective),
+    }
+
+
+def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write to a temp file in the same folder, then ``os.replace``: readers never see a partial file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_records(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any]]) -> None:
+    atomic_write_text(path, json.dumps(_plain(list(records)), indent=1) + "\n")
+
+
+def read_records(path: str | os.PathLike[str]) -> list[dict]:
+    with open(path, encoding="utf-8") as f:
+        data = json.load(f)
+    if not isinstance(data, list):
+        raise ValueError(f"{path}: expected a list of records")
+    return data

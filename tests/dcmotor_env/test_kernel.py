@@ -1,0 +1,90 @@
+"""The kernel itself: compiled variants, metrics levels and the on-disk cache."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from dcmotor_env import Scenario, simulate
+from dcmotor_env.batch import MotorBatch
+from dcmotor_env.params import PRESETS
+
+CHILD = """
+import json, sys, numpy as np
+from dcmotor_env import simulate, kernel
+level, n = sys.argv[1], int(sys.argv[2])
+g = np.tile([2.05, 10.0, 0.009], (n, 1))
+r = simulate("trial1", g, batch=True, record="none", features=False, stats=level)
+out = {"objective": float(r.objective[0])}
+if level == "full":
+    out["iae"] = r.metrics[0]["iae"]
+fn = kernel._KERNELS[({"objective": 1, "full": 2}[level], n >= kernel.PARALLEL_MIN_MOTORS)]
+out["cache_hits"] = sum(fn.stats.cache_hits.values())
+print(json.dumps(out))
+"""
+
+
+def _child(env: dict, level: str, n: int) -> dict:
+    out = subprocess.run([sys.executable, "-c", CHILD, level, str(n)], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_cached_variants_do_not_collide(tmp_path) -> None:
+    # Regression: the serial and parallel variants once shared one cache entry (same function name and
+    # line), so a new process loaded the serial machine code for parallel calls (half the throughput).
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    first = _child(env, "objective", 1)  # compiles and caches the objective-only serial variant
+    full = _child(env, "full", 1)  # another level: not that entry
+    assert full["iae"] > 0.0 and full["cache_hits"] == 0
+    assert full["objective"] == pytest.approx(first["objective"], rel=1e-12)
+    par = _child(env, "full", 300)  # the parallel variant must compile its own code, not load the serial
+    assert par["cache_hits"] == 0
+    assert par["objective"] == full["objective"]
+    again = _child(env, "full", 300)  # and its own entry is then reused
+    assert again["cache_hits"] >= 1
+
+
+def test_objective_level_equals_full_level() -> None:
+    rng = np.random.default_rng(3)
+    scs = Scenario.heldout(40, 9)
+    gains = np.column_stack([rng.uniform(0, 6, 40), rng.uniform(0, 10, 40), rng.uniform(0, 0.08, 40)])
+    a = simulate(scs, gains, batch=True, record="none", features=False, stats="objective")
+    b = simulate(scs, gains, batch=True, record="none", features=False, stats="full")
+    np.testing.assert_array_equal(a.objective, b.objective)
+    np.testing.assert_array_equal(a.diverged, b.diverged)
+    with pytest.raises(RuntimeError, match="full"):
+        _ = a.metrics
+
+
+def test_serial_and_parallel_agree() -> None:
+    scs = Scenario.heldout(300, 2)
+    gains = np.tile([1.5, 8.0, 0.004], (300, 1))
+    big = simulate(scs, gains, batch=True, record="none", features=False)
+    for k in (0, 150, 299):
+        assert simulate(scs[k], gains[k], record="none").objective == big.objective[k]
+
+
+def test_split_calls_equal_one_call() -> None:
+    sc = Scenario.trial(3, seed=4)
+    one = MotorBatch(PRESETS["realistic"], 1)
+    one.reset([sc])
+    one.advance(np.array([[2.0, 9.0, 0.01]]), sc.n_substeps)
+    many = MotorBatch(PRESETS["realistic"], 1)
+    many.reset([sc])
+    for chunk in (1, 99, 100, 9800, 37, sc.n_substeps - 10037):
+        many.advance(np.array([[2.0, 9.0, 0.01]]), chunk)
+    np.testing.assert_array_equal(one.x, many.x)
+    np.testing.assert_array_equal(one.acc, many.acc)
+
+
+def test_batch_contract() -> None:
+    with pytest.raises(ValueError, match="stats"):
+        MotorBatch(PRESETS["paper"], 2, stats="some")
+    with pytest.raises(ValueError, match="at least one"):
+        MotorBatch(PRESETS["paper"], 0)
