@@ -8,7 +8,7 @@ map over (0, 10) would leave to 0.25 % of the action range. ``"linear"``: ``g = 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -19,7 +19,7 @@ ACTION_MAPS = ("log", "linear")
 
 @dataclass(frozen=True)
 class ActionMap:
-    bounds: GainBounds = GainBounds()
+    bounds: GainBounds = field(default_factory=GainBounds)
     kind: str = "log"
     decades: tuple[float, float, float] = (3.0, 3.0, 4.0)
 

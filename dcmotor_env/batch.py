@@ -14,7 +14,7 @@ import numpy as np
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, MotorParams, PlantConfig
-from dcmotor_env.plant import NCOEF, zoh_coefficients
+from dcmotor_env.plant import zoh_coefficients
 from dcmotor_env.scenario import Profile, Scenario
 
 
@@ -187,7 +187,7 @@ class MotorBatch:
         return self.ks[:, kn.K_STEP] >= self.n_substeps
 
     def features(self) -> np.ndarray:
-        """The paper's PID features per motor (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
+        """The paper's PID features (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
         return feature_rows(self.x)
 
     def segment_metrics(self, b: int) -> list[dict[str, Any]]:
@@ -199,7 +199,9 @@ class MotorBatch:
     def segments_started(self) -> np.ndarray:
         return self.ks[:, kn.K_SP] + 1
 
-    def objective(self, weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False) -> np.ndarray:
+    def objective(
+        self, weights: Sequence[float] | np.ndarray = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False
+    ) -> np.ndarray:
         """Eq.-21 objective of each motor's run so far: the mean over the set-point segments it has begun.
 
         ``partial=True``: pending rise/settling times count as the time elapsed (see ``objective_from_acc``).

@@ -1,8 +1,7 @@
-"""The Gymnasium env ``DCMotorPID-v0``: choose PID gains every 0.01 s for a DC motor simulated every 1e-4 s."""
+"""The Gymnasium env ``DCMotorPID-v0``: PID gains chosen every 0.01 s, motor simulated every 1e-4 s."""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
@@ -191,7 +190,9 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ) -> None:
         self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode = {render_mode!r}: must be None or one of {self.metadata['render_modes']}")
+            raise ValueError(
+                f"render_mode = {render_mode!r}: must be None or one of {self.metadata['render_modes']}"
+            )
         self.render_mode = render_mode
         self.observation_space = self.config.observation_space()
         self.action_space = self.config.action_space()
@@ -201,7 +202,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         self._scenario: Scenario | None = None
         self._phi = 0.0
         self._done = True
-        self._history: list[tuple[float, float, float, float, float, float, float]] = []
+        self._history: list[tuple[float, ...]] = []
 
     # -- action map ----------------------------------------------------------------------------------
     def action_to_gains(self, action: Any) -> np.ndarray:
@@ -288,7 +289,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
             )
         )
 
-    def render(self) -> np.ndarray | None:  # type: ignore[override]
+    def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array' to gym.make")
             return None

@@ -6,7 +6,8 @@ This is the only copy of the plant and the control law in the package; the env, 
 Per substep k (paper-summary.md, "The discrete law, exactly"), with e in rad/s::
 
     e_k = sp(t_k) - w_k
-    I_k = I_{k-1} + e_k dt                      (frozen while the unclipped V is beyond the limit, if anti-windup)
+    I_k = I_{k-1} + e_k dt                      (kept at I_{k-1} while the unclipped V is past the limit,
+                                                 with anti-windup)
     D_k = a D_{k-1} + (1 - a) (e_k - e_{k-1}) / dt   (a = 0: the paper's backward difference; D_0 = 0)
     V_k = clip(Kp e_k + Ki I_k + Kd D_k, -Vmax, Vmax)
     x_{k+1} = Ad x_k + Bd (V_k, T_L(t_k))       (exact zero-order hold)
@@ -199,7 +200,16 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
                             for m in range(n_m):
                                 acc_events(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
                             for m in range(n_m):
-                                acc_sums(la, m, (tbase[m] + fj) * dt, dt, cw[m] * RPM_PER_RAD_S, cv[m], ci[m], live[m])
+                                acc_sums(
+                                    la,
+                                    m,
+                                    (tbase[m] + fj) * dt,
+                                    dt,
+                                    cw[m] * RPM_PER_RAD_S,
+                                    cv[m],
+                                    ci[m],
+                                    live[m],
+                                )
                         for m in range(n_m):
                             la[A_DIV, m] = 1.0 - live[m]
                     if record:
@@ -275,7 +285,25 @@ def advance(
     if rec.shape[2] > 0 and x.shape[0] > 1 and np.any(ks[:, K_STEP] != ks[0, K_STEP]):
         raise ValueError("recording needs every motor of the batch at the same substep")
     fn = _KERNELS[(level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS)]
-    fn(x, ks, coef, gains, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub, dt, vmax, anti_windup, alpha, w_lim)
+    fn(
+        x,
+        ks,
+        coef,
+        gains,
+        sp_t,
+        sp_v,
+        tl_t,
+        tl_v,
+        acc,
+        rec,
+        rec_every,
+        n_sub,
+        dt,
+        vmax,
+        anti_windup,
+        alpha,
+        w_lim,
+    )
 
 
 @nb.njit(cache=True)

@@ -109,7 +109,7 @@ def acc_begin(acc: np.ndarray, m: int, sp: float, y0: float, t0: float) -> None:
 # a frozen (diverged) motor, whose row then stays unchanged; the bodies use selects only, no branches.
 @nb.njit(cache=True, inline="always")
 def acc_rise_settle(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
-    """Rise: first sample inside the 10 % band. Settling: first sample of the final stretch in the 2 % band."""
+    """Rise: first sample inside the 10 % band. Settling: first sample of the final stretch in the 2 %."""
     sp = acc[A_SP, m]
     ref = acc[A_REF, m]
     a = abs(y - sp)
@@ -162,7 +162,9 @@ def acc_events(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None
 
 
 @nb.njit(cache=True, inline="always")
-def acc_sums(acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float, live: float) -> None:
+def acc_sums(
+    acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float, live: float
+) -> None:
     """IAE, ISE, ITAE, electrical energy (rectangle rule over the sample spacing h), peak |V| and |i|."""
     e = y - acc[A_SP, m]
     a = abs(e)
@@ -330,9 +332,7 @@ def segment_metrics(
 
 
 @nb.njit(cache=True)
-def eq21(
-    rise: float, settle: float, over: float, sse: float, w: np.ndarray, diverged: bool
-) -> float:
+def eq21(rise: float, settle: float, over: float, sse: float, w: np.ndarray, diverged: bool) -> float:
     """The one implementation of eq. 21 (scalar; ``w`` = 4 weights). Undefined terms cost the penalty."""
     if diverged:
         return DIVERGENCE_PENALTY
@@ -347,8 +347,10 @@ def eq21(
 def check_weights(weights: Sequence[float]) -> tuple[float, float, float, float]:
     w = tuple(float(x) for x in weights)
     if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
-        raise ValueError(f"weights = {weights!r}: must be 4 finite numbers >= 0 (rise, settling, overshoot, sse)")
-    return w  # type: ignore[return-value]
+        raise ValueError(
+            f"weights = {weights!r}: must be 4 finite numbers >= 0 (rise, settling, overshoot, sse)"
+        )
+    return w
 
 
 def objective(metrics: Mapping[str, Any], weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)) -> float:
@@ -387,7 +389,9 @@ def aggregate(segments: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def episode_objective(segments: Sequence[Mapping[str, Any]], weights: Sequence[float] = (1, 1, 1, 1)) -> float:
+def episode_objective(
+    segments: Sequence[Mapping[str, Any]], weights: Sequence[float] = (1, 1, 1, 1)
+) -> float:
     """Objective of a whole (possibly multi-segment) run: the mean of eq. 21 over its set-point segments."""
     return float(np.mean([objective(s, weights) for s in segments]))
 

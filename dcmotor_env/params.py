@@ -96,13 +96,17 @@ class PlantConfig:
                 f"{o}.control_dt_s = {self.control_dt_s!r}: must be a whole multiple of dt_s = {self.dt_s!r}"
             )
         if self.voltage_limit_v is not None:
-            object.__setattr__(self, "voltage_limit_v", v.positive(o, "voltage_limit_v", self.voltage_limit_v))
+            object.__setattr__(
+                self, "voltage_limit_v", v.positive(o, "voltage_limit_v", self.voltage_limit_v)
+            )
         if not isinstance(self.anti_windup, bool):
             raise ValueError(f"{o}.anti_windup = {self.anti_windup!r}: must be a bool")
         if self.anti_windup and self.voltage_limit_v is None:
             raise ValueError(f"{o}.anti_windup = True: needs a voltage_limit_v (got None)")
         object.__setattr__(
-            self, "derivative_filter_tau_s", v.non_negative(o, "derivative_filter_tau_s", self.derivative_filter_tau_s)
+            self,
+            "derivative_filter_tau_s",
+            v.non_negative(o, "derivative_filter_tau_s", self.derivative_filter_tau_s),
         )
         object.__setattr__(self, "omega_limit_rpm", v.positive(o, "omega_limit_rpm", self.omega_limit_rpm))
 

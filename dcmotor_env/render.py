@@ -8,11 +8,11 @@ import numpy as np
 
 
 def render_history(
-    t_s: Sequence[float],
-    omega_rpm: Sequence[float],
-    setpoint_rpm: Sequence[float],
-    voltage_v: Sequence[float],
-    gains: Sequence[Sequence[float]],
+    t_s: Sequence[float] | np.ndarray,
+    omega_rpm: Sequence[float] | np.ndarray,
+    setpoint_rpm: Sequence[float] | np.ndarray,
+    voltage_v: Sequence[float] | np.ndarray,
+    gains: Sequence[Sequence[float]] | np.ndarray,
     size_px: tuple[int, int] = (640, 480),
 ) -> np.ndarray:
     """An (H, W, 3) uint8 image of the traces (matplotlib's Agg backend, imported lazily)."""

@@ -10,7 +10,7 @@ JSON form (the same keys are ``env.reset(options=...)`` keys)::
 
 from __future__ import annotations
 
-import math
+import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -61,14 +61,18 @@ def _profile(name: str, value: Any, duration: float) -> Profile:
         out.append((t, x))
     if out[0][0] != 0.0:
         raise ValueError(f"Scenario.{name}: the profile must start at t = 0, got t = {out[0][0]!r}")
-    for (t0, _), (t1, _) in zip(out, out[1:], strict=False):
+    for (t0, _), (t1, _) in itertools.pairwise(out):
         if not t1 > t0:
             raise ValueError(f"Scenario.{name}: profile times must increase strictly, got {t0!r} then {t1!r}")
     for t, _ in out:
         if t >= duration:
-            raise ValueError(f"Scenario.{name}: change at t = {t!r} s is not before duration_s = {duration!r}")
+            raise ValueError(
+                f"Scenario.{name}: change at t = {t!r} s is not before duration_s = {duration!r}"
+            )
         if not _on_grid(t, SIM_DT_S):
-            raise ValueError(f"Scenario.{name}: change at t = {t!r} s is not on the {SIM_DT_S} s simulation grid")
+            raise ValueError(
+                f"Scenario.{name}: change at t = {t!r} s is not on the {SIM_DT_S} s simulation grid"
+            )
     return tuple(out)
 
 
@@ -100,7 +104,9 @@ class Scenario:
         object.__setattr__(self, "omega0_rpm", v.finite("Scenario", "omega0_rpm", self.omega0_rpm))
         object.__setattr__(self, "setpoint_rpm", _profile("setpoint_rpm", self.setpoint_rpm, d))
         object.__setattr__(self, "load_torque_nm", _profile("load_torque_nm", self.load_torque_nm, d))
-        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))):
+        if self.seed is not None and (
+            isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+        ):
             raise ValueError(f"Scenario.seed = {self.seed!r}: must be an int or None")
 
     # -- views ---------------------------------------------------------------------------------------
@@ -148,7 +154,9 @@ class Scenario:
             s = 0 if seed is None else seed
             if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
                 raise ValueError(f"seed = {seed!r}: must be a non-negative int or None")
-            loads = np.random.default_rng(int(s)).uniform(*TRIAL3_LOAD_RANGE_NM, size=len(TRIAL3_SETPOINTS_RPM))
+            loads = np.random.default_rng(int(s)).uniform(
+                *TRIAL3_LOAD_RANGE_NM, size=len(TRIAL3_SETPOINTS_RPM)
+            )
             sp = tuple((float(k), x) for k, x in enumerate(TRIAL3_SETPOINTS_RPM))
             tl = tuple((float(k), float(x)) for k, x in enumerate(loads))
             return cls(500.0, sp, tl, 5.0, name="trial3", seed=int(s))

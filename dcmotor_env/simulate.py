@@ -111,7 +111,7 @@ def simulate(
     plant = get_preset(preset)
     w = mt.check_weights(weights)
     if batch and not isinstance(scenario, (Scenario, Mapping, str)):
-        scens = [as_scenario(s) for s in scenario]  # type: ignore[union-attr]
+        scens = [as_scenario(s) for s in scenario]
         if not scens:
             raise ValueError("scenario list is empty")
     else:

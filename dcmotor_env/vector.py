@@ -25,7 +25,7 @@ from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig
 from dcmotor_env.scenario import Scenario
 
 
-class DCMotorPIDVectorEnv(gym.vector.VectorEnv):  # type: ignore[type-arg]
+class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
     """N DC motors under PID gain scheduling; see ``DCMotorPIDEnv`` for the task. One kernel call per step."""
 
     metadata: dict[str, Any] = {  # noqa: RUF012
@@ -47,7 +47,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):  # type: ignore[type-arg]
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r}: must be an int >= 1")
         if render_mode is not None:
-            raise ValueError(f"render_mode = {render_mode!r}: the vector env does not render; use the single env")
+            raise ValueError(
+                f"render_mode = {render_mode!r}: the vector env does not render; use the single env"
+            )
         self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
         self.num_envs = num_envs
         self.render_mode = None

@@ -83,7 +83,9 @@ def env_steps_per_s(env_id: str, seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def numpy_batch(n: int, n_sub: int, gains: np.ndarray, w0: np.ndarray, sp: np.ndarray, tl: np.ndarray) -> np.ndarray:
+def numpy_batch(
+    n: int, n_sub: int, gains: np.ndarray, w0: np.ndarray, sp: np.ndarray, tl: np.ndarray
+) -> np.ndarray:
     """Plain numpy baseline of the same law (one vectorised step per substep); returns final speed."""
     a11, a12, a21, a22, bv1, bv2, bt1, bt2 = zoh_coefficients(PRESETS["paper"].motor, 1e-4)
     kp, ki, kd = gains.T

@@ -1,4 +1,4 @@
-"""Result records (``interface.md``): ``{"controller", "scenario", "metrics", "objective"}``, written atomically.
+"""Result records (``interface.md``): ``{"controller", "scenario", "metrics", "objective"}``, atomic.
 
 JSON note: metrics that are undefined by definition (never rose, never settled) are infinite; they are
 written as JSON ``Infinity`` (Python's ``json`` default), which ``json.load`` reads back as ``float("inf")``.
@@ -28,7 +28,9 @@ def _plain(x: Any) -> Any:
     return x
 
 
-def record(controller: str, scenario: Mapping[str, Any], metrics: Mapping[str, Any], objective: float) -> dict:
+def record(
+    controller: str, scenario: Mapping[str, Any], metrics: Mapping[str, Any], objective: float
+) -> dict:
     return {
         "controller": controller,
         "scenario": _plain(scenario),

@@ -11,8 +11,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from dcmotor_env import Scenario, SimResult, simulate
 from experiments.records import atomic_write_text, record, write_records
 
@@ -50,7 +48,9 @@ def fmt(x: float) -> str:
 
 
 def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
-    head = "| metric | " + " | ".join(f"Trial {k} ({controller}) | Trial {k} (paper)" for k in (1, 2, 3)) + " |"
+    head = (
+        "| metric | " + " | ".join(f"Trial {k} ({controller}) | Trial {k} (paper)" for k in (1, 2, 3)) + " |"
+    )
     sep = "|---|" + "---|---|" * 3
     rows = [head, sep]
     for key, label in LABELS.items():
@@ -113,7 +113,9 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     ]
     atomic_write_text(out / "report.md", "\n".join(md))
     print("\n".join(md[:-5]))
-    print(f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s")
+    print(
+        f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
+    )
     return recs
 
 

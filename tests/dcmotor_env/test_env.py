@@ -137,11 +137,11 @@ def test_episode_length_truncation_and_info() -> None:
     env = gym.make("DCMotorPID-v0")
     g = env.unwrapped.gains_to_action((2.05, 10.0, 0.009))
     for opts, steps in (({"scenario": "trial1"}, 150), ({"scenario": "trial3", "seed": 7}, 500)):
-        obs, info = env.reset(seed=0, options=opts)
+        _, info = env.reset(seed=0, options=opts)
         assert info["time_s"] == 0.0
         n = 0
         while True:
-            obs, r, te, tr, info = env.step(g)
+            _obs, _r, te, tr, info = env.step(g)
             n += 1
             for key in ("time_s", "omega_rpm", "setpoint_rpm", "voltage_v", "current_a", "gains"):
                 assert key in info
@@ -162,10 +162,10 @@ def test_return_is_monotone_in_the_objective() -> None:
     rets, objs = [], []
     for gains in ((2.05, 10.0, 0.009), (0.5, 2.0, 0.0), (4.0, 10.0, 0.03), (0.1, 0.1, 0.0)):
         a = env.unwrapped.gains_to_action(gains)
-        obs, info = env.reset(options={"scenario": "trial1"})
+        env.reset(options={"scenario": "trial1"})
         ret = 0.0
         while True:
-            obs, r, te, tr, info = env.step(a)
+            _obs, r, te, tr, info = env.step(a)
             ret += r
             if te or tr:
                 break
@@ -181,7 +181,7 @@ def test_divergence_terminates_with_finite_penalty() -> None:
     env = gym.make("DCMotorPID-v0")
     env.reset(seed=0, options={"scenario": "trial1"})
     a = env.unwrapped.gains_to_action((10.0, 10.0, 10.0))
-    for k in range(150):
+    for k in range(150):  # noqa: B007 (k is read after the loop)
         obs, r, te, tr, info = env.step(a)
         assert np.all(np.isfinite(obs)) and np.isfinite(r)
         if te:
@@ -196,7 +196,7 @@ def test_reset_options_contract() -> None:
         env.reset(options={"omega0": 3})
     with pytest.raises(ValueError, match="load_torque_nm"):
         env.reset(options={"load_torque_nm": "heavy"})
-    obs, info = env.reset(seed=5, options={"setpoint_rpm": 2222.0})
+    _obs, info = env.reset(seed=5, options={"setpoint_rpm": 2222.0})
     assert info["setpoint_rpm"] == pytest.approx(2222.0)
     sc = env.unwrapped.scenario
     assert 500 <= sc.omega0_rpm <= 3000

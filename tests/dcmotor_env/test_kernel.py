@@ -30,7 +30,9 @@ print(json.dumps(out))
 
 
 def _child(env: dict, level: str, n: int) -> dict:
-    out = subprocess.run([sys.executable, "-c", CHILD, level, str(n)], env=env, capture_output=True, text=True)
+    out = subprocess.run(
+        [sys.executable, "-c", CHILD, level, str(n)], env=env, capture_output=True, text=True
+    )
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 

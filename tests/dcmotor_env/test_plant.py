@@ -80,7 +80,9 @@ def test_open_loop_and_energy_balance_against_solve_ivp() -> None:
     # the ZOH motor under a load step with the kernel's zero-voltage coast-down too).
     sc = Scenario(2000.0, [[0.0, 0.0]], [[0.0, 0.1], [0.02, 0.4]], 0.05)
     r = simulate(sc, (0.0, 0.0, 0.0))
-    w, i, v, _ = closed_loop(2000.0, 0.0, lambda t: 0.1 if t < 0.02 - 1e-12 else 0.4, (0, 0, 0), sc.n_substeps)
+    w, _i, _v, _ = closed_loop(
+        2000.0, 0.0, lambda t: 0.1 if t < 0.02 - 1e-12 else 0.4, (0, 0, 0), sc.n_substeps
+    )
     np.testing.assert_allclose(r.omega_rpm, w, rtol=1e-8, atol=1e-6)
     # Energy: input = copper + viscous + load work + change of stored energy (reference, closed loop)
     p = MotorParams()
@@ -115,4 +117,6 @@ def test_forward_euler_would_be_unstable_where_zoh_is_not() -> None:
     assert not ok.diverged and abs(ok.omega_rpm.size) == 0
     big = simulate(sc, (10.0, 0.0, 0.0))
     assert big.diverged and big.objective == DIVERGENCE_PENALTY
-    assert np.all(np.isfinite(big.omega_rpm)) and np.max(np.abs(big.omega_rpm)) < PlantConfig().omega_limit_rpm
+    assert (
+        np.all(np.isfinite(big.omega_rpm)) and np.max(np.abs(big.omega_rpm)) < PlantConfig().omega_limit_rpm
+    )

@@ -25,8 +25,12 @@ def test_dict_round_trip_and_json() -> None:
         d = json.loads(json.dumps(sc.to_dict()))
         assert Scenario.from_dict(d) == sc
     assert Scenario.from_dict({"scenario": "trial3", "seed": 7}) == Scenario.trial(3, seed=7)
-    d = {"omega0_rpm": 500, "setpoint_rpm": [[0, 1500], [1, 2000]], "load_torque_nm": [[0, 0.1], [1, 0.4]],
-         "duration_s": 2.0}
+    d = {
+        "omega0_rpm": 500,
+        "setpoint_rpm": [[0, 1500], [1, 2000]],
+        "load_torque_nm": [[0, 0.1], [1, 0.4]],
+        "duration_s": 2.0,
+    }
     sc = Scenario.from_dict(d)
     assert sc.setpoint_at(1.0) == 2000 and sc.load_at(0.99) == 0.1 and sc.n_substeps == 20000
     assert Scenario.from_dict({"omega0_rpm": 1, "setpoint_rpm": 2, "load_torque_nm": 0}).duration_s == 1.5

@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import dcmotor_env  # noqa: F401
+import dcmotor_env
 
 
 @pytest.mark.parametrize("preset", ["paper", "realistic"])
@@ -39,6 +39,6 @@ def test_vector_env_contract() -> None:
         venv.step(np.zeros((2, 3)))
     with pytest.raises(ValueError, match="finite"):
         venv.step(np.full((3, 3), np.nan))
-    obs, info = venv.reset(seed=0, options={"scenario": "trial3", "seed": 1})
+    obs, _info = venv.reset(seed=0, options={"scenario": "trial3", "seed": 1})
     assert obs.shape == (3, 5) and venv.observation_space.contains(obs)
     assert all(s == dcmotor_env.Scenario.trial(3, seed=1) for s in venv.unwrapped.scenarios)
