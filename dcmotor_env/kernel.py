@@ -25,7 +25,16 @@ import types
 import numba as nb
 import numpy as np
 
-from dcmotor_env.metrics import A_DIV, NACC, acc_begin, acc_events, acc_peak, acc_rise_settle, acc_sums
+from dcmotor_env.metrics import (
+    A_DIV,
+    NACC,
+    acc_begin,
+    acc_events,
+    acc_objective,
+    acc_peak,
+    acc_rise_settle,
+    acc_sums,
+)
 from dcmotor_env.params import RPM_PER_RAD_S
 
 # Float state per motor.
@@ -192,11 +201,14 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
                         # metrics of the new sample, read back from the state (a frozen motor's row is left
                         # unchanged, so its stale state is never used)
                         fj = float(j)
-                        for m in range(n_m):
-                            acc_rise_settle(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
-                        for m in range(n_m):
-                            acc_peak(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
+                        if not full:
+                            for m in range(n_m):
+                                acc_objective(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
                         if full:
+                            for m in range(n_m):
+                                acc_rise_settle(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
+                            for m in range(n_m):
+                                acc_peak(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
                             for m in range(n_m):
                                 acc_events(la, m, (tbase[m] + fj) * dt, cw[m] * RPM_PER_RAD_S, live[m])
                             for m in range(n_m):

@@ -140,6 +140,25 @@ def acc_peak(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
 
 
 @nb.njit(cache=True, inline="always")
+def acc_peak_error(acc: np.ndarray, m: int, y: float, live: float) -> None:
+    """The eq.-21 part of :func:`acc_peak`: extreme of s (w - sp) and the last error (no times)."""
+    e = y - acc[A_SP, m]
+    se = acc[A_S, m] * e
+    on = live > 0.0
+    peak = acc[A_PEAK, m]
+    acc[A_PEAK, m] = se if (on & (se > peak)) else peak
+    err = acc[A_ERR, m]
+    acc[A_ERR, m] = e if on else err
+
+
+@nb.njit(cache=True, inline="always")
+def acc_objective(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
+    """Everything eq. 21 needs, in one pass over the motors: rise, settling, extreme, last error."""
+    acc_rise_settle(acc, m, t, y, live)
+    acc_peak_error(acc, m, y, live)
+
+
+@nb.njit(cache=True, inline="always")
 def acc_events(acc: np.ndarray, m: int, t: float, y: float, live: float) -> None:
     """Down time (set-point crossing), 10 % / 90 % of the step, settling in 2 % of the step."""
     sp = acc[A_SP, m]
@@ -235,7 +254,7 @@ def finalize(row: np.ndarray) -> dict[str, Any]:
     d = sp - w0
     step_ref = abs(d) if d != 0.0 else ref
     peak = float(row[A_PEAK])
-    if row[A_N] == 0:  # no sample yet: only the initial state is known
+    if not row[A_PEAK] > -np.inf:  # no sample yet: only the initial state is known
         peak = float(row[A_S]) * (w0 - sp)
     mp = peak / ref * 100.0
     zeta = damping_ratio(mp)
@@ -406,7 +425,7 @@ def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: b
             pending = r[A_T] if partial else np.inf
             rise = r[A_RISE] if r[A_RISE] >= 0.0 else pending
             settle = r[A_SETTLE] if r[A_SETTLE] >= 0.0 else pending
-            peak = r[A_PEAK] if r[A_N] > 0 else r[A_S] * (r[A_W0] - r[A_SP])
+            peak = r[A_PEAK] if r[A_PEAK] > -np.inf else r[A_S] * (r[A_W0] - r[A_SP])
             out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, r[A_ERR], w, r[A_DIV] != 0.0)
         out[b] /= n
     return out

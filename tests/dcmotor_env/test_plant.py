@@ -9,7 +9,7 @@ import pytest
 from dcmotor_env import MotorParams, PlantConfig, Scenario, simulate
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from dcmotor_env.plant import continuous_matrices, discrete_matrices
-from tests.dcmotor_env.reference import RPM, closed_loop
+from experiments.reference import RPM, closed_loop
 
 
 def test_open_loop_eigenvalues_match_physics_notes() -> None:

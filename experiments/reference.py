@@ -1,4 +1,4 @@
-"""An independent reference of the plant and the paper's discrete PID law, for tests only.
+"""An independent reference of the plant and the paper's discrete PID law, for validation.
 
 It integrates the continuous motor ODE with scipy's ``solve_ivp`` between controller samples (the voltage
 held constant over each 1e-4 s step) and evaluates the control law in plain Python from
