@@ -24,7 +24,8 @@ class SimResult:
     ``t_s[0]`` is the time of the state after the first recorded interval (1e-4 s for ``record="substep"``,
     0.01 s for ``"control"``); the initial state (steady state at omega0) is not in the traces.
     ``features`` (..., n_steps, 3) are the paper's PID features (e [rad/s], integral of e [rad],
-    de/dt [rad/s^2]) seen at each 0.01 s decision; ``gains`` (..., n_steps, 3) are the gains applied.
+    de/dt [rad/s^2]) seen at each 0.01 s decision; ``gains`` (..., n_steps, 3) are the gains applied (a
+    read-only broadcast view when they were constant).
     """
 
     scenario: Scenario | list[Scenario]
@@ -60,8 +61,10 @@ class SimResult:
         return mets if self.batch else mets[0]
 
 
-def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> np.ndarray:
+def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> tuple[np.ndarray, bool]:
+    """(B, n_steps, 3) schedule (a broadcast view for constant gains) and whether it is constant."""
     g = np.asarray(gains, dtype=np.float64)
+    constant = g.shape in ((3,),) or (batch and g.ndim == 2)
     ok_shapes = "(B, 3) or (B, n_steps, 3)" if batch else f"(3,) or (n_steps={n_steps}, 3)"
     if batch:
         if g.ndim == 2 and g.shape[1] == 3:
@@ -78,7 +81,7 @@ def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> np.ndarra
         g = g[None]
     if not np.all(np.isfinite(g)):
         raise ValueError("gains must be finite")
-    return g
+    return g, constant
 
 
 def _profile_trace(p: Sequence[tuple[float, float]], substeps: np.ndarray, dt: float) -> np.ndarray:
@@ -120,7 +123,7 @@ def simulate(
         raise ValueError("batched scenarios must share one duration_s")
     sc0 = scens[0]
     n_steps, per = sc0.n_steps, plant.substeps_per_control
-    sched = _gain_schedule(gains, len(scens), n_steps, batch)
+    sched, constant = _gain_schedule(gains, len(scens), n_steps, batch)
     n_b = sched.shape[0] if batch else 1
     if len(scens) == 1 and n_b > 1:
         scens = scens * n_b
@@ -137,7 +140,6 @@ def simulate(
     n_rec = 0 if record == "none" else sc0.n_substeps // rec_every
     rec = np.zeros((3, n_b, n_rec)) if n_rec else None
     feats = np.empty((n_b, n_steps, 3)) if features else None
-    constant = bool(np.all(sched == sched[:, :1, :]))
     if constant and not features:
         mb.advance(np.ascontiguousarray(sched[:, 0, :]), sc0.n_substeps, rec, rec_every)
     else:
@@ -168,7 +170,7 @@ def simulate(
         voltage_v=pick(rec_arr[2]),
         setpoint_rpm=pick(sp),
         load_torque_nm=pick(tl),
-        gains=pick(np.array(sched)),
+        gains=pick(sched),
         features=None if feats is None else pick(feats),
         objective=obj if batch else float(obj[0]),
         diverged=div if batch else bool(div[0]),
