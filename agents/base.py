@@ -1,0 +1,45 @@
+"""The controller interface every agent implements, and the task description a controller may use."""
+
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import PlantConfig
+from dcmotor_env.scenario import Scenario
+
+
+@dataclass(frozen=True)
+class Task:
+    """What an episode is: the scenario, the plant, the env's action map and eq.-21 weights.
+
+    Most controllers ignore it; an oracle (the GA per scenario) needs it.
+    """
+
+    scenario: Scenario
+    plant: PlantConfig
+    action_map: ActionMap
+    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """``reset`` at the start of every episode; ``act`` every 0.01 s with the env's observation and info,
+    returning an action in the env's action space (``Box(-1, 1, (3,))``)."""
+
+    def reset(self, seed: int | None = None) -> None: ...
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray: ...
+
+
+def reset_controller(ctrl: Controller, seed: int | None, task: Task) -> None:
+    """Call ``ctrl.reset``, passing ``task=`` only to controllers whose ``reset`` accepts it."""
+    params = inspect.signature(ctrl.reset).parameters
+    if "task" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values()):
+        ctrl.reset(seed=seed, task=task)  # type: ignore[call-arg]
+    else:
+        ctrl.reset(seed=seed)
