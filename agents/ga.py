@@ -49,7 +49,7 @@ class GAConfig:
 
     population: int = 50
     generations: int = 50
-    parents_mating: int = 20
+    parents_mating: int | None = None  # default: 40 % of the population (20 of 50)
     tournament: int = 3
     crossover_probability: float = 0.9
     mutation_probability: float = 0.3
@@ -60,10 +60,13 @@ class GAConfig:
 
     def __post_init__(self) -> None:
         o = "GAConfig"
+        if self.parents_mating is None and isinstance(self.population, int):
+            object.__setattr__(self, "parents_mating", max(2, round(0.4 * self.population)))
         for name, lo in (("population", 4), ("generations", 1), ("parents_mating", 2), ("tournament", 1)):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
+        assert self.parents_mating is not None
         if self.parents_mating > self.population:
             raise ValueError(f"{o}.parents_mating = {self.parents_mating}: must be <= population")
         if not (isinstance(self.elitism, int) and 0 <= self.elitism < self.population):
@@ -209,6 +212,7 @@ def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.Seed
     hist = [j.min(axis=1)]
     rows = np.arange(c)[:, None]
     n_child = p - cfg.elitism
+    n_par = int(cfg.parents_mating or 2)
     k = cfg.tournament
     for g in range(cfg.generations):
         step = cfg.step_at(g)
@@ -218,8 +222,8 @@ def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.Seed
             [
                 np.concatenate(
                     [
-                        r.integers(0, p, cfg.parents_mating * k).astype(np.float64),
-                        r.integers(0, cfg.parents_mating, 2 * n_child).astype(np.float64),
+                        r.integers(0, p, n_par * k).astype(np.float64),
+                        r.integers(0, n_par, 2 * n_child).astype(np.float64),
                         r.random(n_child),
                         r.random(n_child * 3),
                         r.random(n_child * 3),
@@ -230,9 +234,11 @@ def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.Seed
             ]
         )
         o = 0
-        cand = draws[:, o : o + cfg.parents_mating * k].astype(np.int64).reshape(c, cfg.parents_mating, k)
-        o += cfg.parents_mating * k
-        win = np.take_along_axis(cand, np.argmin(j[rows[:, :, None], cand], axis=2)[..., None], axis=2)[..., 0]
+        cand = draws[:, o : o + n_par * k].astype(np.int64).reshape(c, n_par, k)
+        o += n_par * k
+        win = np.take_along_axis(cand, np.argmin(j[rows[:, :, None], cand], axis=2)[..., None], axis=2)[
+            ..., 0
+        ]
         parents = pop[rows, win]  # (C, M, 3)
         pair = draws[:, o : o + 2 * n_child].astype(np.int64).reshape(c, n_child, 2)
         o += 2 * n_child
@@ -255,7 +261,9 @@ def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.Seed
     best = np.argmin(j, axis=1)
     h = np.stack(hist, axis=1)
     per = fit.evaluations // c
-    return [GAResult(fit.action_map.to_gains(pop[i, best[i]]), float(j[i, best[i]]), h[i], per) for i in range(c)]
+    return [
+        GAResult(fit.action_map.to_gains(pop[i, best[i]]), float(j[i, best[i]]), h[i], per) for i in range(c)
+    ]
 
 
 def tune(

@@ -12,6 +12,19 @@ def main(argv: list[str] | None = None) -> int:
     rp = sub.add_parser("reproduce", help="the paper's three trials: tables, figures and results.json")
     rp.add_argument("--out", default="results", help="output folder (default: results/)")
     rp.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    lb = sub.add_parser("label", help="GA-optimal gains for N random conditions (a resumable dataset)")
+    lb.add_argument("--n", type=int, required=True, help="number of operating conditions")
+    lb.add_argument("--seed", type=int, required=True)
+    lb.add_argument("--out", required=True, help="dataset folder (rerun the same command to resume)")
+    lb.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    lb.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
+    lb.add_argument("--backend", default="loky", choices=["loky", "dask"])
+    lb.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
+    lb.add_argument("--engine", default="pygad", choices=["pygad", "vectorized"], help="GA engine")
+    lb.add_argument("--population", type=int, default=50)
+    lb.add_argument("--generations", type=int, default=50)
+    lb.add_argument("--shard-size", type=int, default=25)
+    lb.add_argument("--no-progress", action="store_true")
     pf = sub.add_parser("perf", help="simulator speed and memory benchmark")
     pf.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
@@ -19,6 +32,27 @@ def main(argv: list[str] | None = None) -> int:
         from experiments.reproduce import run
 
         run(args.out, args.preset)
+    elif args.command == "label":
+        from agents.ga import GAConfig
+        from experiments import label
+
+        try:
+            ga = GAConfig(population=args.population, generations=args.generations, engine=args.engine)
+            cfg = label.LabelConfig(
+                n=args.n, seed=args.seed, preset=args.preset, shard_size=args.shard_size, ga=ga
+            )
+            path = label.run(
+                args.out,
+                cfg,
+                workers=args.workers,
+                backend=args.backend,
+                scheduler=args.scheduler,
+                progress=not args.no_progress,
+            )
+        except (label.DatasetError, ValueError) as e:
+            print(f"dcmotor label: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote {path}")
     elif args.command == "perf":
         from experiments.perf import main as perf_main
 

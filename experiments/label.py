@@ -1,0 +1,387 @@
+"""``dcmotor label``: GA-optimal constant gains for N random operating conditions, as a resumable dataset.
+
+Condition i depends only on (seed, i): its scenario is drawn from ``SeedSequence(seed, spawn_key=(i, 0))``
+within the paper's ranges and its GA is seeded from ``SeedSequence(seed, spawn_key=(i, 1))``. Conditions
+are computed in shards of ``shard_size``; each shard is a pure function of the settings and its index, so
+the dataset is the same whatever the backend, the number of workers, or how often the run was interrupted.
+
+Layout of DIR::
+
+    manifest.json           settings, motor parameters, versions, config hash (checked on resume)
+    shards/shard-000000.npz conditions [k*S, (k+1)*S): scenario, gains, objective, metrics, GA history,
+                            the paper's features (e, integral of e, de/dt) every 0.01 s of the rollout
+    labels.csv              one row per condition, in condition order (written when all shards exist)
+
+Shards and CSV are written to a temp file and ``os.replace``d: a kill at any moment leaves only whole
+files, and a rerun computes exactly the missing shards.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import tempfile
+import zipfile
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import dcmotor_env
+from agents.ga import GAConfig, tune_many
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.metrics import check_weights
+from dcmotor_env.params import GainBounds, get_preset
+from dcmotor_env.scenario import Scenario
+from experiments.records import atomic_write_text
+
+FORMAT_VERSION = 1
+METRIC_NAMES = (
+    "rise_time_s",
+    "settling_time_s",
+    "down_time_s",
+    "overshoot_pct",
+    "steady_state_error_rpm",
+    "peak_time_s",
+    "damping_ratio",
+    "natural_frequency_rad_s",
+    "rise_time_10_90_s",
+    "settling_time_step_s",
+    "overshoot_step_pct",
+    "iae",
+    "ise",
+    "itae",
+    "energy_j",
+    "peak_voltage_v",
+    "peak_current_a",
+)
+FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
+CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
+
+
+class DatasetError(RuntimeError):
+    """A dataset folder that cannot be used as it is (other settings, a corrupt shard)."""
+
+
+@dataclass(frozen=True)
+class LabelConfig:
+    """Everything that determines the labels (and so goes into the config hash)."""
+
+    n: int
+    seed: int
+    preset: str = "paper"
+    shard_size: int = 25
+    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    ga: GAConfig = field(default_factory=GAConfig)
+    duration_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
+            raise ValueError(f"LabelConfig.n = {self.n!r}: must be an int >= 1")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"LabelConfig.seed = {self.seed!r}: must be an int >= 0")
+        if not isinstance(self.shard_size, int) or self.shard_size < 1:
+            raise ValueError(f"LabelConfig.shard_size = {self.shard_size!r}: must be an int >= 1")
+        get_preset(self.preset)
+        object.__setattr__(self, "weights", check_weights(self.weights))
+
+    @property
+    def n_shards(self) -> int:
+        return math.ceil(self.n / self.shard_size)
+
+    def shard_range(self, k: int) -> range:
+        return range(k * self.shard_size, min(self.n, (k + 1) * self.shard_size))
+
+    def settings(self) -> dict[str, Any]:
+        """The hashed part of the manifest."""
+        plant = get_preset(self.preset)
+        amap = ActionMap(GainBounds())
+        return {
+            "format_version": FORMAT_VERSION,
+            "n": self.n,
+            "seed": self.seed,
+            "preset": self.preset,
+            "plant": plant.to_dict(),
+            "gain_bounds": {"low": list(amap.bounds.low), "high": list(amap.bounds.high)},
+            "search_space": {"kind": amap.kind, "decades": list(amap.decades)},
+            "weights": list(self.weights),
+            "ga": self.ga.to_dict(),
+            "shard_size": self.shard_size,
+            "duration_s": self.duration_s,
+            "env_id": dcmotor_env.ENV_ID,
+            "package_version": dcmotor_env.__version__,
+            "feature_names": list(FEATURE_NAMES),
+            "metric_names": list(METRIC_NAMES),
+        }
+
+    def config_hash(self) -> str:
+        blob = json.dumps(self.settings(), sort_keys=True).encode()
+        return hashlib.sha256(blob).hexdigest()[:16]
+
+    def manifest(self) -> dict[str, Any]:
+        return {"config_hash": self.config_hash(), "settings": self.settings()}
+
+    @classmethod
+    def from_settings(cls, s: dict[str, Any]) -> LabelConfig:
+        return cls(
+            n=s["n"],
+            seed=s["seed"],
+            preset=s["preset"],
+            shard_size=s["shard_size"],
+            weights=tuple(s["weights"]),  # type: ignore[arg-type]
+            ga=GAConfig(**s["ga"]),
+            duration_s=s["duration_s"],
+        )
+
+
+def condition(seed: int, i: int, duration_s: float = 1.5) -> tuple[Scenario, np.random.SeedSequence]:
+    """Scenario and GA seed of condition ``i``."""
+    sc = Scenario.sample(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 0))), duration_s)
+    return sc, np.random.SeedSequence(seed, spawn_key=(i, 1))
+
+
+def compute_shard(
+    settings: dict[str, Any], k: int, numba_threads: int | None = None
+) -> dict[str, np.ndarray]:
+    """Label the conditions of shard ``k`` (runs in a worker; a pure function of its arguments)."""
+    if numba_threads is not None:
+        import numba
+
+        numba.set_num_threads(max(1, min(numba_threads, numba.config.NUMBA_NUM_THREADS)))
+    cfg = LabelConfig.from_settings(settings)
+    idx = np.array(cfg.shard_range(k), dtype=np.int64)
+    conds = [condition(cfg.seed, int(i), cfg.duration_s) for i in idx]
+    scs = [c[0] for c in conds]
+    results = tune_many(scs, [c[1] for c in conds], cfg.preset, weights=cfg.weights, config=cfg.ga)
+    gains = np.array([r.gains for r in results])
+    roll = dcmotor_env.simulate(scs, gains, preset=cfg.preset, batch=True, record="none", weights=cfg.weights)
+    mets = roll.metrics
+    return {
+        "index": idx,
+        "omega0_rpm": np.array([s.omega0_rpm for s in scs]),
+        "setpoint_rpm": np.array([s.setpoint_at(0.0) for s in scs]),
+        "load_torque_nm": np.array([s.load_at(0.0) for s in scs]),
+        "gains": gains,
+        "objective": np.asarray(roll.objective, dtype=np.float64),
+        "ga_objective": np.array([r.objective for r in results]),
+        "ga_history": np.array([r.history for r in results]),
+        "ga_evaluations": np.array([r.evaluations for r in results], dtype=np.int64),
+        "diverged": np.asarray(roll.diverged, dtype=bool),
+        "metrics": np.array([[float(m[name]) for name in METRIC_NAMES] for m in mets]),  # type: ignore[index]
+        "features": np.asarray(roll.features, dtype=np.float64),
+    }
+
+
+SHARD_KEYS = (
+    "index",
+    "omega0_rpm",
+    "setpoint_rpm",
+    "load_torque_nm",
+    "gains",
+    "objective",
+    "ga_objective",
+    "ga_history",
+    "ga_evaluations",
+    "diverged",
+    "metrics",
+    "features",
+)
+
+
+def shard_path(out: Path, k: int) -> Path:
+    return out / "shards" / f"shard-{k:06d}.npz"
+
+
+def write_shard(path: Path, arrays: dict[str, np.ndarray], config_hash: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, config_hash=np.array(config_hash), **arrays)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndarray]:
+    """Load and check one shard; any problem is a ``DatasetError`` naming the file."""
+    try:
+        with open(path, "rb") as f:
+            blob = f.read()
+        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
+            data = {key: z[key] for key in (*SHARD_KEYS, "config_hash")}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise DatasetError(
+            f"{path}: corrupt or truncated shard ({type(e).__name__}: {e}); delete it and rerun to recompute it"
+        ) from None
+    if str(data["config_hash"]) != config_hash:
+        raise DatasetError(f"{path}: made with config {data['config_hash']}, not {config_hash}")
+    if not np.array_equal(data["index"], np.arange(expect.start, expect.stop)):
+        raise DatasetError(f"{path}: holds conditions {data['index'][:3]}..., expected {expect}")
+    del data["config_hash"]
+    return data
+
+
+def _diff(old: Any, new: Any, prefix: str = "") -> list[str]:
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = []
+        for key in sorted(set(old) | set(new)):
+            out += _diff(old.get(key), new.get(key), f"{prefix}{key}.")
+        return out
+    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} in the folder, {new!r} now"]
+
+
+def prepare(out: Path, cfg: LabelConfig) -> None:
+    """Create DIR with its manifest, or check that an existing one was made with the same settings."""
+    man = out / "manifest.json"
+    if man.exists():
+        try:
+            old = json.loads(man.read_text())
+        except (OSError, ValueError) as e:
+            raise DatasetError(f"{man}: unreadable manifest ({e})") from None
+        if old.get("config_hash") != cfg.config_hash():
+            diffs = _diff(old.get("settings", {}), cfg.settings())
+            raise DatasetError(
+                f"refusing to resume into {out}: it was made with other settings ("
+                + "; ".join(diffs or ["config hash differs"])
+                + "). Use another --out or the same arguments."
+            )
+        return
+    if out.exists() and any(p.name != "shards" for p in out.iterdir()):
+        raise DatasetError(f"refusing to write into {out}: it exists, is not empty and has no manifest.json")
+    atomic_write_text(man, json.dumps(cfg.manifest(), indent=1) + "\n")
+
+
+def pending_shards(out: Path, cfg: LabelConfig) -> list[int]:
+    """Shards still to compute. Leftover temp files of a killed run are removed; whole shards are checked."""
+    sdir = out / "shards"
+    if sdir.exists():
+        for tmp in sdir.glob(".shard-*.tmp"):
+            tmp.unlink(missing_ok=True)
+    todo = []
+    for k in range(cfg.n_shards):
+        p = shard_path(out, k)
+        if p.exists():
+            read_shard(p, cfg.config_hash(), cfg.shard_range(k))
+        else:
+            todo.append(k)
+    return todo
+
+
+def _run_loky(
+    settings: dict[str, Any], todo: list[int], workers: int
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    from joblib import Parallel, delayed
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    if workers == 1:
+        for k in todo:
+            yield k, compute_shard(settings, k, threads)
+        return
+    par = Parallel(n_jobs=workers, backend="loky", return_as="generator_unordered")
+    yield from par(delayed(_indexed)(settings, k, threads) for k in todo)
+
+
+def _indexed(settings: dict[str, Any], k: int, threads: int | None) -> tuple[int, dict[str, np.ndarray]]:
+    return k, compute_shard(settings, k, threads)
+
+
+def _run_dask(
+    settings: dict[str, Any], todo: list[int], workers: int, scheduler: str | None
+) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
+    from distributed import Client, LocalCluster, as_completed
+
+    if scheduler:
+        client = Client(scheduler)
+        cluster = None
+        threads = None
+    else:
+        cluster = LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+        )
+        client = Client(cluster)
+        threads = max(1, (os.cpu_count() or 1) // workers)
+    try:
+        futures = client.map(_indexed, [settings] * len(todo), todo, [threads] * len(todo), pure=False)
+        for fut in as_completed(futures):
+            k, arrays = fut.result()
+            fut.release()
+            yield k, arrays
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def assemble_csv(out: Path, cfg: LabelConfig) -> Path:
+    lines = [",".join(CSV_COLUMNS)]
+    for k in range(cfg.n_shards):
+        d = read_shard(shard_path(out, k), cfg.config_hash(), cfg.shard_range(k))
+        for j in range(d["index"].size):
+            row = (
+                d["omega0_rpm"][j],
+                d["setpoint_rpm"][j],
+                d["load_torque_nm"][j],
+                *d["gains"][j],
+                d["objective"][j],
+            )
+            lines.append(",".join(repr(float(x)) for x in row))
+    path = out / "labels.csv"
+    atomic_write_text(path, "\n".join(lines) + "\n")
+    return path
+
+
+def run(
+    out: str | os.PathLike[str],
+    cfg: LabelConfig,
+    *,
+    workers: int | None = None,
+    backend: str = "loky",
+    scheduler: str | None = None,
+    progress: bool = True,
+    on_shard: Callable[[int], None] | None = None,
+) -> Path:
+    """Label ``cfg.n`` conditions into ``out`` (resuming what exists). Returns the path of labels.csv."""
+    out = Path(out)
+    if backend not in ("loky", "dask"):
+        raise ValueError(f"backend = {backend!r}: must be 'loky' or 'dask'")
+    w = workers or os.cpu_count() or 1
+    if w < 1:
+        raise ValueError(f"workers = {workers!r}: must be >= 1")
+    prepare(out, cfg)
+    todo = pending_shards(out, cfg)
+    settings = cfg.settings()
+    done_conditions = cfg.n - sum(len(cfg.shard_range(k)) for k in todo)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.n, initial=done_conditions, unit="cond", desc="labelling", smoothing=0.1)
+    try:
+        if todo:
+            it = (
+                _run_dask(settings, todo, w, scheduler) if backend == "dask" else _run_loky(settings, todo, w)
+            )
+            h = cfg.config_hash()
+            for k, arrays in it:
+                write_shard(shard_path(out, k), arrays, h)
+                if bar is not None:
+                    bar.update(len(cfg.shard_range(k)))
+                if on_shard is not None:
+                    on_shard(k)
+    finally:
+        if bar is not None:
+            bar.close()
+    return assemble_csv(out, cfg)
+
+
+__all__ = ["DatasetError", "LabelConfig", "compute_shard", "condition", "run"]

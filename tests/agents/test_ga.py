@@ -1,0 +1,92 @@
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+from scipy.optimize import differential_evolution
+
+from agents.ga import Fitness, GAConfig, tune, tune_many
+from dcmotor_env import Scenario, simulate
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import get_preset
+
+
+def de_reference(sc: Scenario) -> float:
+    """scipy's differential evolution on the same objective and search space."""
+    fit = Fitness([sc], get_preset("paper"), ActionMap(), (1, 1, 1, 1), 1)
+    r = differential_evolution(
+        lambda u: fit(np.ascontiguousarray(np.atleast_2d(u.T))),
+        [(-1.0, 1.0)] * 3,
+        vectorized=True,
+        seed=0,
+        maxiter=200,
+        popsize=20,
+        tol=1e-8,
+        polish=False,
+        updating="deferred",
+    )
+    return float(r.fun)
+
+
+@pytest.mark.parametrize("trial", [1, 2])
+@pytest.mark.parametrize("engine", ["pygad", "vectorized"])
+def test_ga_within_10_percent_of_differential_evolution(trial: int, engine: str) -> None:
+    sc = Scenario.trial(trial)
+    ref = de_reference(sc)
+    r = tune(sc, config=GAConfig(engine=engine), seed=0)
+    assert r.objective <= 1.10 * ref, (r.objective, ref)
+    # the reported gains really score that objective
+    assert simulate(sc, r.gains, record="none").objective == pytest.approx(r.objective, rel=1e-12)
+    assert r.history.shape == (51,) and np.all(np.diff(r.history) <= 1e-15)
+    assert r.history[-1] == pytest.approx(r.objective)
+
+
+def test_ga_is_seeded_and_leaves_global_rngs_alone() -> None:
+    np.random.seed(123)
+    random.seed(123)
+    before_np, before_py = np.random.get_state()[1].copy(), random.getstate()
+    cfg = GAConfig(population=12, generations=4)
+    a = tune("trial1", config=cfg, seed=5)
+    b = tune("trial1", config=cfg, seed=5)
+    c = tune("trial1", config=cfg, seed=6)
+    assert np.array_equal(a.gains, b.gains) and a.objective == b.objective
+    assert not np.array_equal(a.gains, c.gains)
+    assert np.array_equal(np.random.get_state()[1], before_np) and random.getstate() == before_py
+
+
+def test_ga_copes_with_mostly_diverging_population() -> None:
+    # Trial 2, paper preset: most random gain sets of the search box diverge (Kd above ~0.05), yet the
+    # GA ranks them (finite penalty) and returns stable gains
+    sc = Scenario.trial(2)
+    u = np.random.default_rng(0).uniform(-1, 1, (400, 3))
+    j = Fitness([sc], get_preset("paper"), ActionMap(), (1, 1, 1, 1), 1)(u)
+    assert np.all(np.isfinite(j)) and np.mean(j >= 1e6) > 0.5
+    r = tune(sc, config=GAConfig(population=20, generations=15), seed=1)
+    assert np.isfinite(r.objective) and r.objective < 1.0
+    assert not simulate(sc, r.gains, record="none").diverged
+
+
+def test_vectorized_results_do_not_depend_on_grouping() -> None:
+    scs = Scenario.heldout(4, 3)
+    seeds = [np.random.SeedSequence(7, spawn_key=(i,)) for i in range(4)]
+    cfg = GAConfig(population=10, generations=5, engine="vectorized")
+    together = tune_many(scs, seeds, config=cfg)
+    alone = [tune_many([s], [ss], config=cfg)[0] for s, ss in zip(scs, seeds, strict=True)]
+    for x, y in zip(together, alone, strict=True):
+        assert np.array_equal(x.gains, y.gains) and x.objective == y.objective
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"population": 2}, "population"),
+        ({"engine": "cma"}, "engine"),
+        ({"mutation_probability": 1.5}, "mutation_probability"),
+        ({"population": 10, "parents_mating": 11}, "parents_mating"),
+        ({"elitism": 50}, "elitism"),
+    ],
+)
+def test_config_validation(kwargs: dict, needle: str) -> None:
+    with pytest.raises(ValueError, match=needle):
+        GAConfig(**kwargs)

@@ -1,0 +1,159 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.ga import GAConfig
+from experiments import label
+from experiments.dataset import LabelDataset
+from experiments.label import DatasetError, LabelConfig
+
+SMALL = GAConfig(population=8, generations=3)
+
+
+def cfg(n: int = 12, **kw) -> LabelConfig:
+    return LabelConfig(n=n, seed=4, shard_size=kw.pop("shard_size", 3), ga=kw.pop("ga", SMALL), **kw)
+
+
+def shards(d: Path) -> dict[str, np.ndarray]:
+    return LabelDataset.load(d).arrays
+
+
+def assert_same_dataset(a: Path, b: Path) -> None:
+    assert (a / "labels.csv").read_bytes() == (b / "labels.csv").read_bytes()
+    x, y = shards(a), shards(b)
+    assert x.keys() == y.keys()
+    for key in x:
+        np.testing.assert_array_equal(x[key], y[key], err_msg=key)
+
+
+def test_label_csv_and_shards(tmp_path: Path) -> None:
+    c = cfg()
+    path = label.run(tmp_path, c, workers=1, progress=False)
+    lines = path.read_text().splitlines()
+    assert lines[0] == "omega0_rpm,setpoint_rpm,load_torque_nm,kp,ki,kd,objective"
+    assert len(lines) == 13
+    rows = np.array([[float(v) for v in ln.split(",")] for ln in lines[1:]])
+    d = shards(tmp_path)
+    np.testing.assert_array_equal(rows[:, 3:6], d["gains"])
+    # conditions come from the paper's ranges, depend only on (seed, i), and the rollout's objective is
+    # the GA's
+    assert np.all((rows[:, 0] >= 500) & (rows[:, 0] <= 3000) & (rows[:, 2] >= 0) & (rows[:, 2] <= 0.5))
+    sc, _ = label.condition(4, 5)
+    assert rows[5, 0] == sc.omega0_rpm
+    np.testing.assert_array_equal(d["objective"], d["ga_objective"])
+    assert d["features"].shape == (12, 150, 3) and d["ga_history"].shape == (12, 4)
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    for key in ("preset", "plant", "gain_bounds", "weights", "ga", "env_id", "package_version", "seed"):
+        assert key in man["settings"]
+    assert man["config_hash"] == c.config_hash()
+
+
+def test_workers_and_engine_grouping_do_not_change_results(tmp_path: Path) -> None:
+    label.run(tmp_path / "one", cfg(), workers=1, progress=False)
+    label.run(tmp_path / "two", cfg(), workers=2, progress=False)
+    assert_same_dataset(tmp_path / "one", tmp_path / "two")
+
+
+def test_resume_recomputes_nothing_finished(tmp_path: Path) -> None:
+    c = cfg()
+    seen: list[int] = []
+    label.run(tmp_path, c, workers=1, progress=False, on_shard=seen.append)
+    assert sorted(seen) == [0, 1, 2, 3]
+    mtimes = {p: p.stat().st_mtime_ns for p in (tmp_path / "shards").iterdir()}
+    again: list[int] = []
+    label.run(tmp_path, c, workers=1, progress=False, on_shard=again.append)
+    assert again == []
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "shards").iterdir()} == mtimes
+    # a lost shard is the only one recomputed
+    (tmp_path / "shards" / "shard-000002.npz").unlink()
+    label.run(tmp_path, c, workers=1, progress=False, on_shard=again.append)
+    assert again == [2]
+
+
+def test_kill_9_then_rerun_equals_uninterrupted(tmp_path: Path) -> None:
+    args = ["--n", "30", "--seed", "9", "--population", "12", "--generations", "6", "--shard-size", "2"]
+    ref, killed = tmp_path / "ref", tmp_path / "killed"
+    cmd = [sys.executable, "-m", "experiments.cli", "label", *args, "--workers", "1", "--no-progress"]
+    subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True)
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(killed)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        done = list((killed / "shards").glob("shard-*.npz")) if (killed / "shards").exists() else []
+        if len(done) >= 3:
+            break
+        time.sleep(0.005)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    n_done = len(list((killed / "shards").glob("shard-*.npz")))
+    assert 3 <= n_done < 15 and not (killed / "labels.csv").exists()
+    subprocess.run([*cmd, "--out", str(killed)], check=True, capture_output=True)
+    assert_same_dataset(ref, killed)
+
+
+def test_other_settings_are_refused_naming_the_difference(tmp_path: Path) -> None:
+    label.run(tmp_path, cfg(), workers=1, progress=False)
+    with pytest.raises(DatasetError, match=r"seed: 4 in the folder, 5 now"):
+        label.run(tmp_path, LabelConfig(n=12, seed=5, shard_size=3, ga=SMALL), workers=1, progress=False)
+    with pytest.raises(DatasetError, match=r"ga.population: 8 in the folder, 9 now"):
+        label.run(tmp_path, cfg(ga=GAConfig(population=9, generations=3)), workers=1, progress=False)
+
+
+def test_corrupt_or_truncated_shard_is_named(tmp_path: Path) -> None:
+    c = cfg()
+    label.run(tmp_path, c, workers=1, progress=False)
+    bad = tmp_path / "shards" / "shard-000001.npz"
+    blob = bad.read_bytes()
+    bad.write_bytes(blob[: len(blob) // 2])
+    with pytest.raises(DatasetError, match="shard-000001.npz"):
+        label.run(tmp_path, c, workers=1, progress=False)
+    with pytest.raises(DatasetError, match="shard-000001.npz"):
+        LabelDataset.load(tmp_path)
+    # flipped bytes inside a member fail the zip CRC
+    flipped = bytearray(blob)
+    flipped[len(blob) // 2] ^= 0xFF
+    bad.write_bytes(bytes(flipped))
+    with pytest.raises(DatasetError, match="shard-000001.npz"):
+        LabelDataset.load(tmp_path)
+
+
+def test_leftover_temp_files_are_ignored(tmp_path: Path) -> None:
+    c = cfg()
+    (tmp_path / "shards").mkdir(parents=True)
+    label.prepare(tmp_path, c)
+    (tmp_path / "shards" / ".shard-000000.npz.abc.tmp").write_bytes(b"half a shard")
+    label.run(tmp_path, c, workers=1, progress=False)
+    assert not list((tmp_path / "shards").glob(".*.tmp"))
+
+
+def test_dask_local_cluster_equals_loky(tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    label.run(tmp_path / "loky", cfg(), workers=2, progress=False)
+    label.run(tmp_path / "dask", cfg(), workers=2, backend="dask", progress=False)
+    assert_same_dataset(tmp_path / "loky", tmp_path / "dask")
+
+
+def test_dataset_split_by_condition_with_train_only_statistics(tmp_path: Path) -> None:
+    label.run(tmp_path, cfg(n=20, shard_size=5), workers=1, progress=False)
+    ds = LabelDataset.load(tmp_path)
+    s = ds.split(seed=1)
+    assert len(s.test) == 4 and len(s.train) == 16
+    assert not set(s.train) & set(s.test) and sorted([*s.train, *s.test]) == list(range(20))
+    f = ds.features[s.train].reshape(-1, 3)
+    np.testing.assert_allclose(s.mean, f.mean(axis=0))
+    np.testing.assert_allclose(s.std, f.std(axis=0))
+    assert not np.allclose(s.mean, ds.features.reshape(-1, 3).mean(axis=0))
+    assert ds.split(seed=1).train.tolist() == s.train.tolist()
+    assert ds.split(seed=2).test.tolist() != s.test.tolist()
+    stored = json.loads((tmp_path / "splits" / "split-seed1-test0.2.json").read_text())
+    assert stored["train"] == s.train.tolist() and stored["mean"] == s.mean.tolist()
