@@ -148,12 +148,12 @@ def _seed_sequence(seed: int | np.random.SeedSequence | None) -> np.random.SeedS
 
 @contextmanager
 def _global_rng_untouched() -> Iterator[None]:
-    np_state = np.random.get_state()
+    np_state = np.random.get_state()  # noqa: NPY002 (saved to prove nothing touched it)
     py_state = random.getstate()
     try:
         yield
     finally:
-        np.random.set_state(np_state)
+        np.random.set_state(np_state)  # noqa: NPY002
         random.setstate(py_state)
 
 

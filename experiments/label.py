@@ -221,7 +221,8 @@ def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndar
             data = {key: z[key] for key in (*SHARD_KEYS, "config_hash")}
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise DatasetError(
-            f"{path}: corrupt or truncated shard ({type(e).__name__}: {e}); delete it and rerun to recompute it"
+            f"{path}: corrupt or truncated shard ({type(e).__name__}: {e}); "
+            "delete it and rerun to recompute it"
         ) from None
     if str(data["config_hash"]) != config_hash:
         raise DatasetError(f"{path}: made with config {data['config_hash']}, not {config_hash}")

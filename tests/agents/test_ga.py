@@ -43,16 +43,17 @@ def test_ga_within_10_percent_of_differential_evolution(trial: int, engine: str)
 
 
 def test_ga_is_seeded_and_leaves_global_rngs_alone() -> None:
-    np.random.seed(123)
+    np.random.seed(123)  # noqa: NPY002 (the legacy global state is what must stay untouched)
     random.seed(123)
-    before_np, before_py = np.random.get_state()[1].copy(), random.getstate()
+    before_np, before_py = np.random.get_state()[1].copy(), random.getstate()  # noqa: NPY002
     cfg = GAConfig(population=12, generations=4)
     a = tune("trial1", config=cfg, seed=5)
     b = tune("trial1", config=cfg, seed=5)
     c = tune("trial1", config=cfg, seed=6)
     assert np.array_equal(a.gains, b.gains) and a.objective == b.objective
     assert not np.array_equal(a.gains, c.gains)
-    assert np.array_equal(np.random.get_state()[1], before_np) and random.getstate() == before_py
+    assert np.array_equal(np.random.get_state()[1], before_np)  # noqa: NPY002
+    assert random.getstate() == before_py
 
 
 def test_ga_copes_with_mostly_diverging_population() -> None:

@@ -115,15 +115,15 @@ def test_corrupt_or_truncated_shard_is_named(tmp_path: Path) -> None:
     bad = tmp_path / "shards" / "shard-000001.npz"
     blob = bad.read_bytes()
     bad.write_bytes(blob[: len(blob) // 2])
-    with pytest.raises(DatasetError, match="shard-000001.npz"):
+    with pytest.raises(DatasetError, match=r"shard-000001\.npz"):
         label.run(tmp_path, c, workers=1, progress=False)
-    with pytest.raises(DatasetError, match="shard-000001.npz"):
+    with pytest.raises(DatasetError, match=r"shard-000001\.npz"):
         LabelDataset.load(tmp_path)
     # flipped bytes inside a member fail the zip CRC
     flipped = bytearray(blob)
     flipped[len(blob) // 2] ^= 0xFF
     bad.write_bytes(bytes(flipped))
-    with pytest.raises(DatasetError, match="shard-000001.npz"):
+    with pytest.raises(DatasetError, match=r"shard-000001\.npz"):
         LabelDataset.load(tmp_path)
 
 
