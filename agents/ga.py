@@ -309,3 +309,31 @@ def tune_many(
             for s, ss in zip(scenarios, seeds, strict=True)
         ]
     return _tune_vectorized(Fitness(scenarios, plant, amap, weights, cfg.population), cfg, seeds)
+
+
+class GAOracleController:
+    """The benchmark's ``ga-oracle``: at every reset it tunes constant gains for that episode's scenario
+    (it sees the scenario, which no deployable controller can), then holds them."""
+
+    def __init__(self, config: GAConfig | None = None, seed: int = 0) -> None:
+        self.config = config or GAConfig()
+        self.seed = seed
+        self.result: GAResult | None = None
+        self._action = np.zeros(3, dtype=np.float32)
+
+    def reset(self, seed: int | None = None, task: Any = None) -> None:
+        if task is None:
+            raise ValueError("GAOracleController.reset needs task= (the scenario to tune for)")
+        ss = np.random.SeedSequence([self.seed] if seed is None else [self.seed, seed])
+        self.result = tune(
+            task.scenario,
+            task.plant,
+            action_map=task.action_map,
+            weights=task.weights,
+            config=self.config,
+            seed=ss,
+        )
+        self._action = task.action_map.to_action(self.result.gains)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        return self._action.copy()

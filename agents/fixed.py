@@ -1,0 +1,31 @@
+"""A PID with constant gains: the baseline every adaptive scheme has to beat."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from agents.base import Task
+from dcmotor_env.actions import ActionMap
+
+#: A GA run (pop 50 x 50, eq. 21, unit weights) on Trial 1, paper preset: rise 8.7 ms, settling 16.7 ms.
+NOMINAL_GAINS = (2.05, 10.0, 0.009)
+
+
+class FixedController:
+    """Always the same (Kp, Ki, Kd), mapped to the env's action by the task's action map."""
+
+    def __init__(self, gains: tuple[float, float, float] = NOMINAL_GAINS) -> None:
+        g = np.asarray(gains, dtype=np.float64)
+        if g.shape != (3,) or not np.all(np.isfinite(g)) or np.any(g < 0):
+            raise ValueError(f"gains = {gains!r}: must be 3 finite numbers >= 0 (Kp, Ki, Kd)")
+        self.gains = g
+        self._action = ActionMap().to_action(g)
+
+    def reset(self, seed: int | None = None, task: Task | None = None) -> None:
+        amap = task.action_map if task is not None else ActionMap()
+        self._action = amap.to_action(self.gains)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        return self._action.copy()

@@ -1,0 +1,81 @@
+"""GA labelling throughput (issue: GA labelling). Prints figures and ratios; asserts nothing.
+
+    python -m experiments.perf_ga [--n 40]
+
+Conditions/s of pop 50 x 50 generations through the real pipeline (``experiments.label.run``, shards
+written) on 1 and 2 workers, for both engines, and in the same run pygad with a do-nothing fitness (its
+own bookkeeping). Goal: total <= 2x the do-nothing run, and 1,000 conditions in <= 2 minutes on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import numpy as np
+
+from agents.ga import GAConfig
+from experiments import label
+
+
+def pygad_do_nothing(n: int, cfg: GAConfig) -> float:
+    """Seconds per GA run of pygad alone (fitness returns zeros)."""
+    import pygad
+
+    t0 = time.perf_counter()
+    for i in range(n):
+        init = np.random.default_rng(i).uniform(-1, 1, (cfg.population, 3))
+        ga = pygad.GA(
+            num_generations=cfg.generations,
+            num_parents_mating=cfg.parents_mating,
+            fitness_func=lambda _g, sol, _i: np.zeros(len(sol)),
+            fitness_batch_size=cfg.population,
+            initial_population=init,
+            parent_selection_type="tournament",
+            K_tournament=cfg.tournament,
+            keep_elitism=cfg.elitism,
+            crossover_type="uniform",
+            crossover_probability=cfg.crossover_probability,
+            mutation_type="random",
+            mutation_probability=cfg.mutation_probability,
+            random_seed=i,
+            suppress_warnings=True,
+        )
+        ga.run()
+    return (time.perf_counter() - t0) / n
+
+
+def pipeline_rate(n: int, engine: str, workers: int) -> float:
+    cfg = label.LabelConfig(n=n, seed=123, ga=GAConfig(engine=engine), shard_size=max(1, n // (4 * workers)))
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        label.run(d, cfg, workers=workers, progress=False)
+        return n / (time.perf_counter() - t0)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, default=40, help="conditions per measurement")
+    args = ap.parse_args(argv)
+    label.compute_shard(
+        label.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2)).settings(), 0
+    )
+    base = pygad_do_nothing(20, GAConfig())
+    print("== GA labelling, population 50 x 50 generations, paper preset ==")
+    print(f"pygad with a do-nothing fitness: {base * 1e3:.1f} ms per condition ({1 / base:.1f} cond/s)")
+    print(
+        f"{'engine':>10} {'workers':>7} {'cond/s':>8} {'ms/cond/worker':>15} {'vs do-nothing':>14} {'1000 cond':>10}"
+    )
+    for engine in ("pygad", "vectorized"):
+        for workers in (1, 2):
+            rate = pipeline_rate(args.n, engine, workers)
+            per_worker = workers / rate
+            print(
+                f"{engine:>10} {workers:>7} {rate:8.1f} {per_worker * 1e3:15.1f} {per_worker / base:13.2f}x"
+                f" {1000 / rate:9.0f}s"
+            )
+
+
+if __name__ == "__main__":
+    main()
