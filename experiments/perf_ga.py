@@ -64,9 +64,8 @@ def main(argv: list[str] | None = None) -> None:
     base = pygad_do_nothing(20, GAConfig())
     print("== GA labelling, population 50 x 50 generations, paper preset ==")
     print(f"pygad with a do-nothing fitness: {base * 1e3:.1f} ms per condition ({1 / base:.1f} cond/s)")
-    print(
-        f"{'engine':>10} {'workers':>7} {'cond/s':>8} {'ms/cond/worker':>15} {'vs do-nothing':>14} {'1000 cond':>10}"
-    )
+    head = ("engine", "workers", "cond/s", "ms/cond/worker", "vs do-nothing", "1000 cond")
+    print(" ".join(f"{h:>{w}}" for h, w in zip(head, (10, 7, 8, 15, 14, 10), strict=True)))
     for engine in ("pygad", "vectorized"):
         for workers in (1, 2):
             rate = pipeline_rate(args.n, engine, workers)
