@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 
@@ -25,6 +26,17 @@ def main(argv: list[str] | None = None) -> int:
     lb.add_argument("--generations", type=int, default=50)
     lb.add_argument("--shard-size", type=int, default=25)
     lb.add_argument("--no-progress", action="store_true")
+    tr = sub.add_parser("train", help="train the LSTM (or ANN) gain predictor on a label dataset")
+    tr.add_argument("--model", required=True, choices=["lstm", "ann"])
+    tr.add_argument("--data", required=True, help="a `dcmotor label` folder")
+    tr.add_argument("--out", required=True, help="checkpoint folder")
+    tr.add_argument("--epochs", type=int, default=200)
+    tr.add_argument("--batch-size", type=int, default=32)
+    tr.add_argument("--lr", type=float, default=1e-3)
+    tr.add_argument("--patience", type=int, default=20)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
+    tr.add_argument("--no-progress", action="store_true")
     pf = sub.add_parser("perf", help="simulator speed and memory benchmark")
     pf.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
@@ -53,6 +65,24 @@ def main(argv: list[str] | None = None) -> int:
             print(f"dcmotor label: {e}", file=sys.stderr)
             return 2
         print(f"wrote {path}")
+    elif args.command == "train":
+        from experiments.dataset import DatasetError
+        from experiments.train import TrainConfig, train
+
+        try:
+            cfg = TrainConfig(
+                kind=args.model,
+                epochs=args.epochs,
+                batch_size=args.batch_size,
+                lr=args.lr,
+                patience=args.patience,
+                seed=args.seed,
+            )
+            res = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress)
+        except (DatasetError, ValueError) as e:
+            print(f"dcmotor train: {e}", file=sys.stderr)
+            return 2
+        print(json.dumps(res, indent=1))
     elif args.command == "perf":
         from experiments.perf import main as perf_main
 

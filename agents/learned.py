@@ -1,0 +1,88 @@
+"""Controllers that map the paper's PID features to gains with a trained network (LSTM or ANN).
+
+Every 0.01 s they read ``info["features"]`` (e [rad/s], integral of e [rad], de/dt [rad/s^2]; shape (3,),
+or (N, 3) from the vector env), standardise them with the training split's statistics stored in the
+checkpoint, step the network, and return the action whose gains are the network's output. The LSTM keeps
+its hidden state across decisions and ``reset`` clears it. Inference is numpy (no torch needed).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from agents import checkpoint as ck
+from agents.base import Task
+from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, numpy_model
+from dcmotor_env.actions import ActionMap
+
+FEATURE_SPEC = {
+    "names": ["error_rad_s", "integral_rad", "derivative_rad_s2"],
+    "source": "info['features']",
+    "period_s": 0.01,
+}
+SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+
+
+class LearnedGainController:
+    kind: ClassVar[str] = ""
+
+    def __init__(
+        self, weights: dict[str, np.ndarray], meta: dict[str, Any], path: Path | None = None
+    ) -> None:
+        self.meta = meta
+        self.path = path
+        self.model_config = ModelConfig.from_dict(meta["model"])
+        if self.model_config.kind != self.kind:
+            raise ck.CheckpointError(f"{path}: holds a {self.model_config.kind!r} model, not {self.kind!r}")
+        try:
+            self.net: NumpyLSTM | NumpyMLP = numpy_model(self.model_config, weights)
+        except KeyError as e:
+            raise ck.CheckpointError(f"{path}: weights do not match the model config (missing {e})") from None
+        norm = meta["normalization"]
+        self.mean = np.asarray(norm["mean"], dtype=np.float32)
+        self.std = np.asarray(norm["std"], dtype=np.float32)
+        self.action_map = ActionMap()
+        self._batch = 0
+
+    @classmethod
+    def load(
+        cls,
+        path: str | os.PathLike[str] | None = None,
+        *,
+        preset: str | None = None,
+    ) -> LearnedGainController:
+        """Load a checkpoint folder (None: the shipped one). ``preset`` refuses one made for another."""
+        d = Path(path) if path is not None else SHIPPED / cls.kind
+        expect: dict[str, Any] = {"feature_spec": FEATURE_SPEC, "model_kind": cls.kind}
+        if preset is not None:
+            expect["preset"] = preset
+        weights, meta = ck.load(d, expect=expect)
+        return cls(weights, meta, d)
+
+    @property
+    def preset(self) -> str:
+        return str(self.meta["preset"])
+
+    def reset(self, seed: int | None = None, task: Task | None = None) -> None:
+        if task is not None:
+            self.action_map = task.action_map
+        self._batch = 0
+
+    def gains(self, features: np.ndarray) -> np.ndarray:
+        """(B, 3) raw features -> (B, 3) gains, advancing the state."""
+        f = np.atleast_2d(np.asarray(features, dtype=np.float32))
+        if f.shape[1] != 3 or not np.all(np.isfinite(f)):
+            raise ValueError(f"features of shape {f.shape}: must be finite (B, 3)")
+        if f.shape[0] != self._batch:
+            self.net.reset(f.shape[0])
+            self._batch = f.shape[0]
+        return self.net.step((f - self.mean) / self.std).astype(np.float64)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        feats = np.asarray(info["features"])
+        a = self.action_map.to_action(self.gains(feats))
+        return a if feats.ndim == 2 else a[0]

@@ -1,0 +1,165 @@
+"""The paper's LSTM gain predictor and the feed-forward (ANN) baseline, in torch, plus numpy inference.
+
+LSTM (paper, Section V.I): LSTM(128) -> LSTM(64) -> Dense(3, softplus), fed the standardised PID features
+(e, integral of e, de/dt) every 0.01 s; outputs (Kp, Ki, Kd) at every step. The ANN sees the same features
+at one step: Dense(128, relu) -> Dense(64, relu) -> Dense(3, softplus). No env code here.
+
+Targets are compared per gain after dividing by a scale (the training targets' standard deviation, stored
+with the model): in raw units Kd (~0.005) would vanish beside Kp and Ki (~1-10), and Kd decides stability.
+
+``NumpyLSTM`` / ``NumpyMLP`` run the same weights without torch, one step at a time (the closed-loop
+controller), in float32; they match torch to rounding (tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import itertools
+
+KINDS = ("lstm", "ann")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    kind: str = "lstm"
+    n_features: int = 3
+    hidden: tuple[int, ...] = (128, 64)
+    n_out: int = 3
+
+    def __post_init__(self) -> None:
+        if self.kind not in KINDS:
+            raise ValueError(f"ModelConfig.kind = {self.kind!r}: must be one of {KINDS}")
+        h = tuple(int(x) for x in self.hidden)
+        if not h or any(x < 1 for x in h):
+            raise ValueError(f"ModelConfig.hidden = {self.hidden!r}: must be positive layer sizes")
+        object.__setattr__(self, "hidden", h)
+        if self.n_features < 1 or self.n_out < 1:
+            raise ValueError("ModelConfig.n_features and n_out must be >= 1")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        unknown = set(d) - {"kind", "n_features", "hidden", "n_out"}
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown key(s) {sorted(unknown)}")
+        return cls(d["kind"], int(d["n_features"]), tuple(d["hidden"]), int(d["n_out"]))
+
+
+def build_torch(cfg: ModelConfig) -> Any:
+    """The torch module for ``cfg`` (imported lazily: inference does not need torch)."""
+    import torch
+    from torch import nn
+
+    class LSTMGainNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            sizes = (cfg.n_features, *cfg.hidden)
+            self.lstm = nn.ModuleList(nn.LSTM(a, b, batch_first=True) for a, b in itertools.pairwise(sizes))
+            self.head = nn.Linear(cfg.hidden[-1], cfg.n_out)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            for layer in self.lstm:
+                x, _ = layer(x)
+            return nn.functional.softplus(self.head(x))
+
+    class MLPGainNet(nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            sizes = (cfg.n_features, *cfg.hidden)
+            layers: list[nn.Module] = []
+            for a, b in itertools.pairwise(sizes):
+                layers += [nn.Linear(a, b), nn.ReLU()]
+            self.body = nn.Sequential(*layers)
+            self.head = nn.Linear(cfg.hidden[-1], cfg.n_out)
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            return nn.functional.softplus(self.head(self.body(x)))
+
+    return LSTMGainNet() if cfg.kind == "lstm" else MLPGainNet()
+
+
+def _softplus(x: np.ndarray) -> np.ndarray:
+    # torch's softplus (beta 1, threshold 20)
+    return np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (1.0 + np.tanh(0.5 * x))  # = 1 / (1 + exp(-x)), without overflow
+
+
+class NumpyLSTM:
+    """Step-by-step inference of the stacked LSTM on a batch of B sequences (float32)."""
+
+    def __init__(self, cfg: ModelConfig, weights: dict[str, np.ndarray]) -> None:
+        self.cfg = cfg
+        self.layers = []
+        for k in range(len(cfg.hidden)):
+            w_ih = weights[f"lstm.{k}.weight_ih_l0"].astype(np.float32)
+            w_hh = weights[f"lstm.{k}.weight_hh_l0"].astype(np.float32)
+            b = (weights[f"lstm.{k}.bias_ih_l0"] + weights[f"lstm.{k}.bias_hh_l0"]).astype(np.float32)
+            self.layers.append((np.ascontiguousarray(w_ih.T), np.ascontiguousarray(w_hh.T), b))
+        self.w_out = np.ascontiguousarray(weights["head.weight"].astype(np.float32).T)
+        self.b_out = weights["head.bias"].astype(np.float32)
+        self.state: list[tuple[np.ndarray, np.ndarray]] = []
+        self.reset(1)
+
+    def reset(self, batch: int) -> None:
+        self.state = [
+            (np.zeros((batch, h), np.float32), np.zeros((batch, h), np.float32)) for h in self.cfg.hidden
+        ]
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """(B, n_features) standardised features -> (B, 3) gains; advances the hidden state."""
+        h_in = np.asarray(x, dtype=np.float32)
+        new = []
+        for (w_ih, w_hh, b), (h, c) in zip(self.layers, self.state, strict=True):
+            z = h_in @ w_ih + h @ w_hh + b
+            n = h.shape[1]
+            i, f, g, o = (
+                _sigmoid(z[:, :n]),
+                _sigmoid(z[:, n : 2 * n]),
+                np.tanh(z[:, 2 * n : 3 * n]),
+                _sigmoid(z[:, 3 * n :]),
+            )
+            c = f * c + i * g
+            h = o * np.tanh(c)
+            new.append((h, c))
+            h_in = h
+        self.state = new
+        return _softplus(h_in @ self.w_out + self.b_out)
+
+
+class NumpyMLP:
+    """Inference of the feed-forward baseline (no state)."""
+
+    def __init__(self, cfg: ModelConfig, weights: dict[str, np.ndarray]) -> None:
+        self.cfg = cfg
+        self.layers = [
+            (
+                np.ascontiguousarray(weights[f"body.{2 * k}.weight"].astype(np.float32).T),
+                weights[f"body.{2 * k}.bias"].astype(np.float32),
+            )
+            for k in range(len(cfg.hidden))
+        ]
+        self.w_out = np.ascontiguousarray(weights["head.weight"].astype(np.float32).T)
+        self.b_out = weights["head.bias"].astype(np.float32)
+
+    def reset(self, batch: int) -> None:
+        return None
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        h = np.asarray(x, dtype=np.float32)
+        for w, b in self.layers:
+            h = np.maximum(h @ w + b, 0.0)
+        return _softplus(h @ self.w_out + self.b_out)
+
+
+def numpy_model(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> NumpyLSTM | NumpyMLP:
+    return NumpyLSTM(cfg, weights) if cfg.kind == "lstm" else NumpyMLP(cfg, weights)

@@ -1,0 +1,254 @@
+"""``dcmotor train``: the LSTM (or ANN) gain predictor on a ``dcmotor label`` dataset.
+
+Recipe (paper, Section V.J): MSE, Adam (lr 1e-3), batch 32, up to 200 epochs, early stopping on the
+validation loss (patience 20). Split by condition: the dataset's seeded 80/20 split; the validation set is
+a seeded 10 % of the training conditions; the test conditions are never used for training or selection.
+Inputs are z-scored with the training split's statistics; each gain's error is divided by the training
+targets' standard deviation (otherwise Kd, ~0.005, would not count beside Kp and Ki). Seeded and
+deterministic on CPU. Tensorboard logs in OUT/tb (``train/loss``, ``val/loss``, ``val/rel_err_*``,
+``charts/closed_loop_objective`` every few epochs on validation conditions, hyperparameters as text).
+``--resume`` continues from OUT/resume.pt (our own file, loaded with ``weights_only=True``).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import dcmotor_env
+from agents import checkpoint as ck
+from agents.learned import FEATURE_SPEC
+from agents.models import ModelConfig, build_torch
+from dcmotor_env.scenario import Scenario
+from experiments.dataset import LabelDataset
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    kind: str = "lstm"
+    hidden: tuple[int, ...] = (128, 64)
+    epochs: int = 200
+    batch_size: int = 32
+    lr: float = 1e-3
+    patience: int = 20
+    seed: int = 0
+    split_seed: int = 0
+    test_fraction: float = 0.2
+    val_fraction: float = 0.1
+    eval_every: int = 10
+    n_eval: int = 8
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "patience", "eval_every"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: must be >= 1")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"TrainConfig.lr = {self.lr!r}: must be > 0")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"TrainConfig.val_fraction = {self.val_fraction!r}: must be in (0, 1)")
+
+
+def _atomic_torch_save(obj: Any, path: Path) -> None:
+    import torch
+
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _closed_loop(
+    kind: str, weights: dict[str, np.ndarray], meta: dict[str, Any], scs: list[Scenario]
+) -> float:
+    from agents.lstm import LSTMController
+    from agents.mlp import ANNController
+    from experiments.evaluate import objectives
+
+    cls = LSTMController if kind == "lstm" else ANNController
+    return float(np.median(objectives(cls(weights, meta), scs, meta["preset"])))
+
+
+def train(
+    data: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    cfg: TrainConfig,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Train and write the checkpoint into ``out``; returns the training results.
+
+    ``stop_after`` ends the run after that many epochs as an interruption would (tests of ``resume``).
+    """
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.use_deterministic_algorithms(True)
+    ds = LabelDataset.load(data)
+    split = ds.split(cfg.split_seed, cfg.test_fraction)
+    rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 1]))
+    tr_idx = rng.permutation(split.train)
+    n_val = max(1, round(cfg.val_fraction * tr_idx.size))
+    val_idx, fit_idx = np.sort(tr_idx[:n_val]), np.sort(tr_idx[n_val:])
+    x_all = split.normalize(ds.features).astype(np.float32)
+    y_all = ds.gains.astype(np.float32)
+    scale = np.maximum(y_all[split.train].std(axis=0), 1e-6).astype(np.float32)
+    mcfg = ModelConfig(kind=cfg.kind, hidden=cfg.hidden)
+    model = build_torch(mcfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    meta_base = {
+        "model": mcfg.to_dict(),
+        "model_kind": cfg.kind,
+        "normalization": {"mean": split.mean.tolist(), "std": split.std.tolist()},
+        "target_scale": scale.tolist(),
+        "feature_spec": FEATURE_SPEC,
+        "dataset": {"path": str(data), "config_hash": ds.config_hash, "split_hash": ds.split_hash(split)},
+        "split": {
+            "seed": cfg.split_seed,
+            "test_fraction": cfg.test_fraction,
+            "n_train": int(fit_idx.size),
+            "n_val": int(val_idx.size),
+            "n_test": int(split.test.size),
+        },
+        "preset": ds.preset,
+        "env_id": dcmotor_env.ENV_ID,
+        "package_version": dcmotor_env.__version__,
+        "train_config": {**asdict(cfg), "hidden": list(cfg.hidden)},
+    }
+    x = torch.from_numpy(x_all)
+    y = torch.from_numpy(y_all)
+    s = torch.from_numpy(scale)
+
+    def loss_of(idx: np.ndarray | torch.Tensor) -> torch.Tensor:
+        xb = x[idx]
+        pred = model(xb)  # (B, T, 3)
+        return (((pred - y[idx][:, None, :]) / s) ** 2).mean()
+
+    state_path = out / "resume.pt"
+    start, best, best_epoch, bad = 0, math.inf, -1, 0
+    if resume and state_path.exists():
+        st = torch.load(state_path, weights_only=True)
+        if st["train_config"] != meta_base["train_config"] or st["dataset_hash"] != ds.config_hash:
+            raise ValueError(f"{state_path}: made with other settings; use another --out or drop --resume")
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optim"])
+        gen.set_state(st["gen"])
+        torch.set_rng_state(st["torch_rng"])
+        start, best, best_epoch, bad = (
+            int(st["epoch"]) + 1,
+            float(st["best"]),
+            int(st["best_epoch"]),
+            int(st["bad"]),
+        )
+    writer = SummaryWriter(str(out / "tb"))
+    if start == 0:
+        hp = "\n".join(f"|{k}|{v}|" for k, v in meta_base["train_config"].items())
+        writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + hp)
+    val_scs = [Scenario(*ds.conditions[i], 1.5) for i in val_idx[: cfg.n_eval]]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs, initial=start, unit="epoch", desc=f"train {cfg.kind}")
+    t0 = time.perf_counter()
+    fit_t = torch.from_numpy(fit_idx)
+    val_t = torch.from_numpy(val_idx)
+    epoch = start - 1
+    for epoch in range(start, cfg.epochs):
+        model.train()
+        perm = fit_t[torch.randperm(fit_t.numel(), generator=gen)]
+        tot = 0.0
+        for b in range(0, perm.numel(), cfg.batch_size):
+            idx = perm[b : b + cfg.batch_size]
+            opt.zero_grad()
+            loss = loss_of(idx)
+            loss.backward()
+            opt.step()
+            tot += loss.item() * idx.numel()
+        model.eval()
+        with torch.no_grad():
+            vloss = float(loss_of(val_t))
+            pred = model(x[val_t])[:, -1, :].numpy()
+        rel = np.median(np.abs(pred - y_all[val_idx]) / np.maximum(np.abs(y_all[val_idx]), 1e-6), axis=0)
+        writer.add_scalar("train/loss", tot / fit_idx.size, epoch)
+        writer.add_scalar("val/loss", vloss, epoch)
+        for k, name in enumerate(("kp", "ki", "kd")):
+            writer.add_scalar(f"val/rel_err_{name}", float(rel[k]), epoch)
+        if vloss < best:
+            best, best_epoch, bad = vloss, epoch, 0
+            weights = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+            ck.save(out, weights, {**meta_base, "results": {"best_epoch": epoch, "val_loss": vloss}})
+        else:
+            bad += 1
+        if (epoch + 1) % cfg.eval_every == 0 and val_scs:
+            w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+            j = _closed_loop(cfg.kind, w_now, meta_base, val_scs)
+            writer.add_scalar("charts/closed_loop_objective", j, epoch)
+        _atomic_torch_save(
+            {
+                "model": model.state_dict(),
+                "optim": opt.state_dict(),
+                "gen": gen.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "epoch": epoch,
+                "best": best,
+                "best_epoch": best_epoch,
+                "bad": bad,
+                "train_config": meta_base["train_config"],
+                "dataset_hash": ds.config_hash,
+            },
+            state_path,
+        )
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(train=f"{tot / fit_idx.size:.4f}", val=f"{vloss:.4f}", best=best_epoch)
+        if bad >= cfg.patience:
+            break
+        if stop_after is not None and epoch + 1 >= stop_after:
+            if bar is not None:
+                bar.close()
+            writer.close()
+            return {"interrupted_after_epoch": epoch}
+    if bar is not None:
+        bar.close()
+    writer.close()
+    # test-set figures of the selected (best validation) weights
+    weights, meta = ck.load(out)
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+    model.eval()
+    te = torch.from_numpy(split.test)
+    with torch.no_grad():
+        tloss = float(loss_of(te))
+        tpred = model(x[te])[:, -1, :].numpy()
+    trel = np.median(np.abs(tpred - y_all[split.test]) / np.maximum(np.abs(y_all[split.test]), 1e-6), axis=0)
+    results = {
+        **meta["results"],
+        "epochs_run": epoch + 1,
+        "stopped_early": epoch + 1 < cfg.epochs,
+        "test_loss": tloss,
+        "test_median_rel_err": dict(zip(("kp", "ki", "kd"), map(float, trel), strict=True)),
+        "train_seconds": time.perf_counter() - t0,
+    }
+    meta.pop("weights_sha256", None)
+    meta.pop("format", None)
+    ck.save(out, weights, {**meta, "results": results})
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    return results
