@@ -6,6 +6,7 @@ from agents.learned import LearnedGainController
 
 
 class ANNController(LearnedGainController):
-    """``ANNController.load(path=None)``: the shipped checkpoint, or a ``dcmotor train --model ann`` folder."""
+    """``ANNController.load(path=None)``: the shipped checkpoint, or a ``dcmotor train --model ann``
+    folder."""
 
     kind = "ann"

@@ -13,11 +13,11 @@ controller), in float32; they match torch to rounding (tests).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import itertools
 
 KINDS = ("lstm", "ann")
 

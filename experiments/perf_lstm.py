@@ -57,7 +57,8 @@ def main() -> None:
     print(f"torch nn.LSTM step (batch 1):      {t_torch * 1e6:7.1f} us")
     print(f"numpy LSTM step:                   {t_np * 1e6:7.1f} us")
     print(
-        f"LSTMController.act (full decision): {t_ctrl * 1e6:7.1f} us   ratio {t_ctrl / t_torch:.2f} (goal <= 0.75)"
+        f"LSTMController.act (full decision): {t_ctrl * 1e6:7.1f} us; ratio to the torch step"
+        f" {t_ctrl / t_torch:.2f} (goal <= 0.75)"
     )
     venv_feats = np.random.default_rng(1).normal(size=(1024, 3))
     t_b = per_call(lambda: ctrl.act(None, {"features": venv_feats}), 200)  # type: ignore[arg-type]
