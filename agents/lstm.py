@@ -6,6 +6,7 @@ from agents.learned import LearnedGainController
 
 
 class LSTMController(LearnedGainController):
-    """``LSTMController.load(path=None)``: the shipped checkpoint, or a ``dcmotor train --model lstm`` folder."""
+    """``LSTMController.load(path=None)``: the shipped checkpoint, or a ``dcmotor train --model lstm``
+    folder."""
 
     kind = "lstm"
