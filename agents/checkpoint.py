@@ -10,11 +10,12 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dcmotor_env._io import atomic_write_bytes
 
 FORMAT = "dcmotor-pid-checkpoint/1"
 WEIGHTS = "model.safetensors"
@@ -25,20 +26,6 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: missing, corrupt, or made for something else."""
 
 
-def _atomic_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def save(directory: str | os.PathLike[str], weights: dict[str, np.ndarray], meta: dict[str, Any]) -> Path:
     """Write a checkpoint folder. ``meta`` must be JSON-serialisable; the weights' sha256 is added."""
     from safetensors.numpy import save as st_save
@@ -46,9 +33,9 @@ def save(directory: str | os.PathLike[str], weights: dict[str, np.ndarray], meta
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     blob = st_save({k: np.ascontiguousarray(v) for k, v in weights.items()})
-    _atomic_bytes(d / WEIGHTS, blob)
+    atomic_write_bytes(d / WEIGHTS, blob)
     body = {"format": FORMAT, **meta, "weights_sha256": hashlib.sha256(blob).hexdigest()}
-    _atomic_bytes(d / META, (json.dumps(body, indent=1, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(d / META, (json.dumps(body, indent=1, sort_keys=True) + "\n").encode())
     return d
 
 

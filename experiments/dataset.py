@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from dcmotor_env._io import atomic_write_text
 from experiments.label import (
     FEATURE_NAMES,
     METRIC_NAMES,
@@ -24,7 +25,6 @@ from experiments.label import (
     read_shard,
     shard_path,
 )
-from experiments.records import atomic_write_text
 
 
 @dataclass(frozen=True)

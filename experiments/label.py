@@ -23,7 +23,6 @@ import io
 import json
 import math
 import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -34,11 +33,11 @@ import numpy as np
 
 import dcmotor_env
 from agents.ga import GAConfig, tune_many
+from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import check_weights
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.scenario import Scenario
-from experiments.records import atomic_write_text
 
 FORMAT_VERSION = 1
 METRIC_NAMES = (
@@ -198,18 +197,7 @@ def shard_path(out: Path, k: int) -> Path:
 
 
 def write_shard(path: Path, arrays: dict[str, np.ndarray], config_hash: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, config_hash=np.array(config_hash), **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: np.savez(f, config_hash=np.array(config_hash), **arrays))
 
 
 def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndarray]:

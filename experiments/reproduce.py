@@ -12,7 +12,8 @@ from pathlib import Path
 from typing import Any
 
 from dcmotor_env import Scenario, SimResult, simulate
-from experiments.records import atomic_write_text, record, write_records
+from dcmotor_env._io import atomic_write, atomic_write_text
+from experiments.records import record, write_records
 
 #: A short GA (pop 50 x 50 generations, eq. 21 with unit weights) on Trial 1 in the paper preset found about
 #: these gains (physics-notes.md): rise 8.7 ms, settling 16.7 ms, no overshoot. Used for every trial.
@@ -77,10 +78,8 @@ def figure(path: Path, name: str, r: SimResult) -> None:
     a2.set_ylabel("voltage (V)")
     a2.set_xlabel("time (s)")
     fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=90)
+    atomic_write(path, lambda f: fig.savefig(f, dpi=90, format="png"))
     plt.close(fig)
-    tmp.replace(path)
 
 
 def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:

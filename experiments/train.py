@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -27,6 +26,7 @@ import dcmotor_env
 from agents import checkpoint as ck
 from agents.learned import FEATURE_SPEC
 from agents.models import ModelConfig, build_torch
+from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.scenario import Scenario
 from experiments.dataset import LabelDataset
 
@@ -59,15 +59,7 @@ class TrainConfig:
 def _atomic_torch_save(obj: Any, path: Path) -> None:
     import torch
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def _closed_loop(
@@ -250,5 +242,5 @@ def train(
     meta.pop("weights_sha256", None)
     meta.pop("format", None)
     ck.save(out, weights, {**meta, "results": results})
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results
