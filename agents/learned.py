@@ -18,12 +18,35 @@ from agents import checkpoint as ck
 from agents.base import Task
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, numpy_model
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import RAD_S_PER_RPM, GainBounds
 
-FEATURE_SPEC = {
-    "names": ["error_rad_s", "integral_rad", "derivative_rad_s2"],
-    "source": "info['features']",
-    "period_s": 0.01,
+#: Inputs a checkpoint may be trained on. "paper": the paper's three PID features. "extended": those plus
+#: the set-point and the speed (rad/s), which say which operating condition the gains are for.
+FEATURE_SPECS: dict[str, dict[str, Any]] = {
+    "paper": {
+        "names": ["error_rad_s", "integral_rad", "derivative_rad_s2"],
+        "source": "info['features']",
+        "period_s": 0.01,
+    },
+    "extended": {
+        "names": ["error_rad_s", "integral_rad", "derivative_rad_s2", "setpoint_rad_s", "speed_rad_s"],
+        "source": "info['features'], info['setpoint_rpm'], info['omega_rpm']",
+        "period_s": 0.01,
+    },
 }
+FEATURE_SPEC = FEATURE_SPECS["paper"]
+
+
+def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:
+    """(B, n) raw inputs of feature spec ``spec`` from an env info dict (single or vector env)."""
+    f = np.atleast_2d(np.asarray(info["features"], dtype=np.float64))
+    if spec == "paper":
+        return f
+    sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64)) * RAD_S_PER_RPM
+    w = np.atleast_1d(np.asarray(info["omega_rpm"], dtype=np.float64)) * RAD_S_PER_RPM
+    return np.column_stack([f, sp, w])
+
+
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 
 
@@ -42,9 +65,23 @@ class LearnedGainController:
             self.net: NumpyLSTM | NumpyMLP = numpy_model(self.model_config, weights)
         except KeyError as e:
             raise ck.CheckpointError(f"{path}: weights do not match the model config (missing {e})") from None
+        specs = [k for k, v in FEATURE_SPECS.items() if v == meta.get("feature_spec")]
+        if not specs:
+            raise ck.CheckpointError(f"{path}: unknown feature spec {meta.get('feature_spec')!r}")
+        self.spec = specs[0]
+        if len(FEATURE_SPECS[self.spec]["names"]) != self.model_config.n_features:
+            raise ck.CheckpointError(f"{path}: feature spec and model input size disagree")
         norm = meta["normalization"]
         self.mean = np.asarray(norm["mean"], dtype=np.float32)
         self.std = np.asarray(norm["std"], dtype=np.float32)
+        # the action coordinates an "action" head was trained in (they map to gains)
+        ts = meta.get("target_space", {})
+        am = ts.get("action_map")
+        self.target_map = (
+            ActionMap(GainBounds(tuple(am["low"]), tuple(am["high"])), am["kind"], tuple(am["decades"]))
+            if am
+            else ActionMap()
+        )
         self.action_map = ActionMap()
         self._batch = 0
 
@@ -57,7 +94,7 @@ class LearnedGainController:
     ) -> LearnedGainController:
         """Load a checkpoint folder (None: the shipped one). ``preset`` refuses one made for another."""
         d = Path(path) if path is not None else SHIPPED / cls.kind
-        expect: dict[str, Any] = {"feature_spec": FEATURE_SPEC, "model_kind": cls.kind}
+        expect: dict[str, Any] = {"model_kind": cls.kind}
         if preset is not None:
             expect["preset"] = preset
         weights, meta = ck.load(d, expect=expect)
@@ -73,16 +110,17 @@ class LearnedGainController:
         self._batch = 0
 
     def gains(self, features: np.ndarray) -> np.ndarray:
-        """(B, 3) raw features -> (B, 3) gains, advancing the state."""
+        """(B, n_features) raw inputs -> (B, 3) gains, advancing the state."""
         f = np.atleast_2d(np.asarray(features, dtype=np.float32))
-        if f.shape[1] != 3 or not np.all(np.isfinite(f)):
-            raise ValueError(f"features of shape {f.shape}: must be finite (B, 3)")
+        n = self.model_config.n_features
+        if f.shape[1] != n or not np.all(np.isfinite(f)):
+            raise ValueError(f"features of shape {f.shape}: must be finite (B, {n})")
         if f.shape[0] != self._batch:
             self.net.reset(f.shape[0])
             self._batch = f.shape[0]
-        return self.net.step((f - self.mean) / self.std).astype(np.float64)
+        out = self.net.step((f - self.mean) / self.std).astype(np.float64)
+        return out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        feats = np.asarray(info["features"])
-        a = self.action_map.to_action(self.gains(feats))
-        return a if feats.ndim == 2 else a[0]
+        a = self.action_map.to_action(self.gains(feature_rows(info, self.spec)))
+        return a if np.asarray(info["features"]).ndim == 2 else a[0]

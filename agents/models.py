@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 KINDS = ("lstm", "ann")
+HEADS = ("softplus", "action")
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,8 @@ class ModelConfig:
     n_features: int = 3
     hidden: tuple[int, ...] = (128, 64)
     n_out: int = 3
+    #: "softplus": positive gains (the paper's head); "action": tanh, the env's action coordinates in [-1, 1]
+    head: str = "softplus"
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -38,6 +41,8 @@ class ModelConfig:
         object.__setattr__(self, "hidden", h)
         if self.n_features < 1 or self.n_out < 1:
             raise ValueError("ModelConfig.n_features and n_out must be >= 1")
+        if self.head not in HEADS:
+            raise ValueError(f"ModelConfig.head = {self.head!r}: must be one of {HEADS}")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -46,16 +51,20 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        unknown = set(d) - {"kind", "n_features", "hidden", "n_out"}
+        unknown = set(d) - {"kind", "n_features", "hidden", "n_out", "head"}
         if unknown:
             raise ValueError(f"ModelConfig: unknown key(s) {sorted(unknown)}")
-        return cls(d["kind"], int(d["n_features"]), tuple(d["hidden"]), int(d["n_out"]))
+        return cls(
+            d["kind"], int(d["n_features"]), tuple(d["hidden"]), int(d["n_out"]), d.get("head", "softplus")
+        )
 
 
 def build_torch(cfg: ModelConfig) -> Any:
     """The torch module for ``cfg`` (imported lazily: inference does not need torch)."""
     import torch
     from torch import nn
+
+    out = nn.functional.softplus if cfg.head == "softplus" else torch.tanh
 
     class LSTMGainNet(nn.Module):
         def __init__(self) -> None:
@@ -67,7 +76,7 @@ def build_torch(cfg: ModelConfig) -> Any:
         def forward(self, x: torch.Tensor) -> torch.Tensor:
             for layer in self.lstm:
                 x, _ = layer(x)
-            return nn.functional.softplus(self.head(x))
+            return out(self.head(x))
 
     class MLPGainNet(nn.Module):
         def __init__(self) -> None:
@@ -80,7 +89,7 @@ def build_torch(cfg: ModelConfig) -> Any:
             self.head = nn.Linear(cfg.hidden[-1], cfg.n_out)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return nn.functional.softplus(self.head(self.body(x)))
+            return out(self.head(self.body(x)))
 
     return LSTMGainNet() if cfg.kind == "lstm" else MLPGainNet()
 
@@ -88,6 +97,10 @@ def build_torch(cfg: ModelConfig) -> Any:
 def _softplus(x: np.ndarray) -> np.ndarray:
     # torch's softplus (beta 1, threshold 20)
     return np.where(x > 20.0, x, np.log1p(np.exp(np.minimum(x, 20.0))))
+
+
+def _head(cfg: ModelConfig, z: np.ndarray) -> np.ndarray:
+    return _softplus(z) if cfg.head == "softplus" else np.tanh(z)
 
 
 def _sigmoid(x: np.ndarray) -> np.ndarray:
@@ -133,7 +146,7 @@ class NumpyLSTM:
             new.append((h, c))
             h_in = h
         self.state = new
-        return _softplus(h_in @ self.w_out + self.b_out)
+        return _head(self.cfg, h_in @ self.w_out + self.b_out)
 
 
 class NumpyMLP:
@@ -158,7 +171,7 @@ class NumpyMLP:
         h = np.asarray(x, dtype=np.float32)
         for w, b in self.layers:
             h = np.maximum(h @ w + b, 0.0)
-        return _softplus(h @ self.w_out + self.b_out)
+        return _head(self.cfg, h @ self.w_out + self.b_out)
 
 
 def numpy_model(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> NumpyLSTM | NumpyMLP:

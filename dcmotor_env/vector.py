@@ -3,7 +3,9 @@
 ``gym.make_vec("DCMotorPID-v0", num_envs=N, vectorization_mode="vector_entry_point", **env_kwargs)``.
 Semantics match ``gym.vector.SyncVectorEnv`` over N single envs: seeds ``seed + i``, next-step autoreset
 (the step after an episode ends returns the reset observation with reward 0), infos as dicts of arrays with
-``_key`` masks.
+``_key`` masks. ``reset(options={"scenarios": [s_0, ..., s_{N-1}]})`` gives each env its own scenario
+(a ``Scenario`` or its dict form); other options apply to every env, as with ``SyncVectorEnv``. Autoresets
+draw from each env's own generator (or the ``scenario`` argument).
 """
 
 from __future__ import annotations
@@ -76,8 +78,13 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
     def scenarios(self) -> list[Scenario | None]:
         return list(self._scenarios)
 
-    def _reset_envs(self, ids: np.ndarray, options: Mapping[str, Any] | None) -> None:
-        scens = [self.config.pick_scenario(options, self._rngs[i]) for i in ids]
+    def _reset_envs(
+        self, ids: np.ndarray, options: Mapping[str, Any] | None, per_env: Sequence[Any] | None = None
+    ) -> None:
+        if per_env is not None:
+            scens = [self.config.pick_scenario(per_env[i], self._rngs[i]) for i in ids]
+        else:
+            scens = [self.config.pick_scenario(options, self._rngs[i]) for i in ids]
         for i, s in zip(ids, scens, strict=True):
             self._scenarios[i] = s
         self._mb.reset(scens, ids)
@@ -109,7 +116,14 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         for i in ids:
             if seeds[i] is not None or mask is None:
                 self._rngs[i] = seeding.np_random(seeds[i])[0]
-        self._reset_envs(ids, opts or None)
+        per_env = opts.pop("scenarios", None)
+        if per_env is not None:
+            if opts:
+                raise ValueError(f"options: 'scenarios' cannot be combined with {sorted(opts)}")
+            if len(per_env) != n:
+                raise ValueError(f"options['scenarios'] has {len(per_env)} entries: must be num_envs = {n}")
+            per_env = [s.to_dict() if isinstance(s, Scenario) else s for s in per_env]
+        self._reset_envs(ids, opts or None, per_env)
         return observe(self._mb), self._infos(np.zeros(n, dtype=bool))
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:

@@ -35,6 +35,14 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--lr", type=float, default=1e-3)
     tr.add_argument("--patience", type=int, default=20)
     tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument(
+        "--recipe",
+        default="paper",
+        choices=["paper", "extended"],
+        help="paper: 3 PID features, softplus gains; extended: + set-point and speed, log-space loss",
+    )
+    tr.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after supervised training")
+    tr.add_argument("--dagger-epochs", type=int, default=25)
     tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tr.add_argument("--no-progress", action="store_true")
     pf = sub.add_parser("perf", help="simulator speed and memory benchmark")
@@ -72,11 +80,14 @@ def main(argv: list[str] | None = None) -> int:
         try:
             cfg = TrainConfig(
                 kind=args.model,
+                recipe=args.recipe,
                 epochs=args.epochs,
                 batch_size=args.batch_size,
                 lr=args.lr,
                 patience=args.patience,
                 seed=args.seed,
+                dagger_rounds=args.dagger_rounds,
+                dagger_epochs=args.dagger_epochs,
             )
             res = train(args.data, args.out, cfg, resume=args.resume, progress=not args.no_progress)
         except (DatasetError, ValueError) as e:

@@ -24,16 +24,26 @@ import numpy as np
 
 import dcmotor_env
 from agents import checkpoint as ck
-from agents.learned import FEATURE_SPEC
+from agents.learned import FEATURE_SPECS
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import RAD_S_PER_RPM
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.scenario import Scenario
 from experiments.dataset import LabelDataset
 
 
+RECIPES = ("paper", "extended")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
+    """``recipe="paper"``: the three PID features, softplus gains, MSE on gains over their training std.
+    ``recipe="extended"`` (ours): plus set-point and speed as inputs, and the output and the MSE in the
+    env's log-spaced action coordinates (a relative error on each gain, so Kd counts as much as Kp)."""
+
     kind: str = "lstm"
+    recipe: str = "paper"
     hidden: tuple[int, ...] = (128, 64)
     epochs: int = 200
     batch_size: int = 32
@@ -45,6 +55,10 @@ class TrainConfig:
     val_fraction: float = 0.1
     eval_every: int = 10
     n_eval: int = 8
+    #: DAgger-style rounds after the supervised phase: roll the current model out on the training
+    #: conditions, add the states it visits (labelled with the condition's GA gains), train on.
+    dagger_rounds: int = 0
+    dagger_epochs: int = 25
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "patience", "eval_every"):
@@ -52,6 +66,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: must be >= 1")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr = {self.lr!r}: must be > 0")
+        if self.recipe not in RECIPES:
+            raise ValueError(f"TrainConfig.recipe = {self.recipe!r}: must be one of {RECIPES}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction = {self.val_fraction!r}: must be in (0, 1)")
 
@@ -60,6 +76,30 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
     import torch
 
     atomic_write(path, lambda f: torch.save(obj, f))
+
+
+def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarray, np.ndarray]:
+    """Closed-loop runs of ``ctrl`` on all ``scenarios`` at once (vector env): the raw inputs it saw at each
+    decision (N, T, n) and each run's objective. After a divergence the last inputs are repeated."""
+    from agents.learned import feature_rows
+    from dcmotor_env.vector import DCMotorPIDVectorEnv
+
+    n, t_steps = len(scenarios), scenarios[0].n_steps
+    venv = DCMotorPIDVectorEnv(num_envs=n, preset=preset)
+    obs, info = venv.reset(seed=0, options={"scenarios": scenarios})
+    ctrl.reset()
+    feats = np.empty((n, t_steps, ctrl.model_config.n_features))
+    live = np.ones(n, dtype=bool)
+    obj = np.zeros(n)
+    for t in range(t_steps):
+        f = feature_rows(info, ctrl.spec)
+        feats[:, t] = np.where(live[:, None], f, feats[:, t - 1] if t else f)
+        obs, _, te, tr, info = venv.step(ctrl.act(obs, info))
+        ended = (te | tr) & live
+        if ended.any():
+            obj[ended] = info["objective"][ended]
+            live &= ~ended
+    return feats, obj
 
 
 def _closed_loop(
@@ -71,6 +111,76 @@ def _closed_loop(
 
     cls = LSTMController if kind == "lstm" else ANNController
     return float(np.median(objectives(cls(weights, meta), scs, meta["preset"])))
+
+
+def _controller(kind: str, weights: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
+    from agents.lstm import LSTMController
+    from agents.mlp import ANNController
+
+    return (LSTMController if kind == "lstm" else ANNController)(weights, meta)
+
+
+def _dagger(
+    cfg: TrainConfig,
+    out: Path,
+    ds: LabelDataset,
+    fit_idx: np.ndarray,
+    val_idx: np.ndarray,
+    mean: np.ndarray,
+    std: np.ndarray,
+    x: Any,
+    y: Any,
+    s: Any,
+    model: Any,
+    opt: Any,
+    gen: Any,
+    loss_of: Any,
+    writer_dir: Path,
+) -> None:
+    """DAgger rounds; model selection by the closed-loop median objective on the validation conditions."""
+    import torch
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(writer_dir))
+    weights, meta = ck.load(out)
+    preset = meta["preset"]
+    fit_scs = [Scenario(*ds.conditions[i], 1.5) for i in fit_idx]
+    val_scs = [Scenario(*ds.conditions[i], 1.5) for i in val_idx]
+    _, j_val = rollout(_controller(cfg.kind, weights, meta), val_scs, preset)
+    best_j, best_round = float(np.median(j_val)), 0
+    writer.add_scalar("dagger/val_closed_loop_objective", best_j, 0)
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+    xs, ys = [x[torch.from_numpy(fit_idx)]], [y[torch.from_numpy(fit_idx)]]
+    for r in range(1, cfg.dagger_rounds + 1):
+        w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+        raw, _ = rollout(_controller(cfg.kind, w_now, meta), fit_scs, preset)
+        xs.append(torch.from_numpy(((raw - mean) / std).astype(np.float32)))
+        ys.append(y[torch.from_numpy(fit_idx)])
+        xa, ya = torch.cat(xs), torch.cat(ys)
+        for _ in range(cfg.dagger_epochs):
+            model.train()
+            perm = torch.randperm(xa.shape[0], generator=gen)
+            for b in range(0, perm.numel(), cfg.batch_size):
+                idx = perm[b : b + cfg.batch_size]
+                opt.zero_grad()
+                pred = model(xa[idx])
+                loss = (((pred - ya[idx][:, None, :]) / s) ** 2).mean()
+                loss.backward()
+                opt.step()
+        model.eval()
+        w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+        _, j_val = rollout(_controller(cfg.kind, w_now, meta), val_scs, preset)
+        j = float(np.median(j_val))
+        writer.add_scalar("dagger/val_closed_loop_objective", j, r)
+        if j < best_j:
+            best_j, best_round = j, r
+            res = {**meta["results"], "dagger_round": r, "val_closed_loop_objective": j}
+            body = {k: v for k, v in meta.items() if k not in ("weights_sha256", "format")}
+            ck.save(out, w_now, {**body, "results": res})
+    writer.close()
+    atomic_write_text(
+        out / "dagger.json", json.dumps({"best_round": best_round, "val_objective": best_j}) + "\n"
+    )
 
 
 def train(
@@ -99,19 +209,41 @@ def train(
     tr_idx = rng.permutation(split.train)
     n_val = max(1, round(cfg.val_fraction * tr_idx.size))
     val_idx, fit_idx = np.sort(tr_idx[:n_val]), np.sort(tr_idx[n_val:])
-    x_all = split.normalize(ds.features).astype(np.float32)
-    y_all = ds.gains.astype(np.float32)
-    scale = np.maximum(y_all[split.train].std(axis=0), 1e-6).astype(np.float32)
-    mcfg = ModelConfig(kind=cfg.kind, hidden=cfg.hidden)
+    raw = ds.features
+    if cfg.recipe == "extended":  # set-point (constant) and speed = set-point - error
+        sp = np.broadcast_to(ds.conditions[:, 1, None, None] * RAD_S_PER_RPM, raw[..., :1].shape)
+        raw = np.concatenate([raw, sp, sp - raw[..., :1]], axis=-1)
+    flat = raw[split.train].reshape(-1, raw.shape[-1])
+    mean, std = flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-12)
+    x_all = ((raw - mean) / std).astype(np.float32)
+    amap = ActionMap()
+    if cfg.recipe == "paper":
+        y_all = ds.gains.astype(np.float32)
+        scale = np.maximum(y_all[split.train].std(axis=0), 1e-6).astype(np.float32)
+        target_space: dict[str, Any] = {"head": "softplus", "units": "gains", "loss_scale": scale.tolist()}
+    else:
+        y_all = amap.to_action(ds.gains).astype(np.float32)
+        scale = np.ones(3, dtype=np.float32)
+        target_space = {
+            "head": "action",
+            "action_map": {
+                "low": list(amap.bounds.low),
+                "high": list(amap.bounds.high),
+                "kind": amap.kind,
+                "decades": list(amap.decades),
+            },
+        }
+    head = "softplus" if cfg.recipe == "paper" else "action"
+    mcfg = ModelConfig(kind=cfg.kind, n_features=raw.shape[-1], hidden=cfg.hidden, head=head)
     model = build_torch(mcfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)
     meta_base = {
         "model": mcfg.to_dict(),
         "model_kind": cfg.kind,
-        "normalization": {"mean": split.mean.tolist(), "std": split.std.tolist()},
-        "target_scale": scale.tolist(),
-        "feature_spec": FEATURE_SPEC,
+        "normalization": {"mean": mean.tolist(), "std": std.tolist()},
+        "target_space": target_space,
+        "feature_spec": FEATURE_SPECS[cfg.recipe],
         "dataset": {"path": str(data), "config_hash": ds.config_hash, "split_hash": ds.split_hash(split)},
         "split": {
             "seed": cfg.split_seed,
@@ -125,6 +257,13 @@ def train(
         "package_version": dcmotor_env.__version__,
         "train_config": {**asdict(cfg), "hidden": list(cfg.hidden)},
     }
+
+    def rel_gain_error(pred: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """Median relative error of each predicted gain (in gains, whatever the head)."""
+        g = pred if cfg.recipe == "paper" else amap.to_gains(pred)
+        true = ds.gains[idx]
+        return np.median(np.abs(g - true) / np.maximum(np.abs(true), 1e-6), axis=0)
+
     x = torch.from_numpy(x_all)
     y = torch.from_numpy(y_all)
     s = torch.from_numpy(scale)
@@ -179,7 +318,7 @@ def train(
         with torch.no_grad():
             vloss = float(loss_of(val_t))
             pred = model(x[val_t])[:, -1, :].numpy()
-        rel = np.median(np.abs(pred - y_all[val_idx]) / np.maximum(np.abs(y_all[val_idx]), 1e-6), axis=0)
+        rel = rel_gain_error(pred, val_idx)
         writer.add_scalar("train/loss", tot / fit_idx.size, epoch)
         writer.add_scalar("val/loss", vloss, epoch)
         for k, name in enumerate(("kp", "ki", "kd")):
@@ -222,7 +361,25 @@ def train(
     if bar is not None:
         bar.close()
     writer.close()
-    # test-set figures of the selected (best validation) weights
+    if cfg.dagger_rounds and not (out / "dagger.json").exists():
+        _dagger(
+            cfg,
+            out,
+            ds,
+            fit_idx,
+            val_idx,
+            mean,
+            std,
+            x,
+            y,
+            s,
+            model,
+            opt,
+            gen,
+            loss_of,
+            writer_dir=out / "tb",
+        )
+    # test-set figures of the selected weights
     weights, meta = ck.load(out)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
     model.eval()
@@ -230,7 +387,7 @@ def train(
     with torch.no_grad():
         tloss = float(loss_of(te))
         tpred = model(x[te])[:, -1, :].numpy()
-    trel = np.median(np.abs(tpred - y_all[split.test]) / np.maximum(np.abs(y_all[split.test]), 1e-6), axis=0)
+    trel = rel_gain_error(tpred, split.test)
     results = {
         **meta["results"],
         "epochs_run": epoch + 1,

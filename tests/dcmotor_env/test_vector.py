@@ -42,3 +42,15 @@ def test_vector_env_contract() -> None:
     obs, _info = venv.reset(seed=0, options={"scenario": "trial3", "seed": 1})
     assert obs.shape == (3, 5) and venv.observation_space.contains(obs)
     assert all(s == dcmotor_env.Scenario.trial(3, seed=1) for s in venv.unwrapped.scenarios)
+
+
+def test_per_env_scenarios_option() -> None:
+    scs = [dcmotor_env.Scenario.trial(1), dcmotor_env.Scenario.trial(2), dcmotor_env.Scenario(700, 100, 0.1, 1.5)]
+    venv = gym.make_vec("DCMotorPID-v0", num_envs=3, vectorization_mode="vector_entry_point")
+    _, info = venv.reset(seed=0, options={"scenarios": [scs[0], scs[1].to_dict(), scs[2]]})
+    assert venv.unwrapped.scenarios == scs
+    np.testing.assert_allclose(info["setpoint_rpm"], [1500.0, 2000.0, 100.0])
+    with pytest.raises(ValueError, match="num_envs"):
+        venv.reset(options={"scenarios": scs[:2]})
+    with pytest.raises(ValueError, match="combined"):
+        venv.reset(options={"scenarios": scs, "duration_s": 1.0})

@@ -103,3 +103,15 @@ def test_controllers_from_trained_checkpoints(data: Path, tmp_path: Path) -> Non
         obs1, _, te, tr, info1 = env.step(a1)
         if te or tr:  # an untrained net may diverge the motor; the vector env then autoresets
             break
+
+
+def test_extended_recipe_and_dagger_round(data: Path, tmp_path: Path) -> None:
+    cfg = TrainConfig(recipe="extended", dagger_rounds=1, dagger_epochs=1, **SMALL)
+    res = train(data, tmp_path / "ext", cfg, progress=False)
+    ctrl = LSTMController.load(tmp_path / "ext")
+    assert ctrl.spec == "extended" and ctrl.model_config.head == "action"
+    assert np.isfinite(res["test_loss"]) and (tmp_path / "ext" / "dagger.json").exists()
+    sc = label.condition(2, 4)[0]
+    info = run_episode(ctrl, sc)
+    lo, hi = np.array([0, 0, 0]), np.array([10, 10, 10])
+    assert np.all((info["gains"] >= lo) & (info["gains"] <= hi))
