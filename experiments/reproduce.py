@@ -1,7 +1,7 @@
 """``dcmotor reproduce``: the paper's three trials, our Table 1 beside the paper's, figures, a report.
 
-For now (core simulator only) the controller is one documented fixed gain set; the GA oracle, the LSTM, the
-ANN and the RL baselines join as their issues land.
+Controllers: the documented fixed gains, the GA oracle (tuned on each trial), and the shipped LSTM and ANN
+checkpoints; the RL baselines and the full benchmark harness join as their issues land.
 """
 
 from __future__ import annotations
@@ -11,7 +11,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from dcmotor_env import Scenario, SimResult, simulate
+import numpy as np
+
+from dcmotor_env import Scenario
 from dcmotor_env._io import atomic_write, atomic_write_text
 from experiments.records import record, write_records
 
@@ -62,60 +64,97 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
     return "\n".join(rows)
 
 
-def figure(path: Path, name: str, r: SimResult) -> None:
+CONTROLLERS = ("fixed", "ga-oracle", "lstm", "ann")
+
+
+def make_controller(name: str, preset: str) -> Any:
+    from agents.fixed import FixedController
+    from agents.ga import GAOracleController
+    from agents.lstm import LSTMController
+    from agents.mlp import ANNController
+
+    if name == "fixed":
+        return FixedController(FIXED_GAINS)
+    if name == "ga-oracle":
+        return GAOracleController()
+    if name == "lstm":
+        return LSTMController.load(preset=preset)
+    if name == "ann":
+        return ANNController.load(preset=preset)
+    raise ValueError(f"controller {name!r}: must be one of {CONTROLLERS}")
+
+
+def figure(path: Path, title: str, traces: dict[str, dict[str, Any]]) -> None:
+    """Speed and set-point, voltage and gains over time for every controller (the paper's Figs 5-10)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
-    a1.plot(r.t_s, r.omega_rpm, label="speed")
-    a1.plot(r.t_s, r.setpoint_rpm, "--", label="set-point")
-    a1.set_ylabel("speed (rpm)")
-    a1.legend(loc="lower right")
-    a1.set_title(f"{name}: fixed PID {FIXED_GAINS}")
-    a2.plot(r.t_s, r.voltage_v, color="tab:red")
-    a2.set_ylabel("voltage (V)")
-    a2.set_xlabel("time (s)")
+    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
+    for k, (name, tr) in enumerate(traces.items()):
+        t = np.asarray(tr["time_s"])
+        g = np.asarray(tr["gains"])
+        if k == 0:
+            axes[0].step(t, tr["setpoint_rpm"], "k--", where="pre", label="set-point", lw=1)
+        axes[0].plot(t, tr["omega_rpm"], label=name, lw=1.2)
+        axes[1].plot(t, tr["voltage_v"], label=name, lw=0.8)
+        for j in range(3):
+            axes[2 + j].step(t, g[:, j], where="pre", label=name, lw=1)
+    axes[0].set_ylabel("speed (rpm)")
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[1].set_ylabel("voltage (V)")
+    for j, lab in enumerate(("Kp", "Ki", "Kd")):
+        axes[2 + j].set_ylabel(lab)
+    axes[4].set_yscale("log")
+    axes[4].set_xlabel("time (s), sampled every 0.01 s")
+    axes[0].set_title(title)
     fig.tight_layout()
-    atomic_write(path, lambda f: fig.savefig(f, dpi=90, format="png"))
+    atomic_write(path, lambda f: fig.savefig(f, dpi=80, format="png"))
     plt.close(fig)
 
 
 def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
+    from experiments.evaluate import run_episode
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    recs, summary = [], {}
+    recs: list[dict] = []
+    summary: dict[str, dict[str, dict[str, Any]]] = {c: {} for c in CONTROLLERS}
     for k in (1, 2, 3):
         sc = Scenario.trial(k)
-        r = simulate(sc, FIXED_GAINS, preset=preset)
-        recs.append(record("fixed", sc.to_dict(), r.metrics, r.objective))
-        summary[f"trial{k}"] = r.metrics
-        figure(out / f"trial{k}_fixed.png", f"Trial {k}", r)
+        traces = {}
+        for name in CONTROLLERS:
+            info = run_episode(make_controller(name, preset), sc, preset)
+            recs.append(record(name, sc.to_dict(), info["metrics"], info["objective"]))
+            summary[name][f"trial{k}"] = info["metrics"]
+            traces[name] = info["trace"]
+        figure(out / f"trial{k}.png", f"Trial {k} ({preset} preset)", traces)
     write_records(out / "results.json", recs)
     md = [
-        "# dcmotor-pid reproduction",
+        "# dcmotor-pid: the paper's three trials",
         "",
-        f"Preset `{preset}`; controller `fixed` = constant gains (Kp, Ki, Kd) = {FIXED_GAINS}.",
+        f"Preset `{preset}`. Controllers: `fixed` = constant gains {FIXED_GAINS};",
+        "`ga-oracle` = the GA tuned on each trial itself (constant gains);",
+        "`lstm` / `ann` = the shipped checkpoints (agents/checkpoints/).",
         "Metrics: the paper's definitions (paper-summary.md); Trial 3 is the mean over its five set-point",
-        "segments. Objective: eq. 21 with unit weights.",
+        "segments. Objective: eq. 21 with unit weights (lower is better).",
         "",
-        table1(summary, "fixed"),
+        "## Objective (eq. 21)",
         "",
-        "| trial | objective (eq. 21) |",
-        "|---|---|",
-        *[f"| {rec['scenario'].get('name')} | {rec['objective']:.4g} |" for rec in recs],
-        "",
-        *[f"![Trial {k}](trial{k}_fixed.png)" for k in (1, 2, 3)],
-        "",
+        "| controller | Trial 1 | Trial 2 | Trial 3 |",
+        "|---|---|---|---|",
     ]
+    for name in CONTROLLERS:
+        objs = [r["objective"] for r in recs if r["controller"] == name]
+        md.append(f"| {name} | " + " | ".join(f"{j:.4g}" for j in objs) + " |")
+    for name in CONTROLLERS:
+        md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
+    md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
-    print("\n".join(md[:-5]))
+    print("\n".join(md[: 12 + len(CONTROLLERS)]))
     print(
         f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
     )
     return recs
-
-
-__all__ = ["FIXED_GAINS", "PAPER_TABLE1", "run"]

@@ -25,13 +25,12 @@ import numpy as np
 import dcmotor_env
 from agents import checkpoint as ck
 from agents.learned import FEATURE_SPECS
-from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
+from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import RAD_S_PER_RPM
 from dcmotor_env.scenario import Scenario
 from experiments.dataset import LabelDataset
-
 
 RECIPES = ("paper", "extended")
 

@@ -115,3 +115,13 @@ def test_extended_recipe_and_dagger_round(data: Path, tmp_path: Path) -> None:
     info = run_episode(ctrl, sc)
     lo, hi = np.array([0, 0, 0]), np.array([10, 10, 10])
     assert np.all((info["gains"] >= lo) & (info["gains"] <= hi))
+
+
+def test_shipped_checkpoints_load_and_drive_the_env() -> None:
+    from dcmotor_env import Scenario
+
+    for cls in (LSTMController, ANNController):
+        ctrl = cls.load(preset="paper")
+        assert ctrl.meta["dataset"]["config_hash"] and ctrl.meta["split"]["n_test"] == 200
+        info = run_episode(ctrl, Scenario.trial(1))
+        assert np.isfinite(info["objective"])
