@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 
-from agents.models import ModelConfig, build_torch, numpy_model
+from agents.models import build_torch
 
 
 def per_call(fn, n: int) -> float:
@@ -33,10 +33,11 @@ def main() -> None:
     from agents.lstm import LSTMController
 
     torch.manual_seed(0)
-    cfg = ModelConfig("lstm")
-    model = build_torch(cfg).eval()
-    x = torch.randn(1, 1, 3)
-    state: list = [None, None]
+    ctrl = LSTMController.load()  # the shipped checkpoint
+    cfg = ctrl.model_config
+    model = build_torch(cfg).eval()  # plain torch, same sizes
+    x = torch.randn(1, 1, cfg.n_features)
+    state: list = [None] * len(cfg.hidden)
 
     def torch_step() -> None:
         with torch.no_grad():
@@ -46,23 +47,22 @@ def main() -> None:
             model.head(h)
 
     t_torch = per_call(torch_step, 2000)
-    weights = {k: v.detach().numpy() for k, v in model.state_dict().items()}
-    net = numpy_model(cfg, weights)
-    f = np.random.default_rng(0).normal(size=(1, 3)).astype(np.float32)
-    t_np = per_call(lambda: net.step(f), 5000)
-    meta = {"model": cfg.to_dict(), "normalization": {"mean": [0, 0, 0], "std": [1, 1, 1]}}
-    ctrl = LSTMController(weights, meta)
-    info = {"features": f[0].astype(np.float64)}
+    f = np.random.default_rng(0).normal(size=(1, cfg.n_features)).astype(np.float32)
+    t_np = per_call(lambda: ctrl.net.step(f), 5000)
+    info = {"features": np.array([10.0, 0.1, 5.0]), "setpoint_rpm": 1500.0, "omega_rpm": 1400.0}
     t_ctrl = per_call(lambda: ctrl.act(None, info), 5000)  # type: ignore[arg-type]
-    print(f"torch nn.LSTM step (batch 1):      {t_torch * 1e6:7.1f} us")
-    print(f"numpy LSTM step:                   {t_np * 1e6:7.1f} us")
-    print(
-        f"LSTMController.act (full decision): {t_ctrl * 1e6:7.1f} us; ratio to the torch step"
-        f" {t_ctrl / t_torch:.2f} (goal <= 0.75)"
-    )
-    venv_feats = np.random.default_rng(1).normal(size=(1024, 3))
-    t_b = per_call(lambda: ctrl.act(None, {"features": venv_feats}), 200)  # type: ignore[arg-type]
-    print(f"LSTMController.act, 1024 envs batched: {t_b * 1e6:7.0f} us ({t_b / 1024 * 1e6:.2f} us per env)")
+    print(f"torch nn.LSTM step (batch 1):       {t_torch * 1e6:7.1f} us")
+    print(f"numpy LSTM step:                    {t_np * 1e6:7.1f} us")
+    print(f"LSTMController.act (full decision): {t_ctrl * 1e6:7.1f} us")
+    print(f"ratio act / torch step: {t_ctrl / t_torch:.2f} (goal <= 0.75)")
+    n = 1024
+    vinfo = {
+        "features": np.random.default_rng(1).normal(size=(n, 3)),
+        "setpoint_rpm": np.full(n, 1500.0),
+        "omega_rpm": np.full(n, 1400.0),
+    }
+    t_b = per_call(lambda: ctrl.act(None, vinfo), 200)  # type: ignore[arg-type]
+    print(f"LSTMController.act, {n} envs batched: {t_b * 1e6:7.0f} us ({t_b / n * 1e6:.2f} us per env)")
 
 
 if __name__ == "__main__":

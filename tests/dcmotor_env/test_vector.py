@@ -45,7 +45,11 @@ def test_vector_env_contract() -> None:
 
 
 def test_per_env_scenarios_option() -> None:
-    scs = [dcmotor_env.Scenario.trial(1), dcmotor_env.Scenario.trial(2), dcmotor_env.Scenario(700, 100, 0.1, 1.5)]
+    scs = [
+        dcmotor_env.Scenario.trial(1),
+        dcmotor_env.Scenario.trial(2),
+        dcmotor_env.Scenario(700, 100, 0.1, 1.5),
+    ]
     venv = gym.make_vec("DCMotorPID-v0", num_envs=3, vectorization_mode="vector_entry_point")
     _, info = venv.reset(seed=0, options={"scenarios": [scs[0], scs[1].to_dict(), scs[2]]})
     assert venv.unwrapped.scenarios == scs
