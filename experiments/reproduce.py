@@ -84,30 +84,58 @@ def make_controller(name: str, preset: str) -> Any:
     raise ValueError(f"controller {name!r}: must be one of {CONTROLLERS}")
 
 
-def figure(path: Path, title: str, traces: dict[str, dict[str, Any]]) -> None:
-    """Speed and set-point, voltage and gains over time for every controller (the paper's Figs 5-10)."""
+def figure(path: Path, title: str, scenario: Scenario, preset: str, runs: dict[str, dict[str, Any]]) -> None:
+    """Speed and set-point, voltage and gains for every controller (the paper's Figs 5-10).
+
+    Each run is re-simulated from the gains it applied every 0.01 s (the same kernel, so the same
+    trajectory) to show the 1e-4 s detail of the transient; axes are clipped to the operating range so
+    that a diverging controller does not flatten the others.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=True)
-    for k, (name, tr) in enumerate(traces.items()):
-        t = np.asarray(tr["time_s"])
-        g = np.asarray(tr["gains"])
-        if k == 0:
-            axes[0].step(t, tr["setpoint_rpm"], "k--", where="pre", label="set-point", lw=1)
-        axes[0].plot(t, tr["omega_rpm"], label=name, lw=1.2)
-        axes[1].plot(t, tr["voltage_v"], label=name, lw=0.8)
+    from dcmotor_env import simulate
+
+    def schedule(r: dict[str, Any]) -> np.ndarray:
+        g = np.asarray(r["trace"]["gains"])  # a run that diverged ended early: hold its last gains
+        return np.concatenate([g, np.repeat(g[-1:], scenario.n_steps - len(g), axis=0)])
+
+    sims = {name: simulate(scenario, schedule(r), preset=preset) for name, r in runs.items()}
+    levels = [scenario.omega0_rpm, *(v for _, v in scenario.setpoint_profile)]
+    span = max(max(levels) - min(levels), 1.0)
+    ylim = (min(levels) - 0.15 * span, max(levels) + 0.15 * span)
+    zoom = 0.06 if scenario.is_step else scenario.duration_s
+    volts = np.concatenate(
+        [r.voltage_v[r.t_s <= zoom] for r in sims.values() if not r.diverged] or [np.zeros(1)]
+    )
+    pad = 0.05 * (volts.max() - volts.min() + 1.0)
+    vlim = (volts.min() - pad, volts.max() + pad)
+    fig, axes = plt.subplots(6, 1, figsize=(9, 13))
+    for name, r in sims.items():
+        lab = name + (" (diverged)" if r.diverged else "")
+        axes[0].plot(r.t_s, r.omega_rpm, label=lab, lw=1.1)
+        axes[1].plot(r.t_s, r.omega_rpm, label=lab, lw=1.1)
+        axes[2].plot(r.t_s, r.voltage_v, label=lab, lw=0.8)
+        t_dec = np.arange(r.gains.shape[0]) * 0.01
         for j in range(3):
-            axes[2 + j].step(t, g[:, j], where="pre", label=name, lw=1)
-    axes[0].set_ylabel("speed (rpm)")
+            axes[3 + j].step(t_dec, r.gains[:, j], where="post", label=lab, lw=1)
+    r0 = next(iter(sims.values()))
+    for ax in axes[:2]:
+        ax.plot(r0.t_s, r0.setpoint_rpm, "k--", lw=0.8, label="set-point")
+        ax.set_ylim(*ylim)
+        ax.set_ylabel("speed (rpm)")
     axes[0].legend(loc="lower right", fontsize=8)
-    axes[1].set_ylabel("voltage (V)")
+    axes[1].set_xlim(0, zoom)
+    axes[1].set_title(f"first {zoom:g} s, every 1e-4 s", fontsize=9)
+    axes[2].set_xlim(0, zoom)
+    axes[2].set_ylim(*vlim)
+    axes[2].set_ylabel("voltage (V)")
     for j, lab in enumerate(("Kp", "Ki", "Kd")):
-        axes[2 + j].set_ylabel(lab)
-    axes[4].set_yscale("log")
-    axes[4].set_xlabel("time (s), sampled every 0.01 s")
+        axes[3 + j].set_ylabel(lab)
+    axes[5].set_yscale("log")
+    axes[5].set_xlabel("time (s)")
     axes[0].set_title(title)
     fig.tight_layout()
     atomic_write(path, lambda f: fig.savefig(f, dpi=80, format="png"))
@@ -124,13 +152,13 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     summary: dict[str, dict[str, dict[str, Any]]] = {c: {} for c in CONTROLLERS}
     for k in (1, 2, 3):
         sc = Scenario.trial(k)
-        traces = {}
+        runs = {}
         for name in CONTROLLERS:
             info = run_episode(make_controller(name, preset), sc, preset)
             recs.append(record(name, sc.to_dict(), info["metrics"], info["objective"]))
             summary[name][f"trial{k}"] = info["metrics"]
-            traces[name] = info["trace"]
-        figure(out / f"trial{k}.png", f"Trial {k} ({preset} preset)", traces)
+            runs[name] = info
+        figure(out / f"trial{k}.png", f"Trial {k} ({preset} preset)", sc, preset, runs)
     write_records(out / "results.json", recs)
     md = [
         "# dcmotor-pid: the paper's three trials",
