@@ -45,6 +45,15 @@ def main(argv: list[str] | None = None) -> int:
     tr.add_argument("--dagger-epochs", type=int, default=25)
     tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tr.add_argument("--no-progress", action="store_true")
+    rl = sub.add_parser("train-sb3", help="train a Stable-Baselines3 agent on DCMotorPID-v0")
+    rl.add_argument("--algo", required=True, choices=["ppo", "sac", "td3", "a2c"])
+    rl.add_argument("--timesteps", type=int, required=True)
+    rl.add_argument("--out", required=True)
+    rl.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    rl.add_argument("--seed", type=int, default=0)
+    rl.add_argument("--eval-freq", type=int, default=15_000)
+    rl.add_argument("--n-eval", type=int, default=10)
+    rl.add_argument("--progress", action="store_true")
     pf = sub.add_parser("perf", help="simulator speed and memory benchmark")
     pf.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
@@ -94,6 +103,28 @@ def main(argv: list[str] | None = None) -> int:
             print(f"dcmotor train: {e}", file=sys.stderr)
             return 2
         print(json.dumps(res, indent=1))
+    elif args.command == "train-sb3":
+        from experiments.train_sb3 import train_sb3
+
+        try:
+            meta = train_sb3(
+                args.algo,
+                args.timesteps,
+                args.out,
+                preset=args.preset,
+                seed=args.seed,
+                n_eval=args.n_eval,
+                eval_freq=args.eval_freq,
+                progress=args.progress,
+            )
+        except ValueError as e:
+            print(f"dcmotor train-sb3: {e}", file=sys.stderr)
+            return 2
+        print(
+            json.dumps(
+                {k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1
+            )
+        )
     elif args.command == "perf":
         from experiments.perf import main as perf_main
 

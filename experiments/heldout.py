@@ -1,6 +1,6 @@
 """Held-out closed-loop quality of the learned controllers (issue: LSTM). Prints a table.
 
-    python -m experiments.heldout --data data/paper-1000 [--lstm DIR] [--ann DIR] [--n-fit 100]
+    python -m experiments.heldout --data data/paper-1000 [--controllers lstm,ann,ppo,sac] [--n-fit 100]
 
 The held-out conditions are the dataset's test split (never used for training or model selection). Rows:
 the GA oracle (its labels: constant gains tuned on each test condition itself), the best single fixed-gain
@@ -16,8 +16,7 @@ import json
 import numpy as np
 
 from agents.fixed import FixedController
-from agents.lstm import LSTMController
-from agents.mlp import ANNController
+from agents.registry import display_name, make_controller
 from dcmotor_env import Scenario, simulate
 from experiments.dataset import LabelDataset
 from experiments.evaluate import objectives
@@ -51,8 +50,11 @@ def summary(j: np.ndarray) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
-    ap.add_argument("--lstm", default=None, help="checkpoint folder (default: the shipped one)")
-    ap.add_argument("--ann", default=None)
+    ap.add_argument(
+        "--controllers",
+        default="lstm,ann",
+        help="comma-separated registry names (NAME=PATH for another artifact), e.g. lstm,ann,ppo,sac",
+    )
     ap.add_argument("--n-fit", type=int, default=100)
     ap.add_argument("--split-seed", type=int, default=0)
     args = ap.parse_args(argv)
@@ -64,8 +66,8 @@ def main(argv: list[str] | None = None) -> dict:
     rows = {"ga-oracle": ds.arrays["objective"][test]}
     g_fixed = best_fixed_gains(ds, split.train, args.n_fit)
     rows["fixed (best single)"] = objectives(FixedController(tuple(g_fixed)), scs, ds.preset)
-    rows["lstm"] = objectives(LSTMController.load(args.lstm, preset=ds.preset), scs, ds.preset)
-    rows["ann"] = objectives(ANNController.load(args.ann, preset=ds.preset), scs, ds.preset)
+    for spec in args.controllers.split(","):
+        rows[display_name(spec)] = objectives(make_controller(spec, ds.preset), scs, ds.preset)
     print(f"held-out: {len(test)} test conditions of {args.data} ({int(up.sum())} upward steps)")
     print(f"best single fixed gains: {np.array2string(g_fixed, precision=4)}")
     print(

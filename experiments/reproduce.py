@@ -68,20 +68,9 @@ CONTROLLERS = ("fixed", "ga-oracle", "lstm", "ann")
 
 
 def make_controller(name: str, preset: str) -> Any:
-    from agents.fixed import FixedController
-    from agents.ga import GAOracleController
-    from agents.lstm import LSTMController
-    from agents.mlp import ANNController
+    from agents.registry import make_controller as make
 
-    if name == "fixed":
-        return FixedController(FIXED_GAINS)
-    if name == "ga-oracle":
-        return GAOracleController()
-    if name == "lstm":
-        return LSTMController.load(preset=preset)
-    if name == "ann":
-        return ANNController.load(preset=preset)
-    raise ValueError(f"controller {name!r}: must be one of {CONTROLLERS}")
+    return make(name, preset)
 
 
 def figure(path: Path, title: str, scenario: Scenario, preset: str, runs: dict[str, dict[str, Any]]) -> None:

@@ -1,0 +1,181 @@
+"""``dcmotor train-sb3``: PPO, SAC, TD3 or A2C choosing PID gains on ``DCMotorPID-v0``.
+
+SB3's ``make_vec_env`` with ``Monitor`` recording the episode's eq.-21 objective and key metrics from
+``info`` (monitor.csv files in OUT/monitor), an ``EvalCallback`` on fixed held-out conditions
+(``Scenario.heldout(n_eval, 10_000 + seed)``, never the training draws' seeds) plus the median eq.-21
+objective on them (``eval/objective_median``), tensorboard logs in OUT/tb (SB3's standard tags), and
+OUT/model.zip with OUT/model.json beside it (env spec, preset, seed, timesteps, versions, sha256 of the
+zip). Default hyperparameters (``DEFAULTS``) are documented per algorithm.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+import dcmotor_env
+from agents.sb3 import ALGOS, algo_class, sha256_file
+from dcmotor_env._io import atomic_write_text
+from dcmotor_env.scenario import Scenario
+
+#: Episodes are 150 steps (1.5 s): on-policy rollouts hold whole episodes; rewards are potential-based
+#: and small (a return of log(1 + J0) - log(1 + J)), so gamma = 0.99 sees the whole episode.
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "ppo": {"n_steps": 600, "batch_size": 300, "learning_rate": 3e-4, "gamma": 0.99, "n_epochs": 10},
+    "a2c": {"n_steps": 150, "learning_rate": 7e-4, "gamma": 0.99},
+    "sac": {
+        "learning_starts": 1500,
+        "buffer_size": 200_000,
+        "batch_size": 256,
+        "learning_rate": 3e-4,
+        "gamma": 0.99,
+        "train_freq": 1,
+        "gradient_steps": 1,
+    },
+    "td3": {
+        "learning_starts": 1500,
+        "buffer_size": 200_000,
+        "batch_size": 256,
+        "learning_rate": 3e-4,
+        "gamma": 0.99,
+        "train_freq": 1,
+        "gradient_steps": 1,
+    },
+}
+N_ENVS = {"ppo": 4, "a2c": 4, "sac": 1, "td3": 1}
+INFO_KEYWORDS = ("objective", "rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
+
+
+class EpisodeInfo(gym.Wrapper):  # type: ignore[type-arg]
+    """Copies the last step's metrics to top-level info keys, so ``Monitor`` can record them."""
+
+    def step(self, action: Any) -> Any:
+        obs, r, te, tr, info = self.env.step(action)
+        if "metrics" in info:
+            for k in INFO_KEYWORDS[1:]:
+                info[k] = float(info["metrics"][k])
+        return obs, r, te, tr, info
+
+
+class CycleScenarios(gym.Wrapper):  # type: ignore[type-arg]
+    """Resets through a fixed list of scenarios (the held-out evaluation conditions), in order."""
+
+    def __init__(self, env: gym.Env, scenarios: list[Scenario]) -> None:  # type: ignore[type-arg]
+        super().__init__(env)
+        self.scenarios = scenarios
+        self.k = 0
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        sc = self.scenarios[self.k % len(self.scenarios)]
+        self.k += 1
+        return self.env.reset(seed=seed, options=sc.to_dict())
+
+
+def _make(preset: str) -> Any:
+    def f() -> gym.Env:  # type: ignore[type-arg]
+        return EpisodeInfo(gym.make("DCMotorPID-v0", preset=preset))
+
+    return f
+
+
+def train_sb3(
+    algo: str,
+    timesteps: int,
+    out: str | Path,
+    *,
+    preset: str = "paper",
+    seed: int = 0,
+    n_eval: int = 10,
+    eval_freq: int = 15_000,
+    progress: bool = False,
+) -> dict[str, Any]:
+    import stable_baselines3
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.monitor import Monitor
+
+    from agents.sb3 import SB3Controller
+    from experiments.evaluate import objectives
+
+    if algo not in ALGOS:
+        raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
+    if timesteps < 1:
+        raise ValueError(f"timesteps = {timesteps!r}: must be >= 1")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(1)
+    n_envs = N_ENVS[algo]
+    venv = make_vec_env(
+        _make(preset),
+        n_envs=n_envs,
+        seed=seed,
+        monitor_dir=str(out / "monitor"),
+        monitor_kwargs={"info_keywords": INFO_KEYWORDS},
+    )
+    held = Scenario.heldout(n_eval, 10_000 + seed)
+    eval_env = Monitor(CycleScenarios(gym.make("DCMotorPID-v0", preset=preset), held))
+    model = algo_class(algo)(
+        "MlpPolicy",
+        venv,
+        seed=seed,
+        tensorboard_log=str(out / "tb"),
+        device="cpu",
+        verbose=0,
+        **DEFAULTS[algo],
+    )
+
+    class ObjectiveEval(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.history: list[tuple[int, float]] = []
+
+        def _on_step(self) -> bool:
+            if self.n_calls % max(1, eval_freq // n_envs) == 0:
+                j = float(np.median(objectives(SB3Controller(self.model, {}), held, preset)))
+                self.logger.record("eval/objective_median", j)
+                self.history.append((self.num_timesteps, j))
+            return True
+
+    obj_cb = ObjectiveEval()
+    eval_cb = EvalCallback(
+        eval_env,
+        n_eval_episodes=n_eval,
+        eval_freq=max(1, eval_freq // n_envs),
+        deterministic=True,
+        best_model_save_path=None,
+        verbose=0,
+    )
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=timesteps, callback=[eval_cb, obj_cb], progress_bar=progress)
+    seconds = time.perf_counter() - t0
+    zip_path = out / "model.zip"
+    tmp = out / ".model.tmp.zip"
+    model.save(str(tmp))
+    tmp.replace(zip_path)
+    final = float(np.median(objectives(SB3Controller(model, {}), held, preset)))
+    meta = {
+        "algo": algo,
+        "env_id": dcmotor_env.ENV_ID,
+        "env_kwargs": {"preset": preset},
+        "seed": seed,
+        "timesteps": int(model.num_timesteps),
+        "n_envs": n_envs,
+        "hyperparameters": DEFAULTS[algo],
+        "package_version": dcmotor_env.__version__,
+        "sb3_version": stable_baselines3.__version__,
+        "train_seconds": seconds,
+        "eval": {
+            "scenarios": f"Scenario.heldout({n_eval}, {10_000 + seed})",
+            "objective_median": final,
+            "history": obj_cb.history,
+        },
+        "sha256": sha256_file(zip_path),
+    }
+    atomic_write_text(out / "model.json", json.dumps(meta, indent=1) + "\n")
+    return meta
