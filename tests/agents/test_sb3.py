@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.sb3 import SB3LoadError, SB3Controller
+from agents.sb3 import SB3Controller, SB3LoadError
 from experiments.evaluate import run_episode
 from experiments.train_sb3 import train_sb3
 
