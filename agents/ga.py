@@ -160,6 +160,27 @@ def _global_rng_untouched() -> Iterator[None]:
 _PYGAD_LOCK = threading.Lock()
 
 
+def pygad_settings(cfg: GAConfig) -> dict[str, Any]:
+    """The pygad.GA arguments that encode ``cfg`` (everything but fitness, population and seed)."""
+    return {
+        "num_generations": cfg.generations,
+        "num_parents_mating": cfg.parents_mating,
+        "fitness_batch_size": cfg.population,
+        "gene_type": float,
+        "parent_selection_type": "tournament",
+        "K_tournament": cfg.tournament,
+        "keep_elitism": cfg.elitism,
+        "crossover_type": "uniform",
+        "crossover_probability": cfg.crossover_probability,
+        "mutation_type": "random",
+        "mutation_probability": cfg.mutation_probability,
+        "random_mutation_min_val": -cfg.mutation_step,
+        "random_mutation_max_val": cfg.mutation_step,
+        "suppress_warnings": True,
+        "save_best_solutions": False,
+    }
+
+
 def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GAResult:
     import pygad
 
@@ -177,24 +198,10 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
 
     with _PYGAD_LOCK, _global_rng_untouched():
         ga = pygad.GA(
-            num_generations=cfg.generations,
-            num_parents_mating=cfg.parents_mating,
+            **pygad_settings(cfg),
             fitness_func=fitness,
-            fitness_batch_size=p,
             initial_population=init,
-            gene_type=float,
-            parent_selection_type="tournament",
-            K_tournament=cfg.tournament,
-            keep_elitism=cfg.elitism,
-            crossover_type="uniform",
-            crossover_probability=cfg.crossover_probability,
-            mutation_type="random",
-            mutation_probability=cfg.mutation_probability,
-            random_mutation_min_val=-cfg.mutation_step,
-            random_mutation_max_val=cfg.mutation_step,
             random_seed=int(ss.generate_state(1)[0]),
-            suppress_warnings=True,
-            save_best_solutions=False,
             on_generation=on_generation,
         )
         ga.run()

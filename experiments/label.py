@@ -35,30 +35,12 @@ import dcmotor_env
 from agents.ga import GAConfig, tune_many
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.metrics import check_weights
+from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.scenario import Scenario
 
 FORMAT_VERSION = 1
-METRIC_NAMES = (
-    "rise_time_s",
-    "settling_time_s",
-    "down_time_s",
-    "overshoot_pct",
-    "steady_state_error_rpm",
-    "peak_time_s",
-    "damping_ratio",
-    "natural_frequency_rad_s",
-    "rise_time_10_90_s",
-    "settling_time_step_s",
-    "overshoot_step_pct",
-    "iae",
-    "ise",
-    "itae",
-    "energy_j",
-    "peak_voltage_v",
-    "peak_current_a",
-)
+METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
 FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
 CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
 

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from agents.ga import GAConfig
+from agents.ga import GAConfig, pygad_settings
 from experiments import label
 
 
@@ -27,20 +27,10 @@ def pygad_do_nothing(n: int, cfg: GAConfig) -> float:
     for i in range(n):
         init = np.random.default_rng(i).uniform(-1, 1, (cfg.population, 3))
         ga = pygad.GA(
-            num_generations=cfg.generations,
-            num_parents_mating=cfg.parents_mating,
+            **pygad_settings(cfg),
             fitness_func=lambda _g, sol, _i: np.zeros(len(sol)),
-            fitness_batch_size=cfg.population,
             initial_population=init,
-            parent_selection_type="tournament",
-            K_tournament=cfg.tournament,
-            keep_elitism=cfg.elitism,
-            crossover_type="uniform",
-            crossover_probability=cfg.crossover_probability,
-            mutation_type="random",
-            mutation_probability=cfg.mutation_probability,
             random_seed=i,
-            suppress_warnings=True,
         )
         ga.run()
     return (time.perf_counter() - t0) / n

@@ -64,7 +64,7 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
     return "\n".join(rows)
 
 
-CONTROLLERS = ("fixed", "ga-oracle", "lstm", "ann")
+CONTROLLERS = ("fixed", "ga-oracle", "lstm", "ann", "ppo", "sac")
 
 
 def make_controller(name: str, preset: str) -> Any:
@@ -154,7 +154,7 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
         "",
         f"Preset `{preset}`. Controllers: `fixed` = constant gains {FIXED_GAINS};",
         "`ga-oracle` = the GA tuned on each trial itself (constant gains);",
-        "`lstm` / `ann` = the shipped checkpoints (agents/checkpoints/).",
+        "`lstm` / `ann` / `ppo` / `sac` = the shipped checkpoints (agents/checkpoints/).",
         "Metrics: the paper's definitions (paper-summary.md); Trial 3 is the mean over its five set-point",
         "segments. Objective: eq. 21 with unit weights (lower is better).",
         "",

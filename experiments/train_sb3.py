@@ -25,27 +25,20 @@ from dcmotor_env.scenario import Scenario
 
 #: Episodes are 150 steps (1.5 s): on-policy rollouts hold whole episodes; rewards are potential-based
 #: and small (a return of log(1 + J0) - log(1 + J)), so gamma = 0.99 sees the whole episode.
+_OFF_POLICY = {
+    "learning_starts": 1500,
+    "buffer_size": 200_000,
+    "batch_size": 256,
+    "learning_rate": 3e-4,
+    "gamma": 0.99,
+    "train_freq": 1,
+    "gradient_steps": 1,
+}
 DEFAULTS: dict[str, dict[str, Any]] = {
     "ppo": {"n_steps": 600, "batch_size": 300, "learning_rate": 3e-4, "gamma": 0.99, "n_epochs": 10},
     "a2c": {"n_steps": 150, "learning_rate": 7e-4, "gamma": 0.99},
-    "sac": {
-        "learning_starts": 1500,
-        "buffer_size": 200_000,
-        "batch_size": 256,
-        "learning_rate": 3e-4,
-        "gamma": 0.99,
-        "train_freq": 1,
-        "gradient_steps": 1,
-    },
-    "td3": {
-        "learning_starts": 1500,
-        "buffer_size": 200_000,
-        "batch_size": 256,
-        "learning_rate": 3e-4,
-        "gamma": 0.99,
-        "train_freq": 1,
-        "gradient_steps": 1,
-    },
+    "sac": dict(_OFF_POLICY),
+    "td3": dict(_OFF_POLICY),
 }
 N_ENVS = {"ppo": 4, "a2c": 4, "sac": 1, "td3": 1}
 INFO_KEYWORDS = ("objective", "rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
