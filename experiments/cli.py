@@ -54,6 +54,13 @@ def main(argv: list[str] | None = None) -> int:
     rl.add_argument("--eval-freq", type=int, default=15_000)
     rl.add_argument("--n-eval", type=int, default=10)
     rl.add_argument("--progress", action="store_true")
+    bn = sub.add_parser("bench", help="run controllers on scenarios: results.json, CSV and tables")
+    bn.add_argument("--controllers", required=True, help="comma-separated names, NAME=PATH, module:Class")
+    bn.add_argument("--scenarios", required=True, help="trials | heldout:N:SEED | FILE.json")
+    bn.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    bn.add_argument("--out", required=True)
+    bn.add_argument("--workers", type=int, default=None)
+    bn.add_argument("--no-progress", action="store_true")
     pf = sub.add_parser("perf", help="simulator speed and memory benchmark")
     pf.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
@@ -125,6 +132,22 @@ def main(argv: list[str] | None = None) -> int:
                 {k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1
             )
         )
+    elif args.command == "bench":
+        from experiments import bench
+
+        try:
+            scs = bench.parse_scenarios(args.scenarios)
+            bench.run(
+                args.controllers.split(","),
+                scs,
+                args.preset,
+                args.out,
+                workers=args.workers,
+                progress=not args.no_progress,
+            )
+        except ValueError as e:
+            print(f"dcmotor bench: {e}", file=sys.stderr)
+            return 2
     elif args.command == "perf":
         from experiments.perf import main as perf_main
 

@@ -1,0 +1,78 @@
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from experiments import bench
+from experiments.cli import main
+
+
+def test_bench_records_tables_and_workers(tmp_path: Path) -> None:
+    scs = bench.parse_scenarios("heldout:4:1")
+    a = bench.run(
+        ["fixed", "tests.agents.test_registry:Constant"],
+        scs,
+        "paper",
+        tmp_path / "a",
+        workers=1,
+        progress=False,
+    )
+    b = bench.run(
+        ["fixed", "tests.agents.test_registry:Constant"],
+        scs,
+        "paper",
+        tmp_path / "b",
+        workers=2,
+        progress=False,
+    )
+    assert a == b and len(a) == 8
+    recs = json.loads((tmp_path / "a" / "results.json").read_text())
+    assert set(recs[0]) == {"controller", "scenario", "metrics", "objective"}
+    assert (
+        recs[0]["controller"] == "fixed" and recs[-1]["controller"] == "tests.agents.test_registry:Constant"
+    )
+    assert (tmp_path / "a" / "results.csv").read_text().count("\n") == 9
+    assert "objective median" in (tmp_path / "a" / "report.md").read_text()
+
+
+def test_bench_cli_scenario_file_and_errors(tmp_path: Path) -> None:
+    f = tmp_path / "s.json"
+    f.write_text(
+        json.dumps([{"omega0_rpm": 800, "setpoint_rpm": 1200, "load_torque_nm": 0.1, "duration_s": 0.5}])
+    )
+    assert (
+        main(
+            [
+                "bench",
+                "--controllers",
+                "fixed",
+                "--scenarios",
+                str(f),
+                "--out",
+                str(tmp_path / "o"),
+                "--workers",
+                "1",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    assert (
+        main(
+            [
+                "bench",
+                "--controllers",
+                "nope",
+                "--scenarios",
+                "trials",
+                "--out",
+                str(tmp_path / "x"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
+    with pytest.raises(ValueError, match="heldout:N:SEED"):
+        bench.parse_scenarios("heldout:3")
