@@ -11,6 +11,8 @@ zip). Default hyperparameters (``DEFAULTS``) are documented per algorithm.
 from __future__ import annotations
 
 import json
+import math
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -123,16 +125,24 @@ def train_sb3(
         **DEFAULTS[algo],
     )
 
+    best_path = out / ".best.zip"
+
     class ObjectiveEval(BaseCallback):
+        """Median eq.-21 objective on the held-out conditions; keeps the best model seen."""
+
         def __init__(self) -> None:
             super().__init__()
             self.history: list[tuple[int, float]] = []
+            self.best = (math.inf, -1)
 
         def _on_step(self) -> bool:
             if self.n_calls % max(1, eval_freq // n_envs) == 0:
                 j = float(np.median(objectives(SB3Controller(self.model, {}), held, preset)))
                 self.logger.record("eval/objective_median", j)
                 self.history.append((self.num_timesteps, j))
+                if j < self.best[0]:
+                    self.best = (j, self.num_timesteps)
+                    self.model.save(str(best_path))
             return True
 
     obj_cb = ObjectiveEval()
@@ -147,11 +157,20 @@ def train_sb3(
     t0 = time.perf_counter()
     model.learn(total_timesteps=timesteps, callback=[eval_cb, obj_cb], progress_bar=progress)
     seconds = time.perf_counter() - t0
-    zip_path = out / "model.zip"
-    tmp = out / ".model.tmp.zip"
+    # model.zip is the best model on the evaluation conditions (SB3's EvalCallback convention);
+    # last_model.zip is where training ended
+    zip_path, last_path = out / "model.zip", out / "last_model.zip"
+    tmp = out / ".last.tmp.zip"
     model.save(str(tmp))
-    tmp.replace(zip_path)
+    tmp.replace(last_path)
     final = float(np.median(objectives(SB3Controller(model, {}), held, preset)))
+    if best_path.exists() and obj_cb.best[0] < final:
+        best_path.replace(zip_path)
+        chosen, chosen_j = obj_cb.best[1], obj_cb.best[0]
+    else:
+        best_path.unlink(missing_ok=True)
+        shutil.copyfile(last_path, zip_path)
+        chosen, chosen_j = int(model.num_timesteps), final
     meta = {
         "algo": algo,
         "env_id": dcmotor_env.ENV_ID,
@@ -165,7 +184,9 @@ def train_sb3(
         "train_seconds": seconds,
         "eval": {
             "scenarios": f"Scenario.heldout({n_eval}, {10_000 + seed})",
-            "objective_median": final,
+            "objective_median": chosen_j,
+            "selected_at_timesteps": chosen,
+            "final_objective_median": final,
             "history": obj_cb.history,
         },
         "sha256": sha256_file(zip_path),
