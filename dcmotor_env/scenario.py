@@ -102,8 +102,12 @@ class Scenario:
             )
         object.__setattr__(self, "duration_s", round(d / CONTROL_DT_S) * CONTROL_DT_S)
         object.__setattr__(self, "omega0_rpm", v.finite("Scenario", "omega0_rpm", self.omega0_rpm))
-        object.__setattr__(self, "setpoint_rpm", _profile("setpoint_rpm", self.setpoint_rpm, d))
-        object.__setattr__(self, "load_torque_nm", _profile("load_torque_nm", self.load_torque_nm, d))
+        # a number stays a number; a profile is stored as a tuple of (t_s, value) pairs
+        for name in ("setpoint_rpm", "load_torque_nm"):
+            p = _profile(name, getattr(self, name), d)
+            raw = getattr(self, name)
+            constant = isinstance(raw, (int, float, np.floating, np.integer)) and not isinstance(raw, bool)
+            object.__setattr__(self, name, p[0][1] if constant else p)
         if self.seed is not None and (
             isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
         ):
@@ -112,11 +116,12 @@ class Scenario:
     # -- views ---------------------------------------------------------------------------------------
     @property
     def setpoint_profile(self) -> Profile:
-        return self.setpoint_rpm  # type: ignore[return-value]
+        """The set-point as ``((t_s, rpm), ...)`` whether it was given as a number or a profile."""
+        return _as_profile(self.setpoint_rpm)
 
     @property
     def load_profile(self) -> Profile:
-        return self.load_torque_nm  # type: ignore[return-value]
+        return _as_profile(self.load_torque_nm)
 
     @property
     def n_steps(self) -> int:
@@ -206,13 +211,13 @@ class Scenario:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form: numbers for constants, ``[[t, value], ...]`` for profiles."""
 
-        def enc(p: Profile) -> float | list[list[float]]:
-            return p[0][1] if len(p) == 1 else [[t, x] for t, x in p]
+        def enc(v: ProfileLike) -> float | list[list[float]]:
+            return [[t, x] for t, x in v] if isinstance(v, tuple) else float(v)  # type: ignore[arg-type]
 
         out: dict[str, Any] = {
             "omega0_rpm": self.omega0_rpm,
-            "setpoint_rpm": enc(self.setpoint_profile),
-            "load_torque_nm": enc(self.load_profile),
+            "setpoint_rpm": enc(self.setpoint_rpm),
+            "load_torque_nm": enc(self.load_torque_nm),
             "duration_s": self.duration_s,
         }
         if self.name is not None:
@@ -220,6 +225,12 @@ class Scenario:
         if self.seed is not None:
             out["seed"] = int(self.seed)
         return out
+
+
+def _as_profile(v: ProfileLike) -> Profile:
+    if isinstance(v, tuple):
+        return v
+    return ((0.0, float(v)),)  # type: ignore[arg-type]
 
 
 def _value_at(p: Profile, t_s: float) -> float:

@@ -20,6 +20,15 @@ def test_trials() -> None:
     assert Scenario.trial(3, seed=7) == t3 and Scenario.trial(3, seed=8) != t3
 
 
+def test_fields_keep_the_form_they_were_given() -> None:
+    sc = Scenario(500, 1500, 0.2)
+    assert sc.setpoint_rpm == 1500.0 and sc.load_torque_nm == 0.2 and sc.duration_s == 1.5
+    assert sc.setpoint_profile == ((0.0, 1500.0),)
+    p = Scenario(500, [[0, 1500], [1, 2000]], 0.2, 2.0)
+    assert p.setpoint_rpm == ((0.0, 1500.0), (1.0, 2000.0))
+    assert p.to_dict()["setpoint_rpm"] == [[0.0, 1500.0], [1.0, 2000.0]]
+
+
 def test_dict_round_trip_and_json() -> None:
     for sc in (Scenario.trial(1), Scenario.trial(3, seed=2), Scenario(700, [[0, 100], [0.5, 0]], 0.1, 1.0)):
         d = json.loads(json.dumps(sc.to_dict()))
