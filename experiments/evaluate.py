@@ -10,11 +10,16 @@ import numpy as np
 
 import dcmotor_env  # noqa: F401  (registers the env)
 from agents.base import Controller, Task, reset_controller
+from dcmotor_env.params import PlantConfig
 from dcmotor_env.scenario import Scenario
 
 
 def run_episode(
-    ctrl: Controller, scenario: Scenario, preset: str = "paper", seed: int = 0, env: gym.Env | None = None
+    ctrl: Controller,
+    scenario: Scenario,
+    preset: str | PlantConfig = "paper",
+    seed: int = 0,
+    env: gym.Env | None = None,
 ) -> dict[str, Any]:
     """One episode; returns the last step's info (``metrics``, ``objective``) plus the traces per 0.01 s."""
     env = env or gym.make("DCMotorPID-v0", preset=preset)

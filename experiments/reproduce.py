@@ -67,6 +67,21 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 CONTROLLERS = ("fixed", "ga-oracle", "lstm", "ann", "ppo", "sac")
 
 
+def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
+    """Rise time with the full supply voltage from t = 0 (no controller respecting the supply rises
+    faster); None without a voltage limit. A proportional gain of 10 per rad/s saturates the supply until
+    the speed is within 2.4 rad/s of the set-point, so the rise happens at full voltage."""
+    from dcmotor_env import get_preset, simulate
+
+    plant = get_preset(preset)
+    if plant.voltage_limit_v is None or not scenario.is_step:
+        return None
+    r = simulate(scenario, (10.0, 0.0, 0.0), preset=plant)
+    k = round(r.metrics["rise_time_s"] / plant.dt_s) - 1
+    assert np.all(np.abs(r.voltage_v[: k + 1]) >= plant.voltage_limit_v - 1e-9), "not saturated"
+    return float(r.metrics["rise_time_s"])
+
+
 def make_controller(name: str, preset: str) -> Any:
     from agents.registry import make_controller as make
 
@@ -166,6 +181,19 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     for name in CONTROLLERS:
         objs = [r["objective"] for r in recs if r["controller"] == name]
         md.append(f"| {name} | " + " | ".join(f"{j:.4g}" for j in objs) + " |")
+    bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
+    if all(b is not None for b in bounds.values()):
+        md += [
+            "",
+            "Reference: the physical rise-time bound, full supply voltage from t = 0: "
+            + ", ".join(f"Trial {k} {1e3 * b:.1f} ms" for k, b in bounds.items() if b is not None)
+            + " (rise times of the controllers: "
+            + "; ".join(
+                f"{n} " + ", ".join(f"{1e3 * summary[n][f'trial{k}']['rise_time_s']:.1f}" for k in (1, 2))
+                for n in CONTROLLERS
+            )
+            + " ms).",
+        ]
     for name in CONTROLLERS:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]

@@ -76,3 +76,10 @@ def test_bench_cli_scenario_file_and_errors(tmp_path: Path) -> None:
     )
     with pytest.raises(ValueError, match="heldout:N:SEED"):
         bench.parse_scenarios("heldout:3")
+
+
+def test_robustness_table(tmp_path: Path) -> None:
+    from experiments import robustness
+
+    table = robustness.main(["--controllers", "fixed", "--out", str(tmp_path)])
+    assert "J +20%" in table and "load step" in table and (tmp_path / "robustness.md").exists()
