@@ -152,12 +152,22 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    from agents.checkpoint import CheckpointError
+    from agents.sb3 import SB3LoadError
+
     recs: list[dict] = []
-    summary: dict[str, dict[str, dict[str, Any]]] = {c: {} for c in CONTROLLERS}
+    names, skipped = [], []
+    for name in CONTROLLERS:  # the shipped checkpoints are for the paper preset
+        try:
+            make_controller(name, preset)
+            names.append(name)
+        except (CheckpointError, SB3LoadError) as e:
+            skipped.append(f"`{name}` ({e})")
+    summary: dict[str, dict[str, dict[str, Any]]] = {c: {} for c in names}
     for k in (1, 2, 3):
         sc = Scenario.trial(k)
         runs = {}
-        for name in CONTROLLERS:
+        for name in names:
             info = run_episode(make_controller(name, preset), sc, preset)
             recs.append(record(name, sc.to_dict(), info["metrics"], info["objective"]))
             summary[name][f"trial{k}"] = info["metrics"]
@@ -172,13 +182,14 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
         "`lstm` / `ann` / `ppo` / `sac` = the shipped checkpoints (agents/checkpoints/).",
         "Metrics: the paper's definitions (paper-summary.md); Trial 3 is the mean over its five set-point",
         "segments. Objective: eq. 21 with unit weights (lower is better).",
+        *([f"Skipped (no checkpoint for this preset): {'; '.join(skipped)}."] if skipped else []),
         "",
         "## Objective (eq. 21)",
         "",
         "| controller | Trial 1 | Trial 2 | Trial 3 |",
         "|---|---|---|---|",
     ]
-    for name in CONTROLLERS:
+    for name in names:
         objs = [r["objective"] for r in recs if r["controller"] == name]
         md.append(f"| {name} | " + " | ".join(f"{j:.4g}" for j in objs) + " |")
     bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
@@ -190,15 +201,15 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
             + " (rise times of the controllers: "
             + "; ".join(
                 f"{n} " + ", ".join(f"{1e3 * summary[n][f'trial{k}']['rise_time_s']:.1f}" for k in (1, 2))
-                for n in CONTROLLERS
+                for n in names
             )
             + " ms).",
         ]
-    for name in CONTROLLERS:
+    for name in names:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
-    print("\n".join(md[: 12 + len(CONTROLLERS)]))
+    print("\n".join(md[: md.index("## Table 1 layout: `" + names[0] + "` beside the paper's LSTM")]))
     print(
         f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
     )
