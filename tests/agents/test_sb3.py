@@ -59,3 +59,11 @@ def test_sha256_mismatch_or_missing_metadata_is_refused(trained: Path, tmp_path:
         SB3Controller.load(tmp_path / "model.zip")
     with pytest.raises(SB3LoadError, match="preset"):
         SB3Controller.load(trained, preset="realistic")
+
+
+@pytest.mark.parametrize("algo", ["a2c", "td3", "sac"])
+def test_other_algorithms_train_and_load(algo: str, tmp_path: Path) -> None:
+    meta = train_sb3(algo, 300, tmp_path, seed=1, n_eval=1, eval_freq=300)
+    assert meta["algo"] == algo and meta["timesteps"] >= 300
+    ctrl = SB3Controller.load(tmp_path)
+    assert ctrl.act(np.zeros(5, dtype=np.float32), {}).shape == (3,)
