@@ -192,4 +192,6 @@ def train_sb3(
         "sha256": sha256_file(zip_path),
     }
     atomic_write_text(out / "model.json", json.dumps(meta, indent=1) + "\n")
+    venv.close()  # flushes and closes the Monitor files
+    eval_env.close()
     return meta
