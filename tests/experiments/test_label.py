@@ -80,7 +80,8 @@ def test_resume_recomputes_nothing_finished(tmp_path: Path) -> None:
 
 
 def test_kill_9_then_rerun_equals_uninterrupted(tmp_path: Path) -> None:
-    args = ["--n", "30", "--seed", "9", "--population", "12", "--generations", "6", "--shard-size", "2"]
+    # 40 shards of ~30 ms: a kill after the third lands well before the end even on a loaded machine
+    args = ["--n", "80", "--seed", "9", "--population", "12", "--generations", "6", "--shard-size", "2"]
     ref, killed = tmp_path / "ref", tmp_path / "killed"
     cmd = [sys.executable, "-m", "experiments.cli", "label", *args, "--workers", "1", "--no-progress"]
     subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True)
@@ -96,7 +97,7 @@ def test_kill_9_then_rerun_equals_uninterrupted(tmp_path: Path) -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_done = len(list((killed / "shards").glob("shard-*.npz")))
-    assert 3 <= n_done < 15 and not (killed / "labels.csv").exists()
+    assert 3 <= n_done < 40 and not (killed / "labels.csv").exists()
     subprocess.run([*cmd, "--out", str(killed)], check=True, capture_output=True)
     assert_same_dataset(ref, killed)
 
