@@ -4,8 +4,10 @@
                   --preset paper --out DIR [--workers W]
 
 Writes DIR/results.json (records ``{"controller", "scenario", "metrics", "objective"}``, in scenario
-order per controller), DIR/results.csv (one row per record, the main metrics), and DIR/report.md (per
-controller: median and IQR of the objective and of each metric, and the share of runs that settle).
+order per controller), DIR/results.csv (one row per record, the main metrics), DIR/report.md (per
+controller: median and IQR of the objective and of each metric, and the share of runs that settle) and,
+for up to 5 scenarios (e.g. ``trials``), one figure per scenario with every controller's speed,
+voltage and gains.
 Each (controller, scenario) run is independent and seeded by its index, so results do not depend on the
 number of workers.
 """
@@ -25,6 +27,8 @@ from dcmotor_env._io import atomic_write_text
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.scenario import Scenario
 from experiments.records import record, write_records
+
+MAX_FIGURES = 5
 
 
 def parse_scenarios(spec: str) -> list[Scenario]:
@@ -90,7 +94,7 @@ def run(
 ) -> list[dict[str, Any]]:
     from joblib import Parallel, delayed
 
-    from agents.registry import make_controller
+    from agents.registry import display_name, make_controller
 
     for spec in controllers:  # fail fast on a bad name or artifact
         make_controller(spec, preset)
@@ -117,6 +121,18 @@ def run(
         )
     atomic_write_text(out / "results.csv", "\n".join(rows) + "\n")
     md = [f"# dcmotor bench ({len(scenarios)} scenarios, preset `{preset}`)", "", report(recs), ""]
+    if len(scenarios) <= MAX_FIGURES:  # per-scenario overlays of all controllers, as the paper's figures
+        from experiments.evaluate import run_episode
+        from experiments.reproduce import figure
+
+        for i, sc in enumerate(scenarios):
+            runs = {
+                display_name(c): run_episode(make_controller(c, preset), sc, preset, seed=i)
+                for c in controllers
+            }
+            figure(out / f"scenario{i}.png", sc.name or f"scenario {i}", sc, preset, runs)
+            md.append(f"![scenario {i}](scenario{i}.png)")
+        md.append("")
     atomic_write_text(out / "report.md", "\n".join(md))
     print("\n".join(md))
     return recs
