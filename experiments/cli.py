@@ -13,6 +13,12 @@ def main(argv: list[str] | None = None) -> int:
     rp = sub.add_parser("reproduce", help="the paper's three trials: tables, figures and results.json")
     rp.add_argument("--out", default="results", help="output folder (default: results/)")
     rp.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    rp.add_argument(
+        "--full",
+        action="store_true",
+        help="regenerate everything from scratch into --work (label, train, SB3, trials; ~30 min)",
+    )
+    rp.add_argument("--work", default="runs/full", help="with --full: the folder for every artifact")
     lb = sub.add_parser("label", help="GA-optimal gains for N random conditions (a resumable dataset)")
     lb.add_argument("--n", type=int, required=True, help="number of operating conditions")
     lb.add_argument("--seed", type=int, required=True)
@@ -65,9 +71,12 @@ def main(argv: list[str] | None = None) -> int:
     pf.add_argument("--quick", action="store_true")
     args = ap.parse_args(argv)
     if args.command == "reproduce":
-        from experiments.reproduce import run
+        from experiments.reproduce import full, run
 
-        run(args.out, args.preset)
+        if args.full:
+            full(args.work, args.preset)
+        else:
+            run(args.out, args.preset)
     elif args.command == "label":
         from agents.ga import GAConfig
         from experiments import label

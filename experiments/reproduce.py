@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -146,7 +147,11 @@ def figure(path: Path, title: str, scenario: Scenario, preset: str, runs: dict[s
     plt.close(fig)
 
 
-def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
+def run(
+    out: str | Path = "results", preset: str = "paper", controllers: Sequence[str] = CONTROLLERS
+) -> list[dict]:
+    """The three trials for ``controllers`` (registry specs; ``NAME=PATH`` for other artifacts)."""
+    from agents.registry import display_name
     from experiments.evaluate import run_episode
 
     out = Path(out)
@@ -156,19 +161,20 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     from agents.sb3 import SB3LoadError
 
     recs: list[dict] = []
-    names, skipped = [], []
-    for name in CONTROLLERS:  # the shipped checkpoints are for the paper preset
+    specs, names, skipped = [], [], []
+    for spec in controllers:  # the shipped checkpoints are for the paper preset
         try:
-            make_controller(name, preset)
-            names.append(name)
+            make_controller(spec, preset)
+            specs.append(spec)
+            names.append(display_name(spec))
         except (CheckpointError, SB3LoadError) as e:
-            skipped.append(f"`{name}` ({e})")
+            skipped.append(f"`{spec}` ({e})")
     summary: dict[str, dict[str, dict[str, Any]]] = {c: {} for c in names}
     for k in (1, 2, 3):
         sc = Scenario.trial(k)
         runs = {}
-        for name in names:
-            info = run_episode(make_controller(name, preset), sc, preset)
+        for spec, name in zip(specs, names, strict=True):
+            info = run_episode(make_controller(spec, preset), sc, preset)
             recs.append(record(name, sc.to_dict(), info["metrics"], info["objective"]))
             summary[name][f"trial{k}"] = info["metrics"]
             runs[name] = info
@@ -179,7 +185,13 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
         "",
         f"Preset `{preset}`. Controllers: `fixed` = constant gains {FIXED_GAINS};",
         "`ga-oracle` = the GA tuned on each trial itself (constant gains);",
-        "`lstm` / `ann` / `ppo` / `sac` = the shipped checkpoints (agents/checkpoints/).",
+        "`lstm` / `ann` / `ppo` / `sac` = the shipped checkpoints (agents/checkpoints/)"
+        + (
+            ""
+            if all("=" not in c for c in specs)
+            else "; artifacts: " + ", ".join(c for c in specs if "=" in c)
+        )
+        + ".",
         "Metrics: the paper's definitions (paper-summary.md); Trial 3 is the mean over its five set-point",
         "segments. Objective: eq. 21 with unit weights (lower is better).",
         *([f"Skipped (no checkpoint for this preset): {'; '.join(skipped)}."] if skipped else []),
@@ -213,4 +225,45 @@ def run(out: str | Path = "results", preset: str = "paper") -> list[dict]:
     print(
         f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
     )
+    return recs
+
+
+def full(
+    work: str | Path = "runs/full", preset: str = "paper", scale: dict[str, int] | None = None
+) -> list[dict]:
+    """Everything from scratch, as the shipped artifacts were made (agents/checkpoints/README.md): label
+    1,000 conditions, train the LSTM and the ANN, train PPO and SAC, then the trials on those artifacts.
+    Each step is skipped when its output exists (labelling resumes by itself). ``scale`` shrinks the
+    steps (tests)."""
+    from agents.ga import GAConfig
+    from experiments import label
+    from experiments.train import TrainConfig, train
+    from experiments.train_sb3 import train_sb3
+
+    sc = {
+        "n": 1000,
+        "population": 50,
+        "generations": 50,
+        "epochs": 200,
+        "ppo": 2_400_000,
+        "sac": 50_000,
+        **(scale or {}),
+    }
+    work = Path(work)
+    data = work / "data"
+    t0 = time.perf_counter()
+    ga = GAConfig(population=sc["population"], generations=sc["generations"])
+    label.run(data, label.LabelConfig(n=sc["n"], seed=0, preset=preset, ga=ga), progress=True)
+    print(f"[full] labels: {time.perf_counter() - t0:.0f} s")
+    for kind in ("lstm", "ann"):
+        if not (work / kind / "results.json").exists():
+            train(data, work / kind, TrainConfig(kind=kind, recipe="extended", epochs=sc["epochs"]))
+        print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
+    for algo in ("ppo", "sac"):
+        if not (work / algo / "model.json").exists():
+            train_sb3(algo, sc[algo], work / algo, preset=preset)
+        print(f"[full] {algo}: {time.perf_counter() - t0:.0f} s")
+    ctrls = ["fixed", "ga-oracle", *(f"{k}={work / k}" for k in ("lstm", "ann", "ppo", "sac"))]
+    recs = run(work / "results", preset, ctrls)
+    print(f"[full] done in {time.perf_counter() - t0:.0f} s")
     return recs

@@ -83,3 +83,16 @@ def test_robustness_table(tmp_path: Path) -> None:
 
     table = robustness.main(["--controllers", "fixed", "--out", str(tmp_path)])
     assert "J +20%" in table and "load step" in table and (tmp_path / "robustness.md").exists()
+
+
+def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
+    from experiments.reproduce import full
+
+    scale = {"n": 8, "population": 8, "generations": 2, "epochs": 2, "ppo": 600, "sac": 200}
+    recs = full(tmp_path, scale=scale)
+    names = {r["controller"] for r in recs}
+    assert names == {"fixed", "ga-oracle", "lstm", "ann", "ppo", "sac"} and len(recs) == 18
+    assert (tmp_path / "results" / "report.md").exists() and (tmp_path / "data" / "labels.csv").exists()
+    before = (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns
+    full(tmp_path, scale=scale)  # every step's output exists: nothing is retrained
+    assert (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns == before
