@@ -59,6 +59,9 @@ class MotorBatch:
         self.n_segments = np.ones(n, dtype=np.int64)
         self.n_substeps = np.zeros(n, dtype=np.int64)
         self._no_rec = np.zeros((3, n, 0))
+        self.noisy = plant.speed_noise_std_rpm > 0.0
+        self.noise_std = np.full(n, plant.speed_noise_std_rpm * RAD_S_PER_RPM)
+        self.noise_key = np.zeros(n, dtype=np.uint64)
 
     def _alloc_profiles(self, p: int, q: int) -> None:
         n = self.n
@@ -83,8 +86,13 @@ class MotorBatch:
         scenarios: Sequence[Scenario],
         idx: np.ndarray | Sequence[int] | None = None,
         motor_params: Sequence[MotorParams] | None = None,
+        noise_keys: np.ndarray | None = None,
     ) -> None:
-        """(Re)start motors ``idx`` (default: all) on ``scenarios``: steady state at omega0, PID at rest."""
+        """(Re)start motors ``idx`` (default: all) on ``scenarios``: steady state at omega0, PID at rest.
+
+        ``noise_keys`` (uint64, one per motor) seed the speed-sensor noise when the plant has some
+        (default: keys derived from the motor index).
+        """
         ids = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
         if len(scenarios) != ids.size:
             raise ValueError(f"got {len(scenarios)} scenarios for {ids.size} motors")
@@ -111,6 +119,15 @@ class MotorBatch:
                 self.kt[b], self.b[b] = mp.kt, mp.b
         w0 = np.array([s.omega0_rpm for s in scenarios]) * RAD_S_PER_RPM
         tl0 = self.tl_v[ids, 0]
+        if self.noisy:
+            if noise_keys is None:
+                noise_keys = np.array(
+                    [
+                        np.random.SeedSequence(0, spawn_key=(int(b),)).generate_state(1, np.uint64)[0]
+                        for b in ids
+                    ]
+                )
+            self.noise_key[ids] = np.asarray(noise_keys, dtype=np.uint64)
         x, ks = kn.initial_state(w0, tl0, self.sp_v[ids, 0], self.kt[ids], self.b[ids])
         self.x[ids] = x
         self.ks[ids] = ks
@@ -145,6 +162,8 @@ class MotorBatch:
             p.derivative_alpha,
             p.omega_limit_rpm * RAD_S_PER_RPM,
             self.level,
+            self.noise_std if self.noisy else None,
+            self.noise_key if self.noisy else None,
         )
 
     # -- read-outs -----------------------------------------------------------------------------------

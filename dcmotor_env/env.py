@@ -68,6 +68,14 @@ class EnvConfig:
         return Scenario.from_dict(options, rng=rng)
 
 
+def noise_keys(mb: MotorBatch, rngs: Sequence[np.random.Generator]) -> np.ndarray | None:
+    """Per-episode sensor-noise keys, drawn from each env's generator only when the plant is noisy (so a
+    noise-free env consumes exactly the draws it always did)."""
+    if not mb.noisy:
+        return None
+    return np.array([r.integers(0, 2**63, dtype=np.uint64) for r in rngs], dtype=np.uint64)
+
+
 def observe(mb: MotorBatch) -> np.ndarray:
     """(n, 5) float32 observations of a batch (layout ``OBS_NAMES``)."""
     x = mb.x
@@ -229,7 +237,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         super().reset(seed=seed)
         sc = self.config.pick_scenario(options, self.np_random)
         self._scenario = sc
-        self._mb.reset([sc])
+        self._mb.reset([sc], noise_keys=noise_keys(self._mb, [self.np_random]))
         self._phi = float(potential(self._mb, self._w, np.zeros(1, dtype=bool))[0])
         self._done = False
         self._history = []

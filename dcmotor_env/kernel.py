@@ -20,6 +20,7 @@ substep loop outside and the motor loop inside, so the motor loop vectorises (SI
 
 from __future__ import annotations
 
+import math
 import types
 
 import numba as nb
@@ -54,9 +55,34 @@ NEVER = np.iinfo(np.int64).max // 4
 STATS_NONE, STATS_OBJECTIVE, STATS_FULL = 0, 1, 2
 
 
-def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
-    """Compile one variant. ``level`` is a compile-time constant, so the accumulator code it does not need
-    is not in the motor loops at all (even untaken, it would keep them from vectorising)."""
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
+_M1 = np.uint64(0xBF58476D1CE4E5B9)
+_M2 = np.uint64(0x94D049BB133111EB)
+
+
+@nb.njit(cache=True, inline="always")
+def _uniform(key: np.uint64, counter: np.uint64) -> float:
+    """A uniform in [0, 1) from (key, counter) by splitmix64: counter-based, so the noise of substep k does
+    not depend on how a run is split into calls or grouped into batches."""
+    z = key + counter * _GOLDEN
+    z = (z ^ (z >> np.uint64(30))) * _M1
+    z = (z ^ (z >> np.uint64(27))) * _M2
+    z = z ^ (z >> np.uint64(31))
+    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@nb.njit(cache=True, inline="always")
+def speed_noise(key: np.uint64, k: np.int64) -> float:
+    """Standard normal sample for substep ``k`` of the motor with noise ``key`` (Box-Muller)."""
+    c = np.uint64(k) * np.uint64(2)
+    u1 = 1.0 - _uniform(key, c)
+    u2 = _uniform(key, c + np.uint64(1))
+    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+
+
+def _make_kernel(level: int, parallel: bool, noisy: bool = False):  # type: ignore[no-untyped-def]
+    """Compile one variant. ``level`` and ``noisy`` are compile-time constants, so code a variant does not
+    need is not in the motor loops at all (even untaken, it would keep them from vectorising)."""
     stats = level > STATS_NONE
     full = level == STATS_FULL
 
@@ -78,6 +104,8 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
         anti_windup: bool,
         alpha: float,
         w_lim: float,
+        noise_std: np.ndarray,  # (B,) speed-sensor noise [rad/s] (used by the noisy variant)
+        noise_key: np.ndarray,  # (B,) uint64 noise keys
     ) -> None:
         n_b = x.shape[0]
         n_p = sp_t.shape[1]
@@ -114,6 +142,9 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
             # substeps from the segment start to this run's first sample; integers held exactly in floats,
             # so sample times do not depend on how a run is split into calls
             tbase = np.empty(n_m)
+            kk0 = np.empty(n_m, dtype=np.int64)  # global substep of this run's first substep
+            nstd = np.empty(n_m)
+            nkey = np.empty(n_m, dtype=np.uint64)
             la = np.empty((NACC, n_m))
             for m in range(n_m):
                 b = b0 + m
@@ -168,6 +199,10 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
                     f1[m] = coef[b, 6] * tl[m]
                     f2[m] = coef[b, 7] * tl[m]
                     tbase[m] = float(k - sp_t[b, p] + 1)
+                    kk0[m] = k
+                    if noisy:
+                        nstd[m] = noise_std[b]
+                        nkey[m] = noise_key[b]
                 if done >= n_sub:
                     break
                 k_rec = ks[b0, K_STEP]
@@ -177,8 +212,15 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
                         w = cw[m]
                         cur = ci[m]
                         i_old = cint[m]
-                        e = sp[m] - w
-                        dd = alpha * cd[m] + one_m_alpha * (e - cep[m]) * inv_dt
+                        if noisy:
+                            # the PID sees the speed through a noisy sensor; the motor is unaffected
+                            kg = kk0[m] + j
+                            e = sp[m] - (w + nstd[m] * speed_noise(nkey[m], kg))
+                            ep = e if kg == 0 else cep[m]  # D_0 = 0 also with noise
+                        else:
+                            e = sp[m] - w
+                            ep = cep[m]
+                        dd = alpha * cd[m] + one_m_alpha * (e - ep) * inv_dt
                         pd = kp[m] * e + kd[m] * dd
                         integ = i_old + e * dt
                         vu = pd + ki[m] * integ
@@ -254,7 +296,7 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
 
     # Each variant gets its own name: numba's on-disk cache is keyed by the function's qualified name and
     # source line, so variants sharing one name would load each other's machine code.
-    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}"
+    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}{'_noisy' if noisy else ''}"
     impl = types.FunctionType(
         _advance_impl.__code__.replace(co_name=name, co_qualname=name),
         _advance_impl.__globals__,
@@ -266,8 +308,14 @@ def _make_kernel(level: int, parallel: bool):  # type: ignore[no-untyped-def]
     return nb.njit(cache=True, error_model="numpy", parallel=parallel)(impl)
 
 
-_KERNELS = {(lv, par): _make_kernel(lv, par) for lv in (0, 1, 2) for par in (False, True)}
+_KERNELS = {
+    (lv, par, nz): _make_kernel(lv, par, nz)
+    for lv in (0, 1, 2)
+    for par in (False, True)
+    for nz in (False, True)
+}
 PARALLEL_MIN_MOTORS = 2 * CHUNK
+_NO_NOISE = (np.zeros(4096), np.zeros(4096, dtype=np.uint64))
 
 
 def advance(
@@ -289,6 +337,8 @@ def advance(
     alpha: float,
     w_lim: float,
     level: int = STATS_FULL,
+    noise_std: np.ndarray | None = None,
+    noise_key: np.ndarray | None = None,
 ) -> None:
     """Advance every motor ``n_sub`` substeps in place (see the module docstring for the arrays).
 
@@ -296,7 +346,12 @@ def advance(
     """
     if rec.shape[2] > 0 and x.shape[0] > 1 and np.any(ks[:, K_STEP] != ks[0, K_STEP]):
         raise ValueError("recording needs every motor of the batch at the same substep")
-    fn = _KERNELS[(level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS)]
+    noisy = noise_std is not None and bool(np.any(noise_std > 0.0))
+    if noise_std is None or noise_key is None:
+        noise_std, noise_key = _NO_NOISE[0][: x.shape[0]], _NO_NOISE[1][: x.shape[0]]
+        if noise_std.shape[0] < x.shape[0]:
+            noise_std, noise_key = np.zeros(x.shape[0]), np.zeros(x.shape[0], dtype=np.uint64)
+    fn = _KERNELS[(level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS, noisy)]
     fn(
         x,
         ks,
@@ -315,6 +370,8 @@ def advance(
         anti_windup,
         alpha,
         w_lim,
+        noise_std,
+        noise_key,
     )
 
 

@@ -70,7 +70,9 @@ class PlantConfig:
     ``anti_windup``: conditional integration (the integral is frozen while the unclipped V is beyond the
     limit); requires a voltage limit. ``derivative_filter_tau_s``: first-order filter on de/dt
     (0 = off, the paper's law). ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as
-    divergence; the motor is frozen there and the env terminates the episode.
+    divergence; the motor is frozen there and the env terminates the episode. ``speed_noise_std_rpm``:
+    Gaussian noise on the speed the PID measures, drawn anew every substep (the motor and the metrics see
+    the true speed); 0 = a perfect sensor, the paper's case.
     """
 
     name: str = "paper"
@@ -81,6 +83,7 @@ class PlantConfig:
     anti_windup: bool = False
     derivative_filter_tau_s: float = 0.0
     omega_limit_rpm: float = 60000.0
+    speed_noise_std_rpm: float = 0.0
 
     def __post_init__(self) -> None:
         o = "PlantConfig"
@@ -109,6 +112,9 @@ class PlantConfig:
             v.non_negative(o, "derivative_filter_tau_s", self.derivative_filter_tau_s),
         )
         object.__setattr__(self, "omega_limit_rpm", v.positive(o, "omega_limit_rpm", self.omega_limit_rpm))
+        object.__setattr__(
+            self, "speed_noise_std_rpm", v.non_negative(o, "speed_noise_std_rpm", self.speed_noise_std_rpm)
+        )
 
     @property
     def substeps_per_control(self) -> int:

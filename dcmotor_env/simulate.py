@@ -101,6 +101,7 @@ def simulate(
     motor_params: Sequence[MotorParams] | None = None,
     features: bool = True,
     stats: str = "full",
+    noise_seed: int = 0,
 ) -> SimResult:
     """Simulate the PID-controlled motor on ``scenario`` with ``gains`` (Kp, Ki, Kd).
 
@@ -110,6 +111,8 @@ def simulate(
     trace (metrics are streamed in the kernel either way). ``features=False`` with constant gains runs the
     whole horizon in one kernel call. ``motor_params``: per-motor constants (batch only).
     ``stats="objective"`` streams only the eq.-21 terms (faster; ``metrics`` is then unavailable).
+    ``noise_seed`` seeds the speed-sensor noise of a plant that has some (motor b's stream depends only
+    on (noise_seed, b)).
     """
     plant = get_preset(preset)
     w = mt.check_weights(weights)
@@ -135,7 +138,15 @@ def simulate(
     if stats not in ("full", "objective"):
         raise ValueError(f"stats = {stats!r}: must be 'full' or 'objective'")
     mb = MotorBatch(plant, n_b, stats=stats)
-    mb.reset(scens, motor_params=motor_params)
+    keys = None
+    if mb.noisy:
+        keys = np.array(
+            [
+                np.random.SeedSequence(noise_seed, spawn_key=(b,)).generate_state(1, np.uint64)[0]
+                for b in range(n_b)
+            ]
+        )
+    mb.reset(scens, motor_params=motor_params, noise_keys=keys)
     rec_every = 1 if record == "substep" else per
     n_rec = 0 if record == "none" else sc0.n_substeps // rec_every
     rec = np.zeros((3, n_b, n_rec)) if n_rec else None

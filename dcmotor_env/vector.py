@@ -22,7 +22,7 @@ from gymnasium.vector.utils import batch_space
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.batch import MotorBatch
-from dcmotor_env.env import EnvConfig, check_action, observe, potential
+from dcmotor_env.env import EnvConfig, check_action, noise_keys, observe, potential
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig
 from dcmotor_env.scenario import Scenario
 
@@ -87,7 +87,7 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             scens = [self.config.pick_scenario(options, self._rngs[i]) for i in ids]
         for i, s in zip(ids, scens, strict=True):
             self._scenarios[i] = s
-        self._mb.reset(scens, ids)
+        self._mb.reset(scens, ids, noise_keys=noise_keys(self._mb, [self._rngs[i] for i in ids]))
         self._phi[ids] = potential(self._mb, self._w, np.zeros(self.num_envs, dtype=bool))[ids]
         self._gains[ids] = 0.0
         self._autoreset[ids] = False

@@ -4,7 +4,8 @@
 
 Each case runs Trials 1 and 2 (a load step case: Trial 1 with the load stepping from 0.2 to 0.5 N m at
 0.75 s) and reports the eq.-21 objective and how much it degrades against the nominal motor
-(ratio to nominal). The controllers are not told about the change. Sensor noise is not in the suite yet.
+(ratio to nominal), and with Gaussian speed-sensor noise (10 rpm per 1e-4 s sample). The controllers are
+not told about the change.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ CASES: dict[str, dict[str, float]] = {
     "La -20%": {"la": 0.8},
     "b +20%": {"b": 1.2},
     "b -20%": {"b": 0.8},
+    "sensor noise 10 rpm": {"noise_rpm": 10.0},
 }
 
 
@@ -49,8 +51,10 @@ def main(argv: list[str] | None = None) -> str:
     nominal: dict[str, float] = {}
     cases = [(name, f) for name, f in CASES.items()] + [("load step", {})]
     for case, factors in cases:
-        plant = (
-            base.replace(name=f"{base.name}:{case}", motor=base.motor.scaled(**factors)) if factors else base
+        factors = dict(factors)
+        noise = factors.pop("noise_rpm", 0.0)
+        plant = base.replace(
+            name=f"{base.name}:{case}", motor=base.motor.scaled(**factors), speed_noise_std_rpm=noise
         )
         scs = scenarios()["load step" if case == "load step" else "trials 1-2"]
         cells = []
