@@ -219,6 +219,14 @@ def run(
         ]
     for name in names:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
+    from experiments.robustness import table as robustness_table
+
+    md += [
+        "",
+        "## Robustness (the same controllers, motor constants off nominal, sensor noise, a load step)",
+        "",
+        robustness_table(specs, preset),
+    ]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
     print("\n".join(md[: md.index("## Table 1 layout: `" + names[0] + "` beside the paper's LSTM")]))

@@ -39,19 +39,14 @@ def scenarios() -> dict[str, list[Scenario]]:
     return {"trials 1-2": [Scenario.trial(1), Scenario.trial(2)], "load step": [step]}
 
 
-def main(argv: list[str] | None = None) -> str:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--controllers", default="fixed,ga-oracle,lstm")
-    ap.add_argument("--preset", default="paper", choices=["paper", "realistic"])
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args(argv)
-    base = get_preset(args.preset)
-    specs = args.controllers.split(",")
+def table(specs: list[str], preset: str = "paper") -> str:
+    """The robustness table (Markdown) for controller specs."""
+    base = get_preset(preset)
     rows = []
     nominal: dict[str, float] = {}
-    cases = [(name, f) for name, f in CASES.items()] + [("load step", {})]
-    for case, factors in cases:
-        factors = dict(factors)
+    cases = [*CASES.items(), ("load step", {})]
+    for case, raw in cases:
+        factors = dict(raw)
         noise = factors.pop("noise_rpm", 0.0)
         plant = base.replace(
             name=f"{base.name}:{case}", motor=base.motor.scaled(**factors), speed_noise_std_rpm=noise
@@ -60,24 +55,32 @@ def main(argv: list[str] | None = None) -> str:
         cells = []
         for spec in specs:
             j = float(
-                np.mean([run_episode(make_controller(spec, args.preset), s, plant)["objective"] for s in scs])
+                np.mean([run_episode(make_controller(spec, preset), s, plant)["objective"] for s in scs])
             )
-            key = f"{spec}|{'step' if case == 'load step' else 'trials'}"
-            if case in ("nominal", "load step") and key not in nominal:
-                nominal[key] = j
-            ref = nominal.get(f"{spec}|trials") if case != "load step" else None
-            cells.append(f"{j:.4g}" + (f" ({j / ref:.2f}x)" if ref and case != "nominal" else ""))
+            if case == "nominal":
+                nominal[spec] = j
+            ref = nominal.get(spec) if case not in ("nominal", "load step") else None
+            cells.append(f"{j:.4g}" + (f" ({j / ref:.2f}x)" if ref else ""))
         rows.append(f"| {case} | " + " | ".join(cells) + " |")
     head = (
         "| case (mean eq. 21 over Trials 1-2; ratio to nominal) | "
         + " | ".join(map(display_name, specs))
         + " |"
     )
-    table = "\n".join([head, "|---|" + "---|" * len(specs), *rows])
-    print(table)
+    return "\n".join([head, "|---|" + "---|" * len(specs), *rows])
+
+
+def main(argv: list[str] | None = None) -> str:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controllers", default="fixed,ga-oracle,lstm")
+    ap.add_argument("--preset", default="paper", choices=["paper", "realistic"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    t = table(args.controllers.split(","), args.preset)
+    print(t)
     if args.out:
-        atomic_write_text(Path(args.out) / "robustness.md", "# Robustness\n\n" + table + "\n")
-    return table
+        atomic_write_text(Path(args.out) / "robustness.md", "# Robustness\n\n" + t + "\n")
+    return t
 
 
 if __name__ == "__main__":
