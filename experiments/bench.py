@@ -64,7 +64,7 @@ def _iqr(x: np.ndarray) -> tuple[float, float, float]:
 
 def report(records: Sequence[dict[str, Any]]) -> str:
     names = list(dict.fromkeys(r["controller"] for r in records))
-    keys = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm", "iae")
+    keys = (*METRIC_KEYS[:8], "rise_time_10_90_s", "iae")
     lines = [
         "| controller | runs | objective median [IQR] | settled | "
         + " | ".join(f"{k} median [IQR]" for k in keys)
@@ -80,6 +80,19 @@ def report(records: Sequence[dict[str, Any]]) -> str:
             v = np.array([r["metrics"][k] for r in rs], dtype=float)
             cells.append("{:.4g} [{:.4g}, {:.4g}]".format(*_iqr(v)))
         lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def table1_layout(records: Sequence[dict[str, Any]], scenarios: Sequence[Scenario]) -> str:
+    """Metric rows, one column per (scenario, controller): the paper's Table 1, for every controller."""
+    names = list(dict.fromkeys(r["controller"] for r in records))
+    cols = [(i, n) for i in range(len(scenarios)) for n in names]
+    by = {(i, n): r for n in names for i, r in enumerate(r for r in records if r["controller"] == n)}
+    head = "| metric | " + " | ".join(f"{scenarios[i].name or f's{i}'} {n}" for i, n in cols) + " |"
+    lines = [head, "|---|" + "---|" * len(cols)]
+    for k in (*METRIC_KEYS[:8], "objective"):
+        vals = [by[c]["objective"] if k == "objective" else by[c]["metrics"][k] for c in cols]
+        lines.append(f"| {k} | " + " | ".join(f"{float(v):.4g}" for v in vals) + " |")
     return "\n".join(lines)
 
 
@@ -121,6 +134,8 @@ def run(
         )
     atomic_write_text(out / "results.csv", "\n".join(rows) + "\n")
     md = [f"# dcmotor bench ({len(scenarios)} scenarios, preset `{preset}`)", "", report(recs), ""]
+    if len(scenarios) <= MAX_FIGURES:
+        md += ["## Per scenario (the paper's Table 1 layout)", "", table1_layout(recs, scenarios), ""]
     if len(scenarios) <= MAX_FIGURES:  # per-scenario overlays of all controllers, as the paper's figures
         from experiments.evaluate import run_episode
         from experiments.reproduce import figure
