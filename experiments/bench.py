@@ -58,7 +58,9 @@ def _run(spec: str, scenario: dict[str, Any], preset: str, index: int) -> dict[s
 
 
 def _iqr(x: np.ndarray) -> tuple[float, float, float]:
-    q1, med, q3 = np.percentile(x, [25, 50, 75])
+    # with infinite entries (never settled) interpolation would give inf - inf: take order statistics
+    method = "linear" if np.all(np.isfinite(x)) else "nearest"
+    q1, med, q3 = np.percentile(x, [25, 50, 75], method=method)
     return float(med), float(q1), float(q3)
 
 
