@@ -142,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
     elif args.command == "bench":
+        from agents.checkpoint import CheckpointError
+        from agents.sb3 import SB3LoadError
         from experiments import bench
 
         try:
@@ -154,7 +156,7 @@ def main(argv: list[str] | None = None) -> int:
                 workers=args.workers,
                 progress=not args.no_progress,
             )
-        except ValueError as e:
+        except (ValueError, CheckpointError, SB3LoadError) as e:
             print(f"dcmotor bench: {e}", file=sys.stderr)
             return 2
     elif args.command == "perf":

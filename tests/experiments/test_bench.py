@@ -74,6 +74,24 @@ def test_bench_cli_scenario_file_and_errors(tmp_path: Path) -> None:
         )
         == 2
     )
+    # the shipped checkpoints are for the paper preset: a clear refusal, no traceback
+    assert (
+        main(
+            [
+                "bench",
+                "--controllers",
+                "lstm",
+                "--scenarios",
+                "trials",
+                "--preset",
+                "realistic",
+                "--out",
+                str(tmp_path / "y"),
+                "--no-progress",
+            ]
+        )
+        == 2
+    )
     with pytest.raises(ValueError, match="heldout:N:SEED"):
         bench.parse_scenarios("heldout:3")
 
