@@ -23,6 +23,7 @@ from experiments.label import (
     DatasetError,
     LabelConfig,
     read_shard,
+    settings_hash,
     shard_path,
 )
 
@@ -70,7 +71,10 @@ class LabelDataset:
             cfg = LabelConfig.from_settings(manifest["settings"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise DatasetError(f"{man_path}: not a dcmotor label manifest ({e})") from None
-        if manifest.get("config_hash") != cfg.config_hash():
+        # the hash of the settings as stored: a dataset made by another version of the package (whose
+        # settings have other fields) still loads; resuming it is what compares settings
+        stored_hash = str(manifest.get("config_hash"))
+        if stored_hash != settings_hash(manifest["settings"]):
             raise DatasetError(f"{man_path}: config hash does not match its settings (edited by hand?)")
         parts = []
         for k in range(cfg.n_shards):
@@ -79,7 +83,7 @@ class LabelDataset:
                 raise DatasetError(
                     f"{p}: missing; rerun the same `dcmotor label` command to finish the dataset"
                 )
-            parts.append(read_shard(p, cfg.config_hash(), cfg.shard_range(k)))
+            parts.append(read_shard(p, stored_hash, cfg.shard_range(k)))
         arrays = {key: np.concatenate([d[key] for d in parts]) for key in parts[0]}
         return cls(root, manifest, arrays)
 

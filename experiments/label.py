@@ -101,8 +101,7 @@ class LabelConfig:
         }
 
     def config_hash(self) -> str:
-        blob = json.dumps(self.settings(), sort_keys=True).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return settings_hash(self.settings())
 
     def manifest(self) -> dict[str, Any]:
         return {"config_hash": self.config_hash(), "settings": self.settings()}
@@ -118,6 +117,11 @@ class LabelConfig:
             ga=GAConfig(**s["ga"]),
             duration_s=s["duration_s"],
         )
+
+
+def settings_hash(settings: dict[str, Any]) -> str:
+    """The config hash of a settings dict (as stored in a manifest)."""
+    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
 def condition(seed: int, i: int, duration_s: float = 1.5) -> tuple[Scenario, np.random.SeedSequence]:

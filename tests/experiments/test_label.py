@@ -158,3 +158,24 @@ def test_dataset_split_by_condition_with_train_only_statistics(tmp_path: Path) -
     assert ds.split(seed=2).test.tolist() != s.test.tolist()
     stored = json.loads((tmp_path / "splits" / "split-seed1-test0.2.json").read_text())
     assert stored["train"] == s.train.tolist() and stored["mean"] == s.mean.tolist()
+
+
+def test_dataset_made_by_another_version_still_loads(tmp_path: Path) -> None:
+    # Regression: loading recomputed the hash from today's settings (e.g. a PlantConfig field added
+    # since), so a dataset written by an earlier version could not be loaded at all.
+    c = cfg()
+    label.run(tmp_path, c, workers=1, progress=False)
+    man = json.loads((tmp_path / "manifest.json").read_text())
+    man["settings"]["plant"].pop("speed_noise_std_rpm")  # as written before that field existed
+    old_hash = label.settings_hash(man["settings"])
+    man["config_hash"] = old_hash
+    (tmp_path / "manifest.json").write_text(json.dumps(man))
+    for p in sorted((tmp_path / "shards").glob("shard-*.npz")):
+        k = int(p.stem.split("-")[1])
+        d = label.read_shard(p, c.config_hash(), c.shard_range(k))
+        label.write_shard(p, d, old_hash)
+    ds = LabelDataset.load(tmp_path)
+    assert len(ds) == 12 and ds.config_hash == old_hash
+    # resuming it with today's settings is refused, naming the difference
+    with pytest.raises(DatasetError, match="speed_noise_std_rpm"):
+        label.run(tmp_path, c, workers=1, progress=False)
