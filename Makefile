@@ -35,6 +35,9 @@ type: $(BIN)/dcmotor
 
 bench: $(BIN)/dcmotor
 	$(BIN)/python -m experiments.perf
+	$(BIN)/python -m experiments.perf_ga
+	$(BIN)/python -m experiments.perf_lstm
+	$(BIN)/python -m experiments.accuracy
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
