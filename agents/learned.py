@@ -34,7 +34,6 @@ FEATURE_SPECS: dict[str, dict[str, Any]] = {
         "period_s": 0.01,
     },
 }
-FEATURE_SPEC = FEATURE_SPECS["paper"]
 
 
 def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:

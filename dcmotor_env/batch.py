@@ -168,10 +168,6 @@ class MotorBatch:
 
     # -- read-outs -----------------------------------------------------------------------------------
     @property
-    def step_index(self) -> np.ndarray:
-        return self.ks[:, kn.K_STEP]
-
-    @property
     def time_s(self) -> np.ndarray:
         return self.ks[:, kn.K_STEP] * self.plant.dt_s
 
@@ -201,10 +197,6 @@ class MotorBatch:
     def diverged(self) -> np.ndarray:
         return kn.diverged(self.x)
 
-    @property
-    def done(self) -> np.ndarray:
-        return self.ks[:, kn.K_STEP] >= self.n_substeps
-
     def features(self) -> np.ndarray:
         """The paper's PID features (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
         return feature_rows(self.x)
@@ -215,15 +207,13 @@ class MotorBatch:
             raise RuntimeError('segment metrics need a batch built with stats="full"')
         return [mt.finalize(self.acc[b, p]) for p in range(int(self.ks[b, kn.K_SP]) + 1)]
 
-    def segments_started(self) -> np.ndarray:
-        return self.ks[:, kn.K_SP] + 1
-
     def objective(
         self, weights: Sequence[float] | np.ndarray = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False
     ) -> np.ndarray:
         """Eq.-21 objective of each motor's run so far: the mean over the set-point segments it has begun.
 
-        ``partial=True``: pending rise/settling times count as the time elapsed (see ``objective_from_acc``).
+        ``partial=True``: pending rise/settling times count as the time elapsed
+        (see ``metrics.objective_rows``).
         """
         if not self.stats:
             raise RuntimeError('this batch was built with stats="none"')

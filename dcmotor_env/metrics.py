@@ -417,6 +417,10 @@ def episode_objective(
 
 @nb.njit(cache=True)
 def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: bool) -> np.ndarray:
+    """Eq.-21 objective per motor straight from kernel accumulators ``acc`` (B, P, NACC): the mean over the
+    first ``n_seg[b]`` set-point segments (the rest is padding or not reached yet), ``w`` = 4 validated
+    weights. ``partial=True`` scores a run still under way: a rise or settling time that is still pending
+    counts as the time elapsed so far instead of the penalty."""
     out = np.zeros(acc.shape[0])
     for b in range(acc.shape[0]):
         n = max(n_seg[b], 1)
@@ -429,20 +433,3 @@ def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: b
             out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, r[A_ERR], w, r[A_DIV] != 0.0)
         out[b] /= n
     return out
-
-
-def objective_from_acc(
-    acc: np.ndarray,
-    n_segments: np.ndarray,
-    weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
-    *,
-    partial: bool = False,
-) -> np.ndarray:
-    """Vectorised :func:`episode_objective` straight from kernel accumulators ``acc`` (B, P, NACC).
-
-    ``n_segments`` (B,) says how many set-point segments of each motor to include (the rest is padding or
-    not reached yet). ``partial=True`` scores a run still under way: a rise or settling time that is still
-    pending counts as the time elapsed so far instead of the penalty.
-    """
-    w = np.asarray(check_weights(weights))
-    return objective_rows(acc, np.asarray(n_segments, dtype=np.int64), w, partial)

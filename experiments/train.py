@@ -104,12 +104,17 @@ def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarr
 def _closed_loop(
     kind: str, weights: dict[str, np.ndarray], meta: dict[str, Any], scs: list[Scenario]
 ) -> float:
-    from agents.lstm import LSTMController
-    from agents.mlp import ANNController
-    from experiments.evaluate import objectives
+    """Median closed-loop objective of the model with ``weights`` on ``scs``."""
+    return float(np.median(rollout(_controller(kind, weights, meta), scs, meta["preset"])[1]))
 
-    cls = LSTMController if kind == "lstm" else ANNController
-    return float(np.median(objectives(cls(weights, meta), scs, meta["preset"])))
+
+def _weights(model: Any) -> dict[str, np.ndarray]:
+    return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+
+
+def _mse(model: Any, scale: Any, xb: Any, yb: Any) -> Any:
+    """Mean squared error of every step's output against the sequence's constant target, per gain scale."""
+    return (((model(xb) - yb[:, None, :]) / scale) ** 2).mean()
 
 
 def _controller(kind: str, weights: dict[str, np.ndarray], meta: dict[str, Any]) -> Any:
@@ -133,7 +138,6 @@ def _dagger(
     model: Any,
     opt: Any,
     gen: Any,
-    loss_of: Any,
     writer_dir: Path,
 ) -> None:
     """DAgger rounds; model selection by the closed-loop median objective on the validation conditions."""
@@ -145,13 +149,12 @@ def _dagger(
     preset = meta["preset"]
     fit_scs = [Scenario(*ds.conditions[i], 1.5) for i in fit_idx]
     val_scs = [Scenario(*ds.conditions[i], 1.5) for i in val_idx]
-    _, j_val = rollout(_controller(cfg.kind, weights, meta), val_scs, preset)
-    best_j, best_round = float(np.median(j_val)), 0
+    best_j, best_round = _closed_loop(cfg.kind, weights, meta, val_scs), 0
     writer.add_scalar("dagger/val_closed_loop_objective", best_j, 0)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
     xs, ys = [x[torch.from_numpy(fit_idx)]], [y[torch.from_numpy(fit_idx)]]
     for r in range(1, cfg.dagger_rounds + 1):
-        w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+        w_now = _weights(model)
         raw, _ = rollout(_controller(cfg.kind, w_now, meta), fit_scs, preset)
         xs.append(torch.from_numpy(((raw - mean) / std).astype(np.float32)))
         ys.append(y[torch.from_numpy(fit_idx)])
@@ -162,14 +165,12 @@ def _dagger(
             for b in range(0, perm.numel(), cfg.batch_size):
                 idx = perm[b : b + cfg.batch_size]
                 opt.zero_grad()
-                pred = model(xa[idx])
-                loss = (((pred - ya[idx][:, None, :]) / s) ** 2).mean()
+                loss = _mse(model, s, xa[idx], ya[idx])
                 loss.backward()
                 opt.step()
         model.eval()
-        w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
-        _, j_val = rollout(_controller(cfg.kind, w_now, meta), val_scs, preset)
-        j = float(np.median(j_val))
+        w_now = _weights(model)
+        j = _closed_loop(cfg.kind, w_now, meta, val_scs)
         writer.add_scalar("dagger/val_closed_loop_objective", j, r)
         if j < best_j:
             best_j, best_round = j, r
@@ -268,9 +269,7 @@ def train(
     s = torch.from_numpy(scale)
 
     def loss_of(idx: np.ndarray | torch.Tensor) -> torch.Tensor:
-        xb = x[idx]
-        pred = model(xb)  # (B, T, 3)
-        return (((pred - y[idx][:, None, :]) / s) ** 2).mean()
+        return _mse(model, s, x[idx], y[idx])
 
     state_path = out / "resume.pt"
     start, best, best_epoch, bad = 0, math.inf, -1, 0
@@ -324,12 +323,12 @@ def train(
             writer.add_scalar(f"val/rel_err_{name}", float(rel[k]), epoch)
         if vloss < best:
             best, best_epoch, bad = vloss, epoch, 0
-            weights = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+            weights = _weights(model)
             ck.save(out, weights, {**meta_base, "results": {"best_epoch": epoch, "val_loss": vloss}})
         else:
             bad += 1
         if (epoch + 1) % cfg.eval_every == 0 and val_scs:
-            w_now = {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
+            w_now = _weights(model)
             j = _closed_loop(cfg.kind, w_now, meta_base, val_scs)
             writer.add_scalar("charts/closed_loop_objective", j, epoch)
         _atomic_torch_save(
@@ -375,7 +374,6 @@ def train(
             model,
             opt,
             gen,
-            loss_of,
             writer_dir=out / "tb",
         )
     # test-set figures of the selected weights
