@@ -2,7 +2,10 @@
 
 Nothing is ever unpickled: weights are read with ``safetensors`` (numpy, no torch needed) and metadata
 is JSON. Both files are written to temp files and ``os.replace``d. ``load`` checks that the files are
-complete, that the weights match the model config, and (when asked) the preset and feature spec.
+complete, that the weights match their recorded sha256, that the metadata which decides what the weights
+mean (``CONTRACT``: model config, preset, feature spec, normalisation, target space) has the required
+types and was not edited since training (each leaf's hash is recorded in ``fields_sha256``; an edit is
+refused naming the field), and (when asked) the preset and model kind.
 """
 
 from __future__ import annotations
@@ -17,9 +20,42 @@ import numpy as np
 
 from dcmotor_env._io import atomic_write_bytes
 
-FORMAT = "dcmotor-pid-checkpoint/1"
+FORMAT = "dcmotor-pid-checkpoint/2"
 WEIGHTS = "model.safetensors"
 META = "checkpoint.json"
+#: metadata keys that decide what the weights mean, with their JSON types; each leaf is hashed
+CONTRACT: dict[str, type] = {
+    "env_id": str,
+    "preset": str,
+    "model_kind": str,
+    "model": dict,
+    "feature_spec": dict,
+    "normalization": dict,
+    "target_space": dict,
+}
+#: keys ``save`` computes itself
+RESERVED = ("format", "weights_sha256", "fields_sha256")
+
+
+def _digest(value: Any) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def _leaves(meta: dict[str, Any]) -> dict[str, Any]:
+    """``{"model.head": "action", ...}``: the contract's leaves by dotted path."""
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, v: Any) -> None:
+        if isinstance(v, dict) and v:
+            for k in v:
+                walk(f"{prefix}.{k}", v[k])
+        else:
+            out[prefix] = v
+
+    for key in CONTRACT:
+        if key in meta:
+            walk(key, meta[key])
+    return out
 
 
 class CheckpointError(RuntimeError):
@@ -32,9 +68,18 @@ def save(directory: str | os.PathLike[str], weights: dict[str, np.ndarray], meta
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
+    missing = [k for k in CONTRACT if k not in meta]
+    if missing:
+        raise ValueError(f"checkpoint metadata lacks {missing}")
     blob = st_save({k: np.ascontiguousarray(v) for k, v in weights.items()})
     atomic_write_bytes(d / WEIGHTS, blob)
-    body = {"format": FORMAT, **meta, "weights_sha256": hashlib.sha256(blob).hexdigest()}
+    body = {k: v for k, v in meta.items() if k not in RESERVED}
+    body = {
+        "format": FORMAT,
+        **body,
+        "weights_sha256": hashlib.sha256(blob).hexdigest(),
+        "fields_sha256": {path: _digest(v) for path, v in _leaves(body).items()},
+    }
     atomic_write_bytes(d / META, (json.dumps(body, indent=1, sort_keys=True) + "\n").encode())
     return d
 
@@ -58,7 +103,9 @@ def load(
     except (OSError, ValueError) as e:
         raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        raise CheckpointError(f"{meta_path}: not a {FORMAT} checkpoint")
+        have = meta.get("format") if isinstance(meta, dict) else None
+        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {FORMAT!r}")
+    validate_meta(meta, meta_path)
     blob = w_path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
         raise CheckpointError(f"{w_path}: corrupt or replaced (sha256 does not match {META})")
@@ -74,3 +121,20 @@ def load(
                 "train a checkpoint for this setting or pass a matching one"
             )
     return weights, meta
+
+
+def validate_meta(meta: dict[str, Any], where: Path) -> None:
+    """Required keys and types, then every contract leaf against its recorded hash."""
+    for key, typ in {**CONTRACT, "weights_sha256": str, "fields_sha256": dict}.items():
+        if not isinstance(meta.get(key), typ):
+            raise CheckpointError(f"{where}: {key} = {meta.get(key)!r}: must be a JSON {typ.__name__}")
+    recorded: dict[str, Any] = meta["fields_sha256"]
+    leaves = _leaves(meta)
+    for path in sorted(set(recorded) | set(leaves)):
+        if path not in leaves:
+            raise CheckpointError(f"{where}: field {path} was removed after training; restore the file")
+        if recorded.get(path) != _digest(leaves[path]):
+            raise CheckpointError(
+                f"{where}: field {path} = {leaves[path]!r} was edited after training (its hash does not"
+                " match fields_sha256); restore the file or retrain"
+            )

@@ -133,8 +133,8 @@ class Fitness:
         population: int,
     ) -> None:
         self.scenarios = list(scenarios)
-        self.n_sub = self.scenarios[0].n_substeps
-        if any(s.n_substeps != self.n_sub for s in self.scenarios):
+        self.n_sub = self.scenarios[0].grid(plant)[1]
+        if any(s.grid(plant)[1] != self.n_sub for s in self.scenarios):
             raise ValueError("conditions tuned together must share one duration")
         self.population = population
         self.action_map = action_map

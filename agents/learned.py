@@ -82,9 +82,18 @@ class LearnedGainController:
     ) -> None:
         self.meta = meta
         self.path = path
-        self.model_config = ModelConfig.from_dict(meta["model"])
-        if self.model_config.kind != self.kind:
+        try:
+            self.model_config = ModelConfig.from_dict(meta["model"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise ck.CheckpointError(
+                f"{path}: field model = {meta.get('model')!r} is invalid ({e})"
+            ) from None
+        if self.model_config.kind != self.kind or meta.get("model_kind") != self.kind:
             raise ck.CheckpointError(f"{path}: holds a {self.model_config.kind!r} model, not {self.kind!r}")
+        if self.model_config.n_out != 3:
+            raise ck.CheckpointError(
+                f"{path}: field model.n_out = {self.model_config.n_out!r}: must be 3 (the gains)"
+            )
         try:
             self.net: NumpyLSTM | NumpyMLP = numpy_model(self.model_config, weights)
         except KeyError as e:
@@ -96,6 +105,15 @@ class LearnedGainController:
         if len(FEATURE_SPECS[self.spec]["names"]) != self.model_config.n_features:
             raise ck.CheckpointError(f"{path}: feature spec and model input size disagree")
         norm = meta["normalization"]
+        n_in = self.model_config.n_features
+        for key in ("mean", "std"):
+            v = np.asarray(norm.get(key), dtype=object)
+            ok = v.shape == (n_in,) and all(isinstance(x, (int, float)) and np.isfinite(x) for x in v)
+            if not ok or (key == "std" and min(v) <= 0):
+                raise ck.CheckpointError(
+                    f"{path}: field normalization.{key} = {norm.get(key)!r}: must be {n_in} finite numbers"
+                    + (" > 0" if key == "std" else "")
+                )
         self.mean = np.asarray(norm["mean"], dtype=np.float32)
         self.std = np.asarray(norm["std"], dtype=np.float32)
         # the action coordinates an "action" head was trained in (they map to gains)

@@ -1,14 +1,22 @@
-"""Stable-Baselines3 policies as controllers, loaded only from zips whose sha256 matches their metadata.
+"""Stable-Baselines3 policies as controllers, loaded without unpickling anything from the file.
 
-An SB3 zip can carry pickled objects; we only load a zip that this project's ``dcmotor train-sb3`` wrote
-(its ``model.json`` beside it records the zip's sha256), and refuse anything else with a message.
+An SB3 zip's ``data`` entry holds cloudpickled objects (policy class, spaces, schedules) and SB3's own
+``load`` unpickles them: a crafted zip runs code. So we never call it. ``SB3Controller.load`` rebuilds the
+policy from trusted parts only: the algorithm's ``MlpPolicy`` class, the observation and action spaces of
+``DCMotorPID-v0`` built from the JSON ``env_kwargs`` in ``model.json``, the ``policy_kwargs`` that are
+plain JSON in ``data`` (else the JSON ``policy_kwargs`` of ``model.json``), and the weights in
+``policy.pth`` read with ``torch.load(weights_only=True)`` (tensors only; anything else is refused).
+The sha256 in ``model.json`` beside the zip detects a corrupted or swapped file; it is not what keeps
+the load safe.
 """
 
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 import os
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +28,53 @@ SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 
 class SB3LoadError(RuntimeError):
     """A zip that is not a verified dcmotor-pid SB3 model."""
+
+
+#: ``model.json`` keys the loader needs, with their JSON types
+_META_TYPES: dict[str, type] = {"algo": str, "env_kwargs": dict, "sha256": str}
+
+
+def _policy_from_zip(p: Path, meta: dict[str, Any]) -> Any:
+    """The SB3 policy of zip ``p``, rebuilt from trusted classes and ``weights_only`` tensors."""
+    import gymnasium as gym
+    import torch
+
+    import dcmotor_env  # noqa: F401  (registers DCMotorPID-v0)
+
+    try:
+        with zipfile.ZipFile(p) as z:
+            data = json.loads(z.read("data"))
+            weights = z.read("policy.pth")
+    except (zipfile.BadZipFile, KeyError, ValueError, OSError) as e:
+        raise SB3LoadError(f"{p}: not an SB3 model zip ({e})") from None
+    if not isinstance(data, dict):
+        raise SB3LoadError(f"{p}: its data entry is not a JSON object")
+    kwargs = data.get("policy_kwargs", {})
+    if isinstance(kwargs, dict) and ":serialized:" in kwargs:
+        # SB3 pickles policy_kwargs that hold classes (A2C's RMSprop optimizer); inference needs only
+        # the architecture keys, which train-sb3 records as JSON in model.json (strict weight loading
+        # below refuses any architecture mismatch)
+        kwargs = meta.get("policy_kwargs", {})
+    if not isinstance(kwargs, dict):
+        raise SB3LoadError(f"{p}: policy_kwargs = {kwargs!r}: must be a JSON object")
+    try:
+        env = gym.make("DCMotorPID-v0", **meta["env_kwargs"])
+    except (TypeError, ValueError) as e:
+        raise SB3LoadError(f"{p}: model.json env_kwargs {meta['env_kwargs']!r} are invalid ({e})") from None
+    try:
+        cls = algo_class(meta["algo"]).policy_aliases["MlpPolicy"]
+        policy = cls(env.observation_space, env.action_space, lambda _: 0.0, **kwargs)
+    except (TypeError, ValueError) as e:
+        raise SB3LoadError(f"{p}: cannot build its policy from policy_kwargs {kwargs!r} ({e})") from None
+    finally:
+        env.close()
+    try:
+        state = torch.load(io.BytesIO(weights), map_location="cpu", weights_only=True)
+        policy.load_state_dict(state)
+    except Exception as e:  # weights_only refuses any non-tensor object; shapes must match
+        raise SB3LoadError(f"{p}: policy.pth is not a matching set of tensors ({str(e)[:200]})") from None
+    policy.set_training_mode(False)
+    return policy
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
@@ -43,7 +98,9 @@ def metadata_path(zip_path: Path) -> Path:
 
 
 class SB3Controller:
-    """``act`` = the policy's deterministic action for the env's observation (single or vector env)."""
+    """``act`` = the policy's deterministic action for the env's observation (single or vector env).
+
+    ``model`` is anything with SB3's ``predict``: a loaded policy, or a live model during training."""
 
     #: acts on a batch of observations (the harness runs it through the vector env)
     batched = True
@@ -73,6 +130,13 @@ class SB3Controller:
             meta = json.loads(meta_p.read_text())
         except ValueError as e:
             raise SB3LoadError(f"{meta_p}: not valid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise SB3LoadError(f"{meta_p}: must hold a JSON object")
+        for key, typ in _META_TYPES.items():
+            if not isinstance(meta.get(key), typ):
+                raise SB3LoadError(f"{meta_p}: {key} = {meta.get(key)!r}: must be a JSON {typ.__name__}")
+        if meta["algo"] not in ALGOS:
+            raise SB3LoadError(f"{meta_p}: algo = {meta['algo']!r}: must be one of {ALGOS}")
         digest = sha256_file(p)
         if meta.get("sha256") != digest:
             raise SB3LoadError(
@@ -89,8 +153,7 @@ class SB3Controller:
             raise SB3LoadError(
                 f"{p}: trained for preset {meta.get('env_kwargs', {}).get('preset')!r}, not {preset!r}"
             )
-        model = algo_class(meta["algo"]).load(str(p), device="cpu")
-        return cls(model, meta, p)
+        return cls(_policy_from_zip(p, meta), meta, p)
 
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         return None

@@ -112,7 +112,7 @@ class MotorBatch:
             self.tl_v[b] = 0.0
             self.tl_v[b, : len(tlv)] = tlv
             self.n_segments[b] = len(spt)
-            self.n_substeps[b] = s.n_substeps
+            self.n_substeps[b] = s.grid(self.plant)[1]
             if motor_params is not None:
                 mp = motor_params[j]
                 self.coef[b] = zoh_coefficients(mp, dt)

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from dcmotor_env import _validate as v
-from dcmotor_env.params import CONTROL_DT_S, SIM_DT_S
+from dcmotor_env.params import CONTROL_DT_S, SIM_DT_S, PlantConfig
 
 Profile = tuple[tuple[float, float], ...]
 ProfileLike = float | int | Sequence[Sequence[float]] | Profile
@@ -34,6 +34,9 @@ MAX_DURATION_S = 3600.0
 #: Trial 3 (Section VI): set-points on [0,1), [1,2), ... s, loads redrawn at t = 0 and each change.
 TRIAL3_SETPOINTS_RPM = (1500.0, 2000.0, 2500.0, 2100.0, 1700.0)
 TRIAL3_LOAD_RANGE_NM = (0.05, 0.5)
+
+#: the paper's time grid (1e-4 s simulation, 0.01 s control), for the plant-free step counts
+_PAPER_GRID = PlantConfig()
 
 KEYS = frozenset({"omega0_rpm", "setpoint_rpm", "load_torque_nm", "duration_s"})
 NAMED_KEYS = frozenset({"scenario", "seed"})
@@ -124,14 +127,34 @@ class Scenario:
     def load_profile(self) -> Profile:
         return _as_profile(self.load_torque_nm)
 
+    def grid(self, plant: PlantConfig) -> tuple[int, int]:
+        """``(n_steps, n_substeps)``: control intervals and simulation steps of this scenario on
+        ``plant``'s ``control_dt_s`` and ``dt_s``. A duration that is not a whole number of control
+        intervals, or a change between two simulation steps, is refused (never silently shifted)."""
+        if not _on_grid(self.duration_s, plant.control_dt_s):
+            raise ValueError(
+                f"Scenario.duration_s = {self.duration_s!r}: must be a whole number of the plant's"
+                f" control_dt_s = {plant.control_dt_s!r} s"
+            )
+        for name, prof in (("setpoint_rpm", self.setpoint_profile), ("load_torque_nm", self.load_profile)):
+            for t, _ in prof:
+                if not _on_grid(t, plant.dt_s):
+                    raise ValueError(
+                        f"Scenario.{name}: change at t = {t!r} s is not on the plant's"
+                        f" dt_s = {plant.dt_s!r} s grid"
+                    )
+        n_steps = round(self.duration_s / plant.control_dt_s)
+        return n_steps, n_steps * plant.substeps_per_control
+
     @property
     def n_steps(self) -> int:
-        """Number of 0.01 s control intervals."""
-        return round(self.duration_s / CONTROL_DT_S)
+        """Number of control intervals on the paper's grid (0.01 s); other plants: ``grid(plant)``."""
+        return self.grid(_PAPER_GRID)[0]
 
     @property
     def n_substeps(self) -> int:
-        return round(self.duration_s / SIM_DT_S)
+        """Number of simulation steps on the paper's grid (1e-4 s); other plants: ``grid(plant)``."""
+        return self.grid(_PAPER_GRID)[1]
 
     @property
     def is_step(self) -> bool:

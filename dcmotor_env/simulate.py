@@ -122,10 +122,11 @@ def simulate(
             raise ValueError("scenario list is empty")
     else:
         scens = [as_scenario(scenario)]  # type: ignore[arg-type]
-    if len({s.n_substeps for s in scens}) != 1:
+    grids = {s.grid(plant) for s in scens}
+    if len(grids) != 1:
         raise ValueError("batched scenarios must share one duration_s")
     sc0 = scens[0]
-    n_steps, per = sc0.n_steps, plant.substeps_per_control
+    (n_steps, n_sub), per = grids.pop(), plant.substeps_per_control
     sched, constant = _gain_schedule(gains, len(scens), n_steps, batch)
     n_b = sched.shape[0] if batch else 1
     if len(scens) == 1 and n_b > 1:
@@ -154,11 +155,11 @@ def simulate(
         )
     mb.reset(scens, motor_params=motor_params, noise_keys=keys)
     rec_every = 1 if record == "substep" else per
-    n_rec = 0 if record == "none" else sc0.n_substeps // rec_every
+    n_rec = 0 if record == "none" else n_sub // rec_every
     rec = np.zeros((3, n_b, n_rec)) if n_rec else None
     feats = np.empty((n_b, n_steps, 3)) if features else None
     if constant and not features:
-        mb.advance(np.ascontiguousarray(sched[:, 0, :]), sc0.n_substeps, rec, rec_every)
+        mb.advance(np.ascontiguousarray(sched[:, 0, :]), n_sub, rec, rec_every)
     else:
         for c in range(n_steps):
             if feats is not None:

@@ -30,6 +30,7 @@ from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments import summary as sm
 from experiments.harness import Run, by_controller, evaluate
+from experiments.procs import output_folder
 from experiments.records import dumps, write_csv, write_records
 
 MAX_FIGURES = 5
@@ -143,18 +144,6 @@ def table1_layout(runs: Sequence[Run]) -> str:
         vals = [groups[n][i].objective if k == "objective" else groups[n][i].metrics[k] for i, n in cols]
         lines.append(f"| {k} | " + " | ".join(f"{float(v):.4g}" for v in vals) + " |")
     return "\n".join(lines)
-
-
-def output_folder(out: str | Path) -> Path:
-    """Create ``out`` (and its parents) before any work, or say in one line why it cannot be."""
-    p = Path(out)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise ValueError(f"--out {p}: a file is in the way (it or a parent is not a folder)") from None
-    except PermissionError as e:
-        raise ValueError(f"--out {p}: cannot create it ({e.strerror})") from None
-    return p
 
 
 def provenance(

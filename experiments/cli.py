@@ -29,8 +29,15 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from agents.checkpoint import CheckpointError
     from agents.sb3 import SB3LoadError
     from experiments.label import DatasetError
+    from experiments.procs import FolderBusy
 
-    return (ValueError, CheckpointError, SB3LoadError, DatasetError)  # GainTableError is a ValueError
+    return (
+        ValueError,
+        CheckpointError,
+        SB3LoadError,
+        DatasetError,
+        FolderBusy,
+    )  # GainTableError is a ValueError
 
 
 def cmd_reproduce(a: argparse.Namespace) -> int:
@@ -340,6 +347,18 @@ def parser() -> argparse.ArgumentParser:
 DEFAULT_CONTROLLERS = {"heldout": ["lstm,ann"], "robustness": ["fixed,ga-oracle,lstm"]}
 
 
+def interrupted_message(a: argparse.Namespace) -> str:
+    """What an interrupted command kept, and how to go on."""
+    out = getattr(a, "out", None)
+    if a.command == "label":
+        return f"finished shards are kept in {out}; rerun the same command to resume"
+    if a.command == "train":
+        return f"the last finished epoch is kept in {out}/resume.pt; rerun with --resume to continue"
+    if a.command == "reproduce" and a.full:
+        return f"finished stages are kept in {a.work}; rerun the same command to resume"
+    return "no results were written; rerun the same command to start again"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
@@ -348,14 +367,18 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{args.command}: --controllers is required")
         args.controllers = DEFAULT_CONTROLLERS[args.command]
     fn: Callable[[argparse.Namespace], int] = args.fn
+    from experiments.procs import Terminated, sigterm_as_interrupt
+
     try:
-        return fn(args)
+        with sigterm_as_interrupt():
+            return fn(args)
     except _user_errors() as e:
         print(f"dcmotor {args.command}: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"dcmotor {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)
+        what = "terminated" if isinstance(e, Terminated) else "interrupted"
+        print(f"dcmotor {args.command}: {what}; {interrupted_message(args)}", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
 
 
 if __name__ == "__main__":

@@ -84,7 +84,7 @@ def _frozen_from(r: SimResult) -> int:
 def _runs(scenario: Scenario, plant: PlantConfig, schedules: Mapping[str, np.ndarray]) -> list[_Run]:
     if len(schedules) == 0:
         raise ValueError("schedules is empty: give at least one controller's gains")
-    n = scenario.n_steps
+    n = scenario.grid(plant)[0]
     runs = []
     for k, (label, g) in enumerate(schedules.items()):
         applied = _check_schedule(label, g, n)

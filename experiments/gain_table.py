@@ -76,7 +76,7 @@ def run(
     out: str | Path, preset: str = "paper", seed: int = 0, *, grid: tuple[int, int, int] | None = None
 ) -> Path:
     """Build and write the table; ``grid`` (points per axis, over the default ranges) shrinks it (tests)."""
-    from experiments.bench import output_folder
+    from experiments.procs import output_folder
 
     out = output_folder(out)
     cmd = f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"

@@ -156,7 +156,7 @@ def _batched(
         padded = block + [block[-1]] * (BLOCK - n)
         obs, info = venv.reset(seed=[seed] * BLOCK, options={"scenarios": padded})
         reset_controller(ctrl, seed, _task(plant, venv, None, padded))
-        t_max = max(s.n_steps for s in block)
+        t_max = max(s.grid(plant)[0] for s in block)
         gains = np.zeros((BLOCK, t_max, 3))
         trace = {k: np.zeros((BLOCK, t_max, *np.shape(info[k])[1:])) for k in trace_keys}
         live = np.zeros(BLOCK, dtype=bool)
@@ -315,10 +315,11 @@ def evaluate(
         if k not in remote:
             done(k, _run_task(controllers[ci], [scs[i] for i in r], plant, seed, trace_keys))
     if remote:
-        from joblib import Parallel, delayed
+        from joblib import delayed
 
-        n_jobs = min(w, len(remote))
-        par = Parallel(n_jobs=n_jobs, backend="loky" if n_jobs > 1 else "sequential", return_as="generator")
+        from experiments.procs import parallel
+
+        par = parallel(min(w, len(remote)), return_as="generator")
         gen = par(
             delayed(_run_task)(
                 controllers[tasks[k][0]], [scs[i] for i in tasks[k][1]], plant, seed, trace_keys

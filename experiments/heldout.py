@@ -20,6 +20,7 @@ from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import simulate
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
+from dcmotor_env.params import get_preset
 from experiments import summary as sm
 from experiments.dataset import LabelDataset
 from experiments.harness import Run, evaluate
@@ -76,7 +77,7 @@ def run(
             0,
             {**{k: float(ds.metric(k)[i]) for k in METRIC_NAMES}, "diverged": bool(j >= DIVERGENCE_PENALTY)},
             float(j),
-            np.tile(ds.gains[i], (sc.n_steps, 1)),
+            np.tile(ds.gains[i], (sc.grid(get_preset(ds.preset))[0], 1)),
         )
         for i, sc, j in zip(test, scs, ref, strict=True)
     ]

@@ -38,6 +38,7 @@ from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.scenario import Scenario
+from experiments.procs import LOCK_NAME
 
 FORMAT_VERSION = 1
 METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
@@ -208,14 +209,56 @@ def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndar
     if not np.array_equal(data["index"], np.arange(expect.start, expect.stop)):
         raise DatasetError(f"{path}: holds conditions {data['index'][:3]}..., expected {expect}")
     del data["config_hash"]
+    check_shard(path, data)
     return data
 
 
-def _diff(old: Any, new: Any, prefix: str = "") -> list[str]:
+def check_shard(path: Path, data: dict[str, np.ndarray]) -> None:
+    """Shapes, types and values a shard must have to be trained on; a ``DatasetError`` naming the file,
+    the entry and the rule otherwise (a rewritten or damaged shard never reaches training)."""
+    n = data["index"].size
+    shapes = {
+        "omega0_rpm": (n,),
+        "setpoint_rpm": (n,),
+        "load_torque_nm": (n,),
+        "gains": (n, 3),
+        "objective": (n,),
+        "ga_objective": (n,),
+        "ga_evaluations": (n,),
+        "diverged": (n,),
+        "metrics": (n, len(METRIC_NAMES)),
+    }
+    for key, shape in shapes.items():
+        if data[key].shape != shape:
+            raise DatasetError(f"{path}: {key} has shape {data[key].shape}, must be {shape}")
+    f = data["features"]
+    if f.ndim != 3 or f.shape[0] != n or f.shape[2] != len(FEATURE_NAMES) or data["ga_history"].shape[0] != n:
+        raise DatasetError(f"{path}: features has shape {f.shape}, must be ({n}, T, {len(FEATURE_NAMES)})")
+    for key in (*shapes, "features", "ga_history"):
+        if data[key].dtype.kind not in "biuf":
+            raise DatasetError(f"{path}: {key} has dtype {data[key].dtype}, must be numeric")
+    for key in ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "gains", "objective", "features"):
+        bad = ~np.isfinite(data[key])
+        if bad.any():
+            row = int(data["index"][np.argwhere(bad)[0][0]])
+            raise DatasetError(f"{path}: {key} of condition {row} is not finite; delete the shard and rerun")
+    low, high = np.asarray(GainBounds().low), np.asarray(GainBounds().high)
+    out = (data["gains"] < low - 1e-9) | (data["gains"] > high + 1e-9)
+    if out.any():
+        i, j = np.argwhere(out)[0]
+        raise DatasetError(
+            f"{path}: gain {('Kp', 'Ki', 'Kd')[j]} = {float(data['gains'][i, j])!r} of condition"
+            f" {int(data['index'][i])} is outside the box [{low[j]}, {high[j]}]"
+        )
+    if (data["objective"] < 0).any():
+        raise DatasetError(f"{path}: objective must be >= 0 (eq. 21 is a sum of magnitudes)")
+
+
+def settings_diff(old: Any, new: Any, prefix: str = "") -> list[str]:
     if isinstance(old, dict) and isinstance(new, dict):
         out = []
         for key in sorted(set(old) | set(new)):
-            out += _diff(old.get(key), new.get(key), f"{prefix}{key}.")
+            out += settings_diff(old.get(key), new.get(key), f"{prefix}{key}.")
         return out
     return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} in the folder, {new!r} now"]
 
@@ -229,14 +272,14 @@ def prepare(out: Path, cfg: LabelConfig) -> None:
         except (OSError, ValueError) as e:
             raise DatasetError(f"{man}: unreadable manifest ({e})") from None
         if old.get("config_hash") != cfg.config_hash():
-            diffs = _diff(old.get("settings", {}), cfg.settings())
+            diffs = settings_diff(old.get("settings", {}), cfg.settings())
             raise DatasetError(
                 f"refusing to resume into {out}: it was made with other settings ("
                 + "; ".join(diffs or ["config hash differs"])
                 + "). Use another --out or the same arguments."
             )
         return
-    if out.exists() and any(p.name != "shards" for p in out.iterdir()):
+    if out.exists() and any(p.name not in ("shards", LOCK_NAME) for p in out.iterdir()):
         raise DatasetError(f"refusing to write into {out}: it exists, is not empty and has no manifest.json")
     atomic_write_text(man, json.dumps(cfg.manifest(), indent=1) + "\n")
 
@@ -260,14 +303,16 @@ def pending_shards(out: Path, cfg: LabelConfig) -> list[int]:
 def _run_loky(
     settings: dict[str, Any], todo: list[int], workers: int
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
-    from joblib import Parallel, delayed
+    from joblib import delayed
+
+    from experiments.procs import parallel
 
     threads = max(1, (os.cpu_count() or 1) // workers)
     if workers == 1:
         for k in todo:
             yield k, compute_shard(settings, k, threads)
         return
-    par = Parallel(n_jobs=workers, backend="loky", return_as="generator_unordered")
+    par = parallel(workers, return_as="generator_unordered")
     yield from par(delayed(_indexed)(settings, k, threads) for k in todo)
 
 
@@ -281,7 +326,13 @@ def _run_dask(
     from distributed import Client, LocalCluster, as_completed
 
     if scheduler:
-        client = Client(scheduler)
+        try:
+            client = Client(scheduler, timeout="10s")
+        except (OSError, TimeoutError, ValueError, TypeError) as e:
+            raise DatasetError(
+                f"--scheduler {scheduler}: cannot reach a dask scheduler there within 10 s"
+                f" ({type(e).__name__}: {str(e)[:120]})"
+            ) from None
         cluster = None
         threads = None
     else:
@@ -289,6 +340,9 @@ def _run_dask(
             n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
         )
         client = Client(cluster)
+        from experiments.procs import die_with_parent
+
+        client.run(die_with_parent)  # our own workers die with us; a remote cluster's are not ours
         threads = max(1, (os.cpu_count() or 1) // workers)
     try:
         futures = client.map(_indexed, [settings] * len(todo), todo, [threads] * len(todo), pure=False)
@@ -384,6 +438,22 @@ def run(
     w = workers or os.cpu_count() or 1
     if w < 1:
         raise ValueError(f"workers = {workers!r}: must be >= 1")
+    from experiments.procs import folder_lock
+
+    with folder_lock(out):  # one writer: no run ever deletes another's temp shard
+        return _run_locked(out, cfg, w, backend, scheduler, progress, on_shard, audit)
+
+
+def _run_locked(
+    out: Path,
+    cfg: LabelConfig,
+    w: int,
+    backend: str,
+    scheduler: str | None,
+    progress: bool,
+    on_shard: Callable[[int], None] | None,
+    audit: int,
+) -> Path:
     prepare(out, cfg)
     todo = pending_shards(out, cfg)
     settings = cfg.settings()

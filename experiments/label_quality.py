@@ -67,9 +67,11 @@ def reference_optimum(
 def _reference_many(
     scs: Sequence[Scenario], plant: PlantConfig, workers: int
 ) -> list[tuple[float, np.ndarray]]:
-    from joblib import Parallel, delayed
+    from joblib import delayed
 
-    par = Parallel(n_jobs=workers, backend="loky" if workers > 1 else "sequential")
+    from experiments.procs import parallel
+
+    par = parallel(workers)
     return list(par(delayed(reference_optimum)(s, plant, i) for i, s in enumerate(scs)))
 
 

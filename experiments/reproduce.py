@@ -104,9 +104,10 @@ def run(
     from agents.registry import parse_specs
     from agents.sb3 import SB3LoadError
     from dcmotor_env import get_preset
-    from experiments.bench import output_folder, provenance
+    from experiments.bench import provenance
     from experiments.figures import scenario_figure
     from experiments.harness import by_controller, evaluate
+    from experiments.procs import output_folder
     from experiments.records import write_csv
 
     out = output_folder(out)

@@ -28,10 +28,11 @@ from agents.learned import FEATURE_SPECS
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM
+from dcmotor_env.params import RAD_S_PER_RPM, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.dataset import LabelDataset
+from experiments.label import settings_diff
 
 RECIPES = ("paper", "extended", "adaptive")
 #: hidden sizes of the shipped adaptive LSTM (small: the closed-loop phase runs thousands of rollouts)
@@ -93,7 +94,7 @@ def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarr
 
     keys = ("features", "setpoint_rpm", "omega_rpm")
     runs = evaluate([("train", ctrl)], scenarios, preset, trace_keys=keys)
-    t_steps = max(s.n_steps for s in scenarios)
+    t_steps = max(s.grid(get_preset(preset))[0] for s in scenarios)
     feats = np.empty((len(runs), t_steps, ctrl.model_config.n_features))
     for k, r in enumerate(runs):
         f = feature_rows({key: r.trace[key] for key in keys}, ctrl.spec)
@@ -141,7 +142,7 @@ def label_rollout_inputs(ds: LabelDataset, spec: str) -> np.ndarray:
     scs = ds.scenarios(np.arange(len(ds)))
     keys = INFO_KEYS[spec]
     runs = evaluate([("labels", LabelSchedule(scs, ds.gains))], scs, ds.preset, trace_keys=keys)
-    t_steps = scs[0].n_steps
+    t_steps = scs[0].grid(get_preset(ds.preset))[0]
     out = np.empty((len(runs), t_steps, len(FEATURE_SPECS[spec]["names"])))
     for k, r in enumerate(runs):
         f = feature_rows({key: r.trace[key] for key in keys}, spec)
@@ -217,8 +218,7 @@ def _dagger(
         if j < best_j:
             best_j, best_round = j, r
             res = {**meta["results"], "dagger_round": r, "val_closed_loop_objective": j}
-            body = {k: v for k, v in meta.items() if k not in ("weights_sha256", "format")}
-            ck.save(out, w_now, {**body, "results": res})
+            ck.save(out, w_now, {**meta, "results": res})
     writer.close()
     atomic_write_text(
         out / "dagger.json", json.dumps({"best_round": best_round, "val_objective": best_j}) + "\n"
@@ -251,9 +251,8 @@ def _closed_loop_phase(
         log=lambda tag, v, step: writer.add_scalar(tag, v, step),
     )
     writer.close()
-    body = {k: v for k, v in meta.items() if k not in ("weights_sha256", "format")}
     results = {**meta["results"], "closed_loop": {k: v for k, v in summary.items() if k != "history"}}
-    ck.save(out, best, {**body, "results": results})
+    ck.save(out, best, {**meta, "results": results})
     atomic_write_text(out / "closed_loop.json", json.dumps(summary, indent=1) + "\n")
 
 
@@ -271,15 +270,29 @@ def train(
 
     ``stop_after`` ends the run after that many epochs as an interruption would (tests of ``resume``).
     """
+    from experiments.procs import folder_lock
+
+    out = Path(out)
+    with folder_lock(out):
+        if (out / "results.json").exists() and not (resume or force):
+            raise ValueError(
+                f"--out {out}: holds a finished checkpoint; pass --force to overwrite it, or choose another"
+                " --out"
+            )
+        return _train_locked(data, out, cfg, resume, progress, stop_after)
+
+
+def _train_locked(
+    data: str | os.PathLike[str],
+    out: Path,
+    cfg: TrainConfig,
+    resume: bool,
+    progress: bool,
+    stop_after: int | None,
+) -> dict[str, Any]:
     import torch
     from torch.utils.tensorboard import SummaryWriter
 
-    out = Path(out)
-    if (out / "results.json").exists() and not (resume or force):
-        raise ValueError(
-            f"--out {out}: holds a finished checkpoint; pass --force to overwrite it, or choose another --out"
-        )
-    out.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
     ds = LabelDataset.load(data)
@@ -288,6 +301,11 @@ def train(
     tr_idx = rng.permutation(split.train)
     n_val = max(1, round(cfg.val_fraction * tr_idx.size))
     val_idx, fit_idx = np.sort(tr_idx[:n_val]), np.sort(tr_idx[n_val:])
+    if fit_idx.size == 0:
+        raise ValueError(
+            f"--data {data}: {len(ds)} conditions leave none to fit on after the test and validation"
+            " splits; training needs at least 3 (label more with a larger --n)"
+        )
     raw = ds.features
     if cfg.recipe == "extended":  # set-point (constant) and speed = set-point - error
         sp = np.broadcast_to(ds.conditions[:, 1, None, None] * RAD_S_PER_RPM, raw[..., :1].shape)
@@ -355,9 +373,22 @@ def train(
     state_path = out / "resume.pt"
     start, best, best_epoch, bad = 0, math.inf, -1, 0
     if resume and state_path.exists():
-        st = torch.load(state_path, weights_only=True)
-        if st["train_config"] != meta_base["train_config"] or st["dataset_hash"] != ds.config_hash:
-            raise ValueError(f"{state_path}: made with other settings; use another --out or drop --resume")
+        try:
+            st = torch.load(state_path, weights_only=True)
+            old_cfg, old_data = st["train_config"], st["dataset_hash"]
+        except Exception as e:  # truncated, corrupt or not ours: weights_only refuses anything but data
+            raise ck.CheckpointError(
+                f"{state_path}: unreadable ({type(e).__name__}: {str(e)[:80]}); delete it to start over"
+            ) from None
+        diffs = settings_diff(old_cfg, meta_base["train_config"])
+        if old_data != ds.config_hash:
+            diffs.append(f"dataset: {old_data} in the folder, {ds.config_hash} now")
+        if diffs:
+            raise ValueError(
+                f"refusing to resume {state_path}: it was made with other settings ("
+                + "; ".join(diffs)
+                + "); use another --out or drop --resume"
+            )
         model.load_state_dict(st["model"])
         opt.load_state_dict(st["optim"])
         gen.set_state(st["gen"])
@@ -476,8 +507,6 @@ def train(
         "test_median_rel_err": dict(zip(("kp", "ki", "kd"), map(float, trel), strict=True)),
         "train_seconds": time.perf_counter() - t0,
     }
-    meta.pop("weights_sha256", None)
-    meta.pop("format", None)
     ck.save(out, weights, {**meta, "results": results})
     atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
     return results

@@ -93,6 +93,29 @@ def train_sb3(
     eval_freq: int = 15_000,
     progress: bool = False,
 ) -> dict[str, Any]:
+    if algo not in ALGOS:
+        raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
+    if timesteps < 1:
+        raise ValueError(f"timesteps = {timesteps!r}: must be >= 1")
+    for name, val, lo in (("n_eval", n_eval, 1), ("eval_freq", eval_freq, 1), ("seed", seed, 0)):
+        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
+            raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
+    from experiments.procs import folder_lock
+
+    with folder_lock(out):
+        return _train_sb3_locked(algo, timesteps, Path(out), preset, seed, n_eval, eval_freq, progress)
+
+
+def _train_sb3_locked(
+    algo: str,
+    timesteps: int,
+    out: Path,
+    preset: str,
+    seed: int,
+    n_eval: int,
+    eval_freq: int,
+    progress: bool,
+) -> dict[str, Any]:
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
@@ -102,15 +125,6 @@ def train_sb3(
     from agents.sb3 import SB3Controller
     from experiments.harness import evaluate
 
-    if algo not in ALGOS:
-        raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
-    if timesteps < 1:
-        raise ValueError(f"timesteps = {timesteps!r}: must be >= 1")
-    for name, val, lo in (("n_eval", n_eval, 1), ("eval_freq", eval_freq, 1), ("seed", seed, 0)):
-        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
-            raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(1)
     n_envs = N_ENVS[algo]
     venv = make_vec_env(
@@ -186,6 +200,8 @@ def train_sb3(
         "timesteps": int(model.num_timesteps),
         "n_envs": n_envs,
         "hyperparameters": DEFAULTS[algo],
+        # the architecture, as JSON: agents.sb3 rebuilds the policy from it without unpickling
+        "policy_kwargs": dict(DEFAULTS[algo].get("policy_kwargs", {})),
         "package_version": dcmotor_env.__version__,
         "sb3_version": stable_baselines3.__version__,
         "train_seconds": seconds,

@@ -9,10 +9,21 @@ import pytest
 
 from agents import checkpoint as ck
 
+META = {
+    "env_id": "DCMotorPID-v0",
+    "preset": "paper",
+    "model_kind": "lstm",
+    "model": {"kind": "lstm", "n_features": 1, "hidden": [4], "n_out": 3, "head": "action"},
+    "feature_spec": {"names": ["e"]},
+    "normalization": {"mean": [0.0], "std": [1.0]},
+    "target_space": {"head": "action"},
+    "results": {"val_loss": 0.5},
+}
+
 
 def make(tmp_path: Path) -> Path:
     w = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.ones(4)}
-    return ck.save(tmp_path / "ck", w, {"preset": "paper", "feature_spec": {"names": ["e"]}})
+    return ck.save(tmp_path / "ck", w, META)
 
 
 def test_round_trip_and_expectations(tmp_path: Path) -> None:
@@ -59,3 +70,49 @@ def test_a_pickle_is_never_unpickled(tmp_path: Path) -> None:
     (d / ck.META).write_text(json.dumps(meta))
     with pytest.raises(ck.CheckpointError, match="unreadable safetensors"):
         ck.load(d)
+
+
+@pytest.mark.parametrize(
+    ("path", "value"),
+    [
+        (("model", "head"), "softplus"),
+        (("model", "n_out"), 2),
+        (("model", "kind"), "ann"),
+        (("model", "hidden"), [8]),
+        (("preset",), "realistic"),
+        (("model_kind",), "ann"),
+        (("normalization", "std"), [2.0]),
+        (("feature_spec", "names"), ["e", "i"]),
+    ],
+)
+def test_an_edited_contract_field_is_refused_by_name(tmp_path: Path, path: tuple[str, ...], value) -> None:
+    d = make(tmp_path)
+    meta = json.loads((d / ck.META).read_text())
+    node = meta
+    for k in path[:-1]:
+        node = node[k]
+    node[path[-1]] = value
+    (d / ck.META).write_text(json.dumps(meta))
+    with pytest.raises(ck.CheckpointError, match=rf"field {'.'.join(path)} = .* was edited"):
+        ck.load(d)
+
+
+def test_schema_types_removed_fields_and_old_format(tmp_path: Path) -> None:
+    d = make(tmp_path)
+    good = json.loads((d / ck.META).read_text())
+    for edit, match in (
+        ({"model": "lstm"}, r"model = 'lstm': must be a JSON dict"),
+        ({"fields_sha256": None}, "fields_sha256"),
+        ({"format": "dcmotor-pid-checkpoint/1"}, r"format = 'dcmotor-pid-checkpoint/1': must be"),
+    ):
+        (d / ck.META).write_text(json.dumps({**good, **edit}))
+        with pytest.raises(ck.CheckpointError, match=match):
+            ck.load(d)
+    removed = json.loads(json.dumps(good))
+    del removed["model"]["head"]
+    (d / ck.META).write_text(json.dumps(removed))
+    with pytest.raises(ck.CheckpointError, match=r"field model\.head was removed"):
+        ck.load(d)
+    # fields outside the contract (results) may be annotated
+    (d / ck.META).write_text(json.dumps({**good, "results": {"note": "edited"}}))
+    ck.load(d)

@@ -67,3 +67,85 @@ def test_other_algorithms_train_and_load(algo: str, tmp_path: Path) -> None:
     assert meta["algo"] == algo and meta["timesteps"] >= 300
     ctrl = SB3Controller.load(tmp_path)
     assert ctrl.act(np.zeros(5, dtype=np.float32), {}).shape == (3,)
+
+
+class _Payload:
+    """Unpickling this object creates the file ``marker``: what a crafted SB3 zip would do."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self) -> tuple:
+        return (Path.touch, (self.marker,))
+
+
+def _malicious_copy(trained: Path, out: Path, marker: Path, entry: str) -> Path:
+    """A copy of the trained zip whose ``entry`` ('data' or 'policy.pth') unpickles ``_Payload``, with its
+    sha256 written into a matching model.json (an attacker controls both files)."""
+    import base64
+    import pickle
+    import zipfile
+
+    from agents.sb3 import sha256_file
+
+    out.mkdir()
+    src = zipfile.ZipFile(trained / "model.zip")
+    with zipfile.ZipFile(out / "model.zip", "w") as dst:
+        for name in src.namelist():
+            blob = src.read(name)
+            if name == entry == "data":
+                data = json.loads(blob)
+                data["policy_class"] = {
+                    ":serialized:": base64.b64encode(pickle.dumps(_Payload(marker))).decode()
+                }
+                blob = json.dumps(data).encode()
+            elif name == entry:
+                blob = pickle.dumps(_Payload(marker))
+            dst.writestr(name, blob)
+    meta = json.loads((trained / "model.json").read_text())
+    meta["sha256"] = sha256_file(out / "model.zip")
+    (out / "model.json").write_text(json.dumps(meta))
+    return out
+
+
+def test_a_crafted_pickle_in_data_never_runs(trained: Path, tmp_path: Path) -> None:
+    from stable_baselines3 import PPO
+
+    marker = tmp_path / "pwned"
+    bad = _malicious_copy(trained, tmp_path / "bad", marker, "data")
+    ctrl = SB3Controller.load(bad)  # the serialized entries are never read: the load is safe
+    assert not marker.exists()
+    good = SB3Controller.load(trained)
+    obs = np.random.default_rng(2).uniform(-3, 3, (8, 5)).astype(np.float32)
+    np.testing.assert_array_equal(ctrl.act(obs, {}), good.act(obs, {}))
+    # the zip is a real attack: SB3's own loader runs the payload (then fails on what it returned)
+    with pytest.raises(TypeError):
+        PPO.load(bad / "model.zip", device="cpu")
+    assert marker.exists()
+
+
+def test_a_crafted_pickle_in_the_weights_is_refused(trained: Path, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    bad = _malicious_copy(trained, tmp_path / "bad", marker, "policy.pth")
+    with pytest.raises(SB3LoadError, match=r"policy\.pth"):
+        SB3Controller.load(bad)
+    assert not marker.exists()
+
+
+def test_metadata_and_zip_contents_are_validated(trained: Path, tmp_path: Path) -> None:
+    shutil.copy(trained / "model.zip", tmp_path / "model.zip")
+    meta = json.loads((trained / "model.json").read_text())
+    for edit, match in (
+        ({"algo": "dqn"}, "algo"),
+        ({"env_kwargs": "paper"}, "env_kwargs"),
+        ({"env_kwargs": {"preset": "nope"}}, "env_kwargs"),
+    ):
+        (tmp_path / "model.json").write_text(json.dumps({**meta, **edit}))
+        with pytest.raises(SB3LoadError, match=match):
+            SB3Controller.load(tmp_path)
+    (tmp_path / "model.zip").write_bytes(b"not a zip")
+    (tmp_path / "model.json").write_text(
+        json.dumps({**meta, "sha256": __import__("agents.sb3").sb3.sha256_file(tmp_path / "model.zip")})
+    )
+    with pytest.raises(SB3LoadError, match="not an SB3 model zip"):
+        SB3Controller.load(tmp_path)

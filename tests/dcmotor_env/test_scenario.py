@@ -91,3 +91,44 @@ def test_numpy_scalars_are_numbers_and_bad_motor_params_are_named() -> None:
     assert s.setpoint_rpm == 1500.0 and s.load_torque_nm == 0.25
     with pytest.raises(ValueError, match=r"motor_params\[0\]"):
         simulate(["trial1"], np.array([[2.0, 10.0, 0.01]]), batch=True, motor_params=["x"])
+
+
+@pytest.mark.parametrize("dt", [5e-5, 1e-4, 2e-4])
+def test_trial1_lasts_1_5_s_at_any_dt_and_the_objective_agrees(dt: float) -> None:
+    """Step counts follow the plant's dt_s and control_dt_s (they once assumed 1e-4 s and 0.01 s:
+    dt = 5e-5 ended Trial 1 at 0.75 s, dt = 1e-3 ran it to 15 s)."""
+    import gymnasium as gym
+
+    from agents.fixed import FixedController
+    from dcmotor_env import simulate
+    from dcmotor_env.params import PlantConfig
+
+    plant = PlantConfig(dt_s=dt)
+    env = gym.make("DCMotorPID-v0", preset=plant)
+    obs, info = env.reset(seed=0, options={"scenario": "trial1"})
+    ctrl, steps, done = FixedController(), 0, False
+    while not done:
+        obs, _, term, trunc, info = env.step(ctrl.act(obs, info))
+        steps, done = steps + 1, term or trunc
+    assert steps == 150 and info["time_s"] == pytest.approx(1.5)
+    sim = simulate(Scenario.trial(1), (2.05, 10.0, 0.009), preset=plant)
+    assert sim.t_s[-1] == pytest.approx(1.5)
+    # the PID is discretised at dt: the objective moves by well under a few percent (0.0318 at 1e-4)
+    assert sim.objective == pytest.approx(0.03180, rel=0.02)
+    assert info["objective"] == pytest.approx(sim.objective, rel=1e-6)
+
+
+def test_a_duration_or_change_off_the_plants_grid_is_refused() -> None:
+    from dcmotor_env import simulate
+    from dcmotor_env.params import PlantConfig
+
+    with pytest.raises(
+        ValueError, match=r"duration_s = 1\.5: must be a whole number of the plant's control_dt_s = 0\.04"
+    ):
+        simulate(Scenario.trial(1), (2.05, 10.0, 0.009), preset=PlantConfig(control_dt_s=0.04))
+    sc = Scenario(500.0, [[0.0, 1000.0], [0.0101, 1500.0]], 0.1, 1.5)
+    with pytest.raises(
+        ValueError, match=r"setpoint_rpm: change at t = 0\.0101 s is not on the plant's dt_s = 0\.0002"
+    ):
+        simulate(sc, (2.05, 10.0, 0.009), preset=PlantConfig(dt_s=2e-4))
+    assert Scenario.trial(1).grid(PlantConfig(dt_s=1e-3, control_dt_s=0.03)) == (50, 1500)

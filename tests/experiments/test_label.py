@@ -128,6 +128,30 @@ def test_corrupt_or_truncated_shard_is_named(tmp_path: Path) -> None:
         LabelDataset.load(tmp_path)
 
 
+@pytest.mark.parametrize(
+    ("key", "edit", "match"),
+    [
+        ("gains", lambda a: a.__setitem__((1, 0), 123.0), r"gain Kp = 123\.0 of condition 4 is outside"),
+        ("features", lambda a: a.__setitem__((2, 5, 1), np.nan), r"features of condition 5 is not finite"),
+        ("gains", lambda a: a[:, :2].copy(), r"gains has shape \(3, 2\), must be \(3, 3\)"),
+        ("features", lambda a: a[..., :2].copy(), r"features has shape"),
+        ("objective", lambda a: -a, r"objective must be >= 0"),
+    ],
+)
+def test_a_rewritten_shard_is_refused_naming_file_entry_and_rule(tmp_path: Path, key, edit, match) -> None:
+    c = cfg()
+    label.run(tmp_path, c, workers=1, progress=False)
+    path = tmp_path / "shards" / "shard-000001.npz"
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    new = edit(data[key])
+    if new is not None:
+        data[key] = new
+    label.write_shard(path, {k: v for k, v in data.items() if k != "config_hash"}, str(data["config_hash"]))
+    with pytest.raises(DatasetError, match=r"shard-000001\.npz: " + match):
+        LabelDataset.load(tmp_path)
+
+
 def test_leftover_temp_files_are_ignored(tmp_path: Path) -> None:
     c = cfg()
     (tmp_path / "shards").mkdir(parents=True)

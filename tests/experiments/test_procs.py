@@ -1,0 +1,111 @@
+"""Process hygiene: a killed long command leaves no worker behind; SIGINT/SIGTERM end with one line."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+psutil = pytest.importorskip("psutil")
+
+pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux")
+
+
+def _start_label(out: Path) -> tuple[subprocess.Popen, list]:
+    """A real `dcmotor label` with 2 loky workers, once its workers are busy: (process, descendants)."""
+    cmd = [sys.executable, "-m", "experiments.cli", "label", "--n", "400", "--seed", "1", "--out", str(out)]
+    cmd += ["--workers", "2", "--shard-size", "5", "--audit", "0", "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    parent = psutil.Process(proc.pid)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        kids = parent.children(recursive=True)
+        if len(kids) >= 2 and list((out / "shards").glob("shard-*.npz")):
+            return proc, kids
+        time.sleep(0.2)
+    proc.kill()
+    pytest.fail("dcmotor label did not start its workers")
+
+
+def _alive(procs: list) -> list:
+    out = []
+    for p in procs:
+        try:
+            if p.is_running() and p.status() != psutil.STATUS_ZOMBIE:
+                out.append(p)
+        except psutil.NoSuchProcess:
+            pass
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGTERM])
+def test_a_killed_label_run_leaves_no_worker_alive(tmp_path: Path, sig: int) -> None:
+    proc, kids = _start_label(tmp_path / "d")
+    os.kill(proc.pid, sig)
+    _, err = proc.communicate(timeout=30)
+    deadline = time.monotonic() + 10
+    while _alive(kids) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    left = _alive(kids)
+    for p in left:
+        p.kill()
+    assert not left, f"orphans after {signal.Signals(sig).name}: {[p.cmdline()[:3] for p in left]}"
+    if sig == signal.SIGTERM:
+        assert proc.returncode == 143
+        lines = err.strip().splitlines()
+        assert lines[-1].startswith("dcmotor label: terminated; finished shards are kept in"), err
+        assert "Traceback" not in err
+
+
+def test_ctrl_c_prints_one_line_and_keeps_the_finished_shards(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    proc, _ = _start_label(out)
+    os.kill(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        f"dcmotor label: interrupted; finished shards are kept in {out}; rerun the same command to resume"
+    )
+    kept = len(list((out / "shards").glob("shard-*.npz")))
+    assert kept >= 1
+
+
+def _label_cmd(out: Path, n: int) -> list[str]:
+    return [sys.executable, "-m", "experiments.cli", "label", "--n", str(n), "--seed", "2", "--out", str(out),
+            "--workers", "1", "--shard-size", "5", "--audit", "0", "--no-progress"]  # fmt: skip
+
+
+def test_two_simultaneous_starts_one_writes_the_other_is_told_why(tmp_path: Path) -> None:
+    """Two runs started together on a new folder once failed with a misleading 'not empty and has no
+    manifest.json', and one's start-up scan deleted the other's in-flight temp shard."""
+    for k in range(3):
+        out = tmp_path / f"d{k}"
+        a, b = (subprocess.Popen(_label_cmd(out, 10), stderr=subprocess.PIPE, text=True) for _ in range(2))
+        results = [(p.wait(timeout=120), p.stderr.read()) for p in (a, b)]  # type: ignore[union-attr]
+        codes = sorted(rc for rc, _ in results)
+        assert codes in ([0, 0], [0, 2]), results
+        for rc, err in results:
+            if rc == 2:
+                want = f"dcmotor label: {out}: another dcmotor process is writing"
+                assert err.strip().startswith(want), err
+        assert (out / "labels.csv").exists()
+
+
+def test_a_second_writer_is_refused_before_it_touches_the_folder(tmp_path: Path) -> None:
+    out = tmp_path / "d"
+    proc, _ = _start_label(out)
+    try:
+        # an in-flight temp shard of the live run (its name pattern); the second run must not delete it
+        tmp = out / "shards" / ".shard-000079.npz.abcd.tmp"
+        tmp.write_bytes(b"in flight")
+        second = subprocess.run(_label_cmd(out, 400), capture_output=True, text=True, timeout=60)
+        assert second.returncode == 2 and "another dcmotor process is writing" in second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1 and tmp.exists()
+    finally:
+        proc.kill()
+        proc.wait()
