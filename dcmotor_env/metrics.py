@@ -364,7 +364,10 @@ def eq21(rise: float, settle: float, over: float, sse: float, w: np.ndarray, div
 
 
 def check_weights(weights: Sequence[float]) -> tuple[float, float, float, float]:
-    w = tuple(float(x) for x in weights)
+    try:  # numbers only: float("1") would let weights="1111" through
+        w = tuple(float(x) for x in weights if not isinstance(x, (str, bytes)))
+    except (TypeError, ValueError):
+        w = ()
     if len(w) != 4 or not all(math.isfinite(x) and x >= 0 for x in w):
         raise ValueError(
             f"weights = {weights!r}: must be 4 finite numbers >= 0 (rise, settling, overshoot, sse)"

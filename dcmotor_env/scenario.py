@@ -215,7 +215,10 @@ class Scenario:
             raise ValueError(f"scenario must be a mapping, got {type(d).__name__}")
         if "scenario" in d:
             v.reject_unknown("scenario", d, NAMED_KEYS)
-            return cls.trial(d["scenario"], seed=d.get("seed"))
+            try:
+                return cls.trial(d["scenario"], seed=d.get("seed"))
+            except ValueError as e:  # name the key the user wrote ("trial = x" -> "scenario = x")
+                raise ValueError(f"scenario: {e}") from None
         v.reject_unknown("scenario", d, KEYS | {"name", "seed"})
         missing = [k for k in ("omega0_rpm", "setpoint_rpm", "load_torque_nm") if k not in d]
         if missing:

@@ -63,7 +63,10 @@ class SimResult:
 
 def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> tuple[np.ndarray, bool]:
     """(B, n_steps, 3) schedule (a broadcast view for constant gains) and whether it is constant."""
-    g = np.asarray(gains, dtype=np.float64)
+    try:
+        g = np.asarray(gains, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"gains = {gains!r}: must be numbers (Kp, Ki, Kd), as an array") from None
     constant = g.shape in ((3,),) or (batch and g.ndim == 2)
     ok_shapes = "(B, 3) or (B, n_steps, 3)" if batch else f"(3,) or (n_steps={n_steps}, 3)"
     if batch:
@@ -80,7 +83,7 @@ def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> tuple[np.
             raise ValueError(f"gains of shape {g.shape}: must be {ok_shapes}")
         g = g[None]
     if not np.all(np.isfinite(g)):
-        raise ValueError("gains must be finite")
+        raise ValueError("gains must be finite (no NaN or inf)")
     return g, constant
 
 

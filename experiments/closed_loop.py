@@ -115,8 +115,14 @@ def finetune_head(
     cfg: ClosedLoopConfig,
     seed: int,
     log: Callable[[str, float, int], None] | None = None,
+    starts: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary."""
+    """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
+
+    ``starts``: other heads to start from (name -> ``HEAD_KEYS`` arrays), e.g. one that outputs constant
+    gains; the search starts from whichever of them and the imitation head scores best on validation.
+    An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
+    stable gains give it a slope to descend."""
     import cma
 
     shapes = [weights[k].shape for k in HEAD_KEYS]
@@ -154,11 +160,20 @@ def finetune_head(
     val_all = list(val_scs) + profiles[:n_prof_val]
     val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val]])
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
+    best_theta, best_val = theta0.copy(), val_score(theta0)
+    start_name, start_scores = "imitation", {"imitation": best_val}
+    for name, head in (starts or {}).items():
+        theta = np.concatenate([np.asarray(head[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
+        if theta.shape != theta0.shape:
+            raise ValueError(f"start {name!r}: head of {theta.size} numbers, the model's has {theta0.size}")
+        start_scores[name] = v = val_score(theta)
+        if v < best_val:
+            best_theta, best_val, start_name = theta, v, name
+    theta0 = best_theta.copy()
+    start_val = best_val
     es = cma.CMAEvolutionStrategy(
         theta0, cfg.sigma, {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
     )
-    best_theta, best_val = theta0.copy(), val_score(theta0)
-    start_val = best_val
     if log:
         log("closed_loop/val_geomean_ratio", best_val, 0)
     t0 = time.perf_counter()
@@ -191,6 +206,8 @@ def finetune_head(
         "config": cfg.to_dict(),
         "generations_run": g,
         "seconds": round(time.perf_counter() - t0, 1),
+        "start": start_name,
+        "start_val_geomean_ratio": start_scores,
         "val_geomean_ratio_before": start_val,
         "val_geomean_ratio_after": best_val,
         "history": history,

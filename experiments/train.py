@@ -24,6 +24,7 @@ import numpy as np
 
 import dcmotor_env
 from agents import checkpoint as ck
+from agents.fixed import FixedController
 from agents.learned import FEATURE_SPECS
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
@@ -225,6 +226,19 @@ def _dagger(
     )
 
 
+def constant_head(ctrl: Any, weights: dict[str, np.ndarray], gains: Any) -> dict[str, np.ndarray]:
+    """A head that outputs the constant ``gains`` (Kp, Ki, Kd) whatever the network computes: a stable
+    start for the closed-loop search."""
+    g = np.asarray(gains, dtype=np.float64)
+    w = np.zeros_like(weights["head.weight"])
+    if ctrl.model_config.head == "softplus":  # softplus^-1
+        g = np.maximum(g, 1e-6)
+        b = g + np.log(-np.expm1(-g))
+    else:
+        b = np.arctanh(np.clip(ctrl.target_map.to_action(g), -1 + 1e-6, 1 - 1e-6))  # a gain on its bound
+    return {"head.weight": w, "head.bias": b.astype(weights["head.bias"].dtype)}
+
+
 def _closed_loop_phase(
     cfg: TrainConfig, out: Path, ds: LabelDataset, fit_idx: np.ndarray, val_idx: np.ndarray, writer_dir: Path
 ) -> None:
@@ -238,6 +252,13 @@ def _closed_loop_phase(
     weights, meta = ck.load(out)
     ref = ds.arrays["objective"]
     val = val_idx[: cfg.closed_loop.n_val]
+    # constant-gain starts: the documented fixed PID and the labels' median in action coordinates
+    ctrl = _controller(cfg.kind, weights, meta)
+    median = ctrl.target_map.to_gains(np.median(ctrl.target_map.to_action(ds.gains[fit_idx]), axis=0))
+    starts = {
+        "fixed": constant_head(ctrl, weights, FixedController().gains),
+        "median-label": constant_head(ctrl, weights, median),
+    }
     best, summary = finetune_head(
         lambda w: _controller(cfg.kind, w, meta),
         weights,
@@ -249,6 +270,7 @@ def _closed_loop_phase(
         cfg.closed_loop,
         cfg.seed,
         log=lambda tag, v, step: writer.add_scalar(tag, v, step),
+        starts=starts,
     )
     writer.close()
     results = {**meta["results"], "closed_loop": {k: v for k, v in summary.items() if k != "history"}}

@@ -202,3 +202,18 @@ def test_train_sb3_bad_settings_are_clear_errors(tmp_path: Path) -> None:
         argv = ["train-sb3", "--algo", "ppo", "--timesteps", "10", "--out", str(tmp_path / "s"), *extra]
         assert main(argv) == 2
     assert not (tmp_path / "s" / "model.json").exists()
+
+
+@pytest.mark.parametrize("kind", ["lstm", "ann"])
+def test_constant_head_applies_exactly_the_given_gains(kind: str, data: Path, tmp_path: Path) -> None:
+    """The closed-loop phase may start from a head that ignores the network (a stable constant PID)."""
+    from experiments.train import _controller, constant_head
+
+    out = tmp_path / kind
+    train(data, out, TrainConfig(kind=kind, recipe="adaptive", **{**SMALL, "epochs": 1}), progress=False)
+    weights, meta = ck.load(out)
+    ctrl = _controller(kind, weights, meta)
+    g = (2.05, 10.0, 0.009)
+    run = evaluate([("c", _controller(kind, {**weights, **constant_head(ctrl, weights, g)}, meta))],
+                   [__import__("dcmotor_env").Scenario.trial(3)], workers=1)[0]  # fmt: skip
+    np.testing.assert_allclose(run.gains, np.tile(g, (len(run.gains), 1)), rtol=2e-3)
