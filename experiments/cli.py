@@ -111,7 +111,7 @@ def cmd_train(a: argparse.Namespace) -> int:
 
 
 def cmd_train_sb3(a: argparse.Namespace) -> int:
-    from experiments.train_sb3 import train_sb3
+    from experiments.train_sb3 import parse_hyperparams, train_sb3
 
     meta = train_sb3(
         a.algo,
@@ -122,6 +122,8 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
         n_eval=a.n_eval,
         eval_freq=a.eval_freq,
         progress=a.progress,
+        n_envs=a.n_envs,
+        hyperparams=parse_hyperparams(a.hyperparams),
     )
     print(
         json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
@@ -298,6 +300,15 @@ def parser() -> argparse.ArgumentParser:
     rl.add_argument("--seed", type=int, default=0, help="training seed")
     rl.add_argument("--eval-freq", type=int, default=15_000, help="evaluate every this many steps")
     rl.add_argument("--n-eval", type=int, default=10, help="held-out evaluation conditions")
+    rl.add_argument(
+        "--n-envs",
+        type=int,
+        default=None,
+        help="motors in the batched VecEnv (default: 4 for ppo/a2c, 1 for sac/td3)",
+    )
+    rl.add_argument(
+        "--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="override DEFAULTS (RL Zoo syntax)"
+    )
     _progress(rl, default=False)
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)

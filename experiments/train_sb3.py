@@ -1,11 +1,17 @@
 """``dcmotor train-sb3``: PPO, SAC, TD3 or A2C choosing PID gains on ``DCMotorPID-v0``.
 
-SB3's ``make_vec_env`` with ``Monitor`` recording the episode's eq.-21 objective and key metrics from
-``info`` (monitor.csv files in OUT/monitor), an ``EvalCallback`` on fixed held-out conditions
-(``Scenario.heldout(n_eval, 10_000 + seed)``, never the training draws' seeds) plus the median eq.-21
-objective on them (``eval/objective_median``), tensorboard logs in OUT/tb (SB3's standard tags), and
-OUT/model.zip with OUT/model.json beside it (env spec, preset, seed, timesteps, versions, sha256 of the
-zip). Default hyperparameters (``DEFAULTS``) are documented per algorithm.
+- ``--n-envs`` motors in one batched SB3 VecEnv (``agents.sb3_vec.DCMotorSB3VecEnv``: one kernel call
+  for all, the same trajectories as SB3's ``DummyVecEnv`` of single envs), with ``VecMonitor`` recording
+  each episode's eq.-21 objective and key metrics (OUT/monitor/train.monitor.csv);
+- an ``EvalCallback`` on fixed held-out conditions (``Scenario.heldout(n_eval, 10_000 + seed)``, never
+  the training draws' seeds) plus their median eq.-21 objective (``eval/objective_median``, logged at
+  its own step), tensorboard logs in OUT/tb (SB3's standard tags), one line per evaluation on stderr
+  (``progress=True``: SB3's progress bar instead);
+- OUT/model.zip with OUT/model.json beside it (env spec, preset, seed, timesteps requested and run,
+  the exact hyperparameters, versions, sha256 of the zip).
+
+Default hyperparameters (``DEFAULTS``) are documented per algorithm; ``hyperparams`` overrides them
+(``--hyperparams n_steps:150 learning_rate:1e-4``, RL Zoo's syntax).
 """
 
 from __future__ import annotations
@@ -13,6 +19,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -22,6 +29,7 @@ import numpy as np
 
 import dcmotor_env
 from agents.sb3 import ALGOS, algo_class, sha256_file
+from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.scenario import Scenario
 
@@ -43,18 +51,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "td3": dict(_OFF_POLICY),
 }
 N_ENVS = {"ppo": 4, "a2c": 4, "sac": 1, "td3": 1}
-INFO_KEYWORDS = ("objective", "rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
-
-
-class EpisodeInfo(gym.Wrapper):
-    """Copies the last step's metrics to top-level info keys, so ``Monitor`` can record them."""
-
-    def step(self, action: Any) -> Any:
-        obs, r, te, tr, info = self.env.step(action)
-        if "metrics" in info:
-            for k in INFO_KEYWORDS[1:]:
-                info[k] = float(info["metrics"][k])
-        return obs, r, te, tr, info
+INFO_KEYWORDS = ("objective", *INFO_METRICS)
 
 
 class CycleScenarios(gym.Wrapper):
@@ -71,13 +68,6 @@ class CycleScenarios(gym.Wrapper):
         return self.env.reset(seed=seed, options=sc.to_dict())
 
 
-def _make(preset: str) -> Any:
-    def f() -> gym.Env:
-        return EpisodeInfo(gym.make("DCMotorPID-v0", preset=preset))
-
-    return f
-
-
 def _median_objective(runs: Any) -> float:
     return float(np.median([r.objective for r in runs]))
 
@@ -92,18 +82,55 @@ def train_sb3(
     n_eval: int = 10,
     eval_freq: int = 15_000,
     progress: bool = False,
+    n_envs: int | None = None,
+    hyperparams: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
     if timesteps < 1:
         raise ValueError(f"timesteps = {timesteps!r}: must be >= 1")
-    for name, val, lo in (("n_eval", n_eval, 1), ("eval_freq", eval_freq, 1), ("seed", seed, 0)):
+    n_envs = N_ENVS[algo] if n_envs is None else n_envs
+    checks = (("n_eval", n_eval, 1), ("eval_freq", eval_freq, 1), ("seed", seed, 0), ("n_envs", n_envs, 1))
+    for name, val, lo in checks:
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
+    hp = {**DEFAULTS[algo], **check_hyperparams(algo, hyperparams or {})}
     from experiments.procs import folder_lock
 
     with folder_lock(out):
-        return _train_sb3_locked(algo, timesteps, Path(out), preset, seed, n_eval, eval_freq, progress)
+        return _train_sb3_locked(
+            algo, timesteps, Path(out), preset, seed, n_eval, eval_freq, progress, n_envs, hp
+        )
+
+
+def check_hyperparams(algo: str, hp: dict[str, Any]) -> dict[str, Any]:
+    """``hp`` if every key is a constructor argument of the algorithm (env, policy and the ones this
+    command sets itself excluded); else a ValueError naming the key and the accepted ones."""
+    import inspect
+
+    reserved = {"policy", "env", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
+    accepted = set(inspect.signature(algo_class(algo).__init__).parameters) - reserved - {"self"}
+    for key in hp:
+        if key not in accepted:
+            raise ValueError(
+                f"--hyperparams {key}: not a {algo.upper()} argument; accepted: {sorted(accepted)}"
+            )
+    return dict(hp)
+
+
+def parse_hyperparams(items: list[str]) -> dict[str, Any]:
+    """``["n_steps:150", "learning_rate:1e-4", "policy_kwargs:{\"net_arch\":[64,64]}"]`` -> dict (values
+    parsed as JSON, else kept as strings), as RL Zoo's ``--hyperparams``."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition(":")
+        if not sep or not key:
+            raise ValueError(f"--hyperparams {item!r}: must be key:value")
+        try:
+            out[key] = json.loads(raw)
+        except ValueError:
+            out[key] = raw
+    return out
 
 
 def _train_sb3_locked(
@@ -115,25 +142,35 @@ def _train_sb3_locked(
     n_eval: int,
     eval_freq: int,
     progress: bool,
+    n_envs: int,
+    hp: dict[str, Any],
 ) -> dict[str, Any]:
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
-    from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import VecMonitor
 
     from agents.sb3 import SB3Controller
+    from agents.sb3_vec import DCMotorSB3VecEnv
     from experiments.harness import evaluate
 
     torch.set_num_threads(1)
-    n_envs = N_ENVS[algo]
-    venv = make_vec_env(
-        _make(preset),
-        n_envs=n_envs,
-        seed=seed,
-        monitor_dir=str(out / "monitor"),
-        monitor_kwargs={"info_keywords": INFO_KEYWORDS},
+    (out / "monitor").mkdir(parents=True, exist_ok=True)
+    venv = VecMonitor(
+        DCMotorSB3VecEnv(n_envs, preset=preset),
+        filename=str(out / "monitor" / "train"),
+        info_keywords=INFO_KEYWORDS,
     )
+    venv.seed(seed)
+    rollout = hp.get("n_steps", 1) * n_envs if algo in ("ppo", "a2c") else 1
+    planned = -(-timesteps // rollout) * rollout
+    if planned != timesteps:
+        print(
+            f"train-sb3: {algo.upper()} trains whole rollouts of n_steps x n_envs = {rollout} steps:"
+            f" --timesteps {timesteps} runs {planned}",
+            file=sys.stderr,
+        )
     held = Scenario.heldout(n_eval, 10_000 + seed)
     eval_env = Monitor(CycleScenarios(gym.make("DCMotorPID-v0", preset=preset), held))
     model = algo_class(algo)(
@@ -143,7 +180,7 @@ def _train_sb3_locked(
         tensorboard_log=str(out / "tb"),
         device="cpu",
         verbose=0,
-        **DEFAULTS[algo],
+        **hp,
     )
 
     best_path = out / ".best.zip"
@@ -160,10 +197,19 @@ def _train_sb3_locked(
             if self.n_calls % max(1, eval_freq // n_envs) == 0:
                 j = _median_objective(evaluate([("policy", SB3Controller(self.model, {}))], held, preset))
                 self.logger.record("eval/objective_median", j)
+                self.logger.dump(self.num_timesteps)  # at the step it belongs to, not at the next dump
                 self.history.append((self.num_timesteps, j))
                 if j < self.best[0]:
                     self.best = (j, self.num_timesteps)
                     self.model.save(str(best_path))
+                if not progress:
+                    print(
+                        f"train-sb3 {algo}: step {self.num_timesteps}/{planned}  eval objective median"
+                        f" {j:.4g} (best {self.best[0]:.4g} at {self.best[1]})"
+                        f"  {time.perf_counter() - t0:.0f} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             return True
 
     obj_cb = ObjectiveEval()
@@ -198,10 +244,12 @@ def _train_sb3_locked(
         "env_kwargs": {"preset": preset},
         "seed": seed,
         "timesteps": int(model.num_timesteps),
+        "timesteps_requested": timesteps,
         "n_envs": n_envs,
-        "hyperparameters": DEFAULTS[algo],
+        "vec_env": "agents.sb3_vec.DCMotorSB3VecEnv",
+        "hyperparameters": hp,
         # the architecture, as JSON: agents.sb3 rebuilds the policy from it without unpickling
-        "policy_kwargs": dict(DEFAULTS[algo].get("policy_kwargs", {})),
+        "policy_kwargs": dict(hp.get("policy_kwargs", {})),
         "package_version": dcmotor_env.__version__,
         "sb3_version": stable_baselines3.__version__,
         "train_seconds": seconds,

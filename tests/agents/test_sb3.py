@@ -149,3 +149,35 @@ def test_metadata_and_zip_contents_are_validated(trained: Path, tmp_path: Path) 
     )
     with pytest.raises(SB3LoadError, match="not an SB3 model zip"):
         SB3Controller.load(tmp_path)
+
+
+def test_eval_is_logged_at_its_step_and_rounding_is_stated(tmp_path: Path, capsys) -> None:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    meta = train_sb3("ppo", 1000, tmp_path, seed=0, n_eval=1, eval_freq=600, n_envs=2,
+                     hyperparams={"n_steps": 150, "batch_size": 60})  # fmt: skip
+    err = capsys.readouterr().err
+    assert "whole rollouts of n_steps x n_envs = 300 steps: --timesteps 1000 runs 1200" in err
+    assert meta["timesteps_requested"] == 1000 and meta["timesteps"] == 1200
+    assert meta["hyperparameters"]["n_steps"] == 150 and "eval objective median" in err
+    ea = EventAccumulator(str(next((tmp_path / "tb").iterdir())))
+    ea.Reload()
+    steps = [e.step for e in ea.Scalars("eval/objective_median")]
+    assert steps == [s for s, _ in meta["eval"]["history"]]  # not one evaluation late
+
+
+def test_hyperparams_are_checked_and_parsed() -> None:
+    from experiments.train_sb3 import check_hyperparams, parse_hyperparams
+
+    assert parse_hyperparams(["n_steps:150", "policy_kwargs:{\"net_arch\": [32]}", "ent_coef:auto"]) == {
+        "n_steps": 150, "policy_kwargs": {"net_arch": [32]}, "ent_coef": "auto"}  # fmt: skip
+    with pytest.raises(ValueError, match="--hyperparams n_stepz: not a PPO argument"):
+        check_hyperparams("ppo", {"n_stepz": 1})
+    with pytest.raises(ValueError, match="must be key:value"):
+        parse_hyperparams(["n_steps"])
+
+
+def test_progress_bar_works(tmp_path: Path) -> None:
+    meta = train_sb3("a2c", 40, tmp_path, seed=0, n_eval=1, eval_freq=40, progress=True,
+                     hyperparams={"n_steps": 10})  # fmt: skip
+    assert meta["timesteps"] == 40

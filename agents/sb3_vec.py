@@ -1,0 +1,123 @@
+"""``DCMotorSB3VecEnv``: an SB3 ``VecEnv`` whose N envs are one ``DCMotorPIDVectorEnv`` (one kernel call).
+
+The pattern of Isaac Lab's ``Sb3VecEnvWrapper``: SB3 trains on N motors advanced together instead of N
+Python env copies. It follows SB3's ``VecEnv`` contract exactly as ``DummyVecEnv`` over N single
+``DCMotorPID-v0`` envs does (``tests/agents/test_sb3_vec.py`` checks identical trajectories):
+
+- ``step`` returns ``dones = terminated | truncated``; a finished env is reset in the same step, its last
+  observation in ``infos[i]["terminal_observation"]`` and ``infos[i]["TimeLimit.truncated"] = truncated
+  and not terminated``;
+- ``seed(s)`` gives env i the seed ``s + i`` at the next ``reset()``; ``set_options`` passes per-env reset
+  options (scenario dicts, ``{"scenario": "trial1"}``); later resets draw from each env's own generator;
+- ``infos[i]`` holds the single env's info keys (``time_s``, ``omega_rpm``, ..., ``features``) and, when
+  an episode ends, ``metrics`` and ``objective`` plus the ``INFO_METRICS`` as top-level numbers, so that
+  ``VecMonitor(info_keywords=...)`` can record them. ``VecNormalize`` wraps it like any VecEnv.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
+
+from dcmotor_env.vector import DCMotorPIDVectorEnv
+
+#: metrics copied to top-level info keys when an episode ends (VecMonitor's ``info_keywords``)
+INFO_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
+_STEP_KEYS = ("time_s", "omega_rpm", "setpoint_rpm", "voltage_v", "current_a", "load_torque_nm")
+
+
+class DCMotorSB3VecEnv(VecEnv):
+    """``num_envs`` motors for SB3; ``env_kwargs`` are those of ``DCMotorPID-v0`` (preset, weights, ...)."""
+
+    def __init__(self, num_envs: int, **env_kwargs: Any) -> None:
+        self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
+        self.env_kwargs = dict(env_kwargs)
+        super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
+        self._actions: np.ndarray | None = None
+        self.render_mode = None
+
+    # -- SB3 VecEnv API ------------------------------------------------------------------------------
+    def reset(self) -> VecEnvObs:
+        seeds = list(self._seeds)
+        opts = [o if o else None for o in self._options]
+        # reset_mask: an env without a new seed keeps its generator, as a single env's reset(seed=None)
+        options: dict[str, Any] = {"reset_mask": np.ones(self.num_envs, dtype=bool)}
+        if any(o is not None for o in opts):
+            options["scenarios"] = opts
+        obs, info = self.venv.reset(seed=seeds, options=options)
+        self.reset_infos = self._split(info, np.zeros(self.num_envs, dtype=bool))
+        self._reset_seeds()
+        self._reset_options()
+        return obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        if self._actions is None:
+            raise RuntimeError("step_wait() without step_async()")
+        obs, reward, terminated, truncated, info = self.venv.step(self._actions)
+        self._actions = None
+        dones = terminated | truncated
+        infos = self._split(info, dones)
+        for i in np.flatnonzero(dones):
+            infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
+            infos[i]["terminal_observation"] = obs[i].copy()
+        for i in np.flatnonzero(~dones):
+            infos[i]["TimeLimit.truncated"] = False
+        if dones.any():
+            obs, fresh = self.venv.reset(options={"reset_mask": dones})
+            for i, d in zip(np.flatnonzero(dones), self._split(fresh, dones)[dones], strict=True):
+                self.reset_infos[i] = d
+        return obs, reward.astype(np.float32), dones, infos
+
+    def _split(self, info: dict[str, Any], ended: np.ndarray) -> Any:
+        """The vector env's dict of arrays as one info dict per env (an object array, indexable by masks)."""
+        n = self.num_envs
+        out = np.empty(n, dtype=object)
+        cols = {k: info[k].tolist() for k in _STEP_KEYS}
+        gains, feats = info["gains"], info["features"]
+        for i in range(n):
+            out[i] = {k: cols[k][i] for k in _STEP_KEYS}
+            out[i]["gains"] = gains[i]
+            out[i]["features"] = feats[i]
+        if "objective" in info:
+            for j in np.flatnonzero(info["_objective"]).tolist():
+                out[j]["metrics"] = info["metrics"][j]
+                out[j]["objective"] = float(info["objective"][j])
+                for k in INFO_METRICS:
+                    out[j][k] = float(info["metrics"][j][k])
+        return out
+
+    def close(self) -> None:
+        self.venv.close()
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        return [getattr(self.venv, attr_name)] * len(self._indices(indices))
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        raise AttributeError(f"set_attr({attr_name!r}): the motors share one vector env; rebuild it instead")
+
+    def env_method(
+        self, method_name: str, *args: Any, indices: VecEnvIndices = None, **kwargs: Any
+    ) -> list[Any]:
+        if method_name in ("action_to_gains", "gains_to_action"):
+            return [getattr(self.venv, method_name)(*args, **kwargs) for _ in self._indices(indices)]
+        raise AttributeError(f"env_method({method_name!r}): not available on the batched env")
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False] * len(self._indices(indices))
+
+    def _indices(self, indices: VecEnvIndices) -> Sequence[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return list(indices)
+
+
+__all__ = ["INFO_METRICS", "DCMotorSB3VecEnv"]
