@@ -93,14 +93,20 @@ def test_train_on_nan_features(tmp_path: Path, capsys: pytest.CaptureFixture[str
     one_line_exit_2(argv, capsys, "shard-000001.npz: features of condition 3 is not finite")
 
 
+def trained(data: Path, out: Path, epochs: int, capsys: pytest.CaptureFixture[str]) -> list[str]:
+    """A small LSTM trained into ``out`` through the CLI; returns the argv that made it."""
+    argv = ["train", "--model", "lstm", "--data", str(data), "--out", str(out), "--hidden", "4"]
+    argv += ["--epochs", str(epochs), "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    return argv
+
+
 def test_resume_truncated_or_other_settings(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], data: Path
 ) -> None:
     out = tmp_path / "t"
-    argv = ["train", "--model", "lstm", "--data", str(data), "--out", str(out), "--hidden", "4"]
-    argv += ["--epochs", "2", "--no-progress"]
-    assert main(argv) == 0
-    capsys.readouterr()
+    argv = trained(data, out, 2, capsys)
     (out / "results.json").unlink()  # as if killed after the last epoch
     state = out / "resume.pt"
     blob = state.read_bytes()
@@ -116,10 +122,7 @@ def test_train_refuses_to_overwrite_a_finished_checkpoint(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], data: Path
 ) -> None:
     out = tmp_path / "t"
-    argv = ["train", "--model", "lstm", "--data", str(data), "--out", str(out), "--hidden", "4"]
-    argv += ["--epochs", "1", "--no-progress"]
-    assert main(argv) == 0
-    capsys.readouterr()
+    argv = trained(data, out, 1, capsys)
     before = (out / "model.safetensors").read_bytes()
     one_line_exit_2(argv, capsys, "--force")
     assert (out / "model.safetensors").read_bytes() == before
