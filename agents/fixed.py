@@ -8,9 +8,9 @@ import numpy as np
 
 from agents.base import Task
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import NOMINAL_GAINS
 
-#: A GA run (pop 50 x 50, eq. 21, unit weights) on Trial 1, paper preset: rise 8.7 ms, settling 16.7 ms.
-NOMINAL_GAINS = (2.05, 10.0, 0.009)
+__all__ = ["NOMINAL_GAINS", "FixedController"]
 
 
 class FixedController:

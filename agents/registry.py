@@ -1,6 +1,7 @@
 """Controllers by name, and the controller specs of a benchmark run.
 
-Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``lstm``, ``ann``, ``ppo``, ``sac``, ``td3``, ``a2c``, or
+Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``lstm``, ``ann``, ``ppo``, ``sac``, ``td3``, ``a2c``,
+``recurrentppo``, or
 ``module:Class`` for a user's own. A spec is ``[LABEL=]NAME[=ARG]``:
 
 * ``lstm`` - the shipped LSTM, labelled ``lstm``;
@@ -22,8 +23,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-NAMES = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac", "td3", "a2c")
-SB3_NAMES = ("ppo", "sac", "td3", "a2c")
+NAMES = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac", "td3", "a2c", "recurrentppo")
+SB3_NAMES = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 _LABEL = re.compile(r"^[^\s=|`]+$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 

@@ -1,13 +1,13 @@
 """Stable-Baselines3 policies as controllers, loaded without unpickling anything from the file.
 
 An SB3 zip's ``data`` entry holds cloudpickled objects (policy class, spaces, schedules) and SB3's own
-``load`` unpickles them: a crafted zip runs code. So we never call it. ``SB3Controller.load`` rebuilds the
-policy from trusted parts only: the algorithm's ``MlpPolicy`` class, the observation and action spaces of
-``DCMotorPID-v0`` built from the JSON ``env_kwargs`` in ``model.json``, the ``policy_kwargs`` that are
-plain JSON in ``data`` (else the JSON ``policy_kwargs`` of ``model.json``), and the weights in
-``policy.pth`` read with ``torch.load(weights_only=True)`` (tensors only; anything else is refused).
-The sha256 in ``model.json`` beside the zip detects a corrupted or swapped file; it is not what keeps
-the load safe.
+``load`` unpickles them: a crafted zip runs code. So we never call it. ``SB3Controller.load`` rebuilds
+the policy from trusted parts only: the algorithm's policy class (``MlpPolicy``; RecurrentPPO's
+``MlpLstmPolicy``), the observation and action spaces of ``DCMotorPID-v0`` built from the JSON
+``env_kwargs`` in ``model.json``, the ``policy_kwargs`` that are plain JSON in ``data`` (else the JSON
+``policy_kwargs`` of ``model.json``), and the weights in ``policy.pth`` read with
+``torch.load(weights_only=True)`` (tensors only; anything else is refused). The sha256 in
+``model.json`` beside the zip detects a corrupted or swapped file; it is not what keeps the load safe.
 """
 
 from __future__ import annotations
@@ -22,7 +22,17 @@ from typing import Any
 
 import numpy as np
 
-ALGOS = ("ppo", "sac", "td3", "a2c")
+from dcmotor_env.actions import ActionMap
+
+ALGOS = ("ppo", "sac", "td3", "a2c", "recurrentppo")
+#: the policy each algorithm trains here (RecurrentPPO: an LSTM policy, from sb3-contrib)
+POLICY = {
+    "ppo": "MlpPolicy",
+    "sac": "MlpPolicy",
+    "td3": "MlpPolicy",
+    "a2c": "MlpPolicy",
+    "recurrentppo": "MlpLstmPolicy",
+}
 SHIPPED = Path(__file__).resolve().parent / "checkpoints"
 
 
@@ -34,8 +44,9 @@ class SB3LoadError(RuntimeError):
 _META_TYPES: dict[str, type] = {"algo": str, "env_kwargs": dict, "sha256": str}
 
 
-def _policy_from_zip(p: Path, meta: dict[str, Any]) -> Any:
-    """The SB3 policy of zip ``p``, rebuilt from trusted classes and ``weights_only`` tensors."""
+def _policy_from_zip(p: Path, meta: dict[str, Any]) -> tuple[Any, ActionMap]:
+    """The SB3 policy of zip ``p``, rebuilt from trusted classes and ``weights_only`` tensors, and the
+    action map of the env it was trained on."""
     import gymnasium as gym
     import torch
 
@@ -61,8 +72,9 @@ def _policy_from_zip(p: Path, meta: dict[str, Any]) -> Any:
         env = gym.make("DCMotorPID-v0", **meta["env_kwargs"])
     except (TypeError, ValueError) as e:
         raise SB3LoadError(f"{p}: model.json env_kwargs {meta['env_kwargs']!r} are invalid ({e})") from None
+    action_map: ActionMap = env.unwrapped.config.action_map  # type: ignore[attr-defined]
     try:
-        cls = algo_class(meta["algo"]).policy_aliases["MlpPolicy"]
+        cls = algo_class(meta["algo"]).policy_aliases[POLICY[meta["algo"]]]
         policy = cls(env.observation_space, env.action_space, lambda _: 0.0, **kwargs)
     except (TypeError, ValueError) as e:
         raise SB3LoadError(f"{p}: cannot build its policy from policy_kwargs {kwargs!r} ({e})") from None
@@ -74,7 +86,7 @@ def _policy_from_zip(p: Path, meta: dict[str, Any]) -> Any:
     except Exception as e:  # weights_only refuses any non-tensor object; shapes must match
         raise SB3LoadError(f"{p}: policy.pth is not a matching set of tensors ({str(e)[:200]})") from None
     policy.set_training_mode(False)
-    return policy
+    return policy, action_map
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
@@ -90,6 +102,10 @@ def algo_class(algo: str) -> Any:
 
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
+    if algo == "recurrentppo":
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO
     return getattr(sb3, algo.upper())
 
 
@@ -100,15 +116,21 @@ def metadata_path(zip_path: Path) -> Path:
 class SB3Controller:
     """``act`` = the policy's deterministic action for the env's observation (single or vector env).
 
-    ``model`` is anything with SB3's ``predict``: a loaded policy, or a live model during training."""
+    ``model`` is anything with SB3's ``predict``: a loaded policy, or a live model during training.
+    ``action_map``: that of the env the policy was trained on (its ``env_kwargs``); in an env with another
+    map (the benchmark's default one) its actions are converted through the gains they mean."""
 
     #: acts on a batch of observations (the harness runs it through the vector env)
     batched = True
 
-    def __init__(self, model: Any, meta: dict[str, Any], path: Path | None = None) -> None:
+    def __init__(
+        self, model: Any, meta: dict[str, Any], path: Path | None = None, action_map: ActionMap | None = None
+    ) -> None:
         self.model = model
         self.meta = meta
         self.path = path
+        self.own_map = action_map or ActionMap()
+        self.env_map = ActionMap()
 
     @classmethod
     def load(
@@ -153,11 +175,25 @@ class SB3Controller:
             raise SB3LoadError(
                 f"{p}: trained for preset {meta.get('env_kwargs', {}).get('preset')!r}, not {preset!r}"
             )
-        return cls(_policy_from_zip(p, meta), meta, p)
+        policy, action_map = _policy_from_zip(p, meta)
+        return cls(policy, meta, p, action_map)
 
     def reset(self, seed: int | None = None, task: Any = None) -> None:
-        return None
+        if task is not None:
+            self.env_map = task.action_map
+        self._state: Any = None  # a recurrent policy's LSTM state, cleared at every episode start
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        action, _ = self.model.predict(np.asarray(obs, dtype=np.float32), deterministic=True)
-        return np.asarray(action, dtype=np.float32)
+        o = np.asarray(obs, dtype=np.float32)
+        if getattr(self, "_state", None) is None:
+            self._state = None
+            start = np.ones(o.shape[0] if o.ndim == 2 else 1, dtype=bool)
+        else:
+            start = np.zeros(o.shape[0] if o.ndim == 2 else 1, dtype=bool)
+        action, self._state = self.model.predict(
+            o, state=self._state, episode_start=start, deterministic=True
+        )
+        a = np.asarray(action, dtype=np.float32)
+        if self.own_map == self.env_map:  # (no round trip: SAC moves 100x on a 1e-7 change of its action)
+            return a
+        return self.env_map.to_action(self.own_map.to_gains(a))

@@ -31,6 +31,7 @@ class EnvConfig:
     action_map: ActionMap
     weights: tuple[float, float, float, float]
     scenario: Scenario | None
+    reward_j_scale: float = 1.0
 
     @classmethod
     def build(
@@ -41,7 +42,14 @@ class EnvConfig:
         action_decades: Sequence[float],
         weights: Sequence[float],
         scenario: Scenario | Mapping[str, Any] | str | None,
+        reward_j_scale: float = 1.0,
     ) -> EnvConfig:
+        import math
+
+        if isinstance(reward_j_scale, bool) or not (
+            isinstance(reward_j_scale, (int, float)) and math.isfinite(reward_j_scale) and reward_j_scale > 0
+        ):
+            raise ValueError(f"reward_j_scale = {reward_j_scale!r}: must be a finite number > 0")
         if gain_bounds is None:
             gb = GainBounds()
         elif isinstance(gain_bounds, GainBounds):
@@ -54,6 +62,7 @@ class EnvConfig:
             action_map=ActionMap(gb, action_map, tuple(action_decades)),  # type: ignore[arg-type]
             weights=mt.check_weights(weights),
             scenario=None if scenario is None else as_scenario(scenario),
+            reward_j_scale=float(reward_j_scale),
         )
 
     def observation_space(self) -> spaces.Box:
@@ -91,12 +100,13 @@ def observe(mb: MotorBatch) -> np.ndarray:
     return raw.astype(np.float32)
 
 
-def potential(mb: MotorBatch, weights: np.ndarray, final: np.ndarray) -> np.ndarray:
-    """log1p of the run's objective so far: partial (pending times = elapsed) unless ``final``."""
+def potential(mb: MotorBatch, weights: np.ndarray, j_scale: float, final: np.ndarray) -> np.ndarray:
+    """``log(1 + J / j_scale)`` of the run's objective so far: partial (pending times = elapsed) unless
+    ``final``."""
     j_partial = mb.objective(weights, partial=True)
     if final.any():
         j_partial = np.where(final, mb.objective(weights), j_partial)
-    return np.log1p(j_partial)
+    return np.log1p(j_partial / j_scale)
 
 
 def check_action(action: Any, n: int | None = None) -> np.ndarray:
@@ -128,9 +138,11 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ``Box(-1, 1, (3,), float32)``, mapped to (Kp, Ki, Kd) within ``gain_bounds`` (default (0, 10) each,
     the paper's GA box). The default ``action_map="log"`` spreads 3, 3 and 4 decades over the range of
     Kp, Ki and Kd (``dcmotor_env.actions``), so that the stable region (Kd below about 0.05) is a large
-    share of the action box; ``"linear"`` is the plain map. ``env.unwrapped.action_to_gains(a)`` and
-    ``gains_to_action(g)`` convert. Actions outside the box are clipped; NaN, inf or a wrong shape raise
-    ``ValueError``.
+    share of the action box; ``"linear"`` is the plain map; ``"residual"`` with ``action_decades=(1, 1,
+    1)`` is a residual of one decade either way around the documented fixed PID (2.05, 10, 0.009), so
+    that the action 0 is a stable controller (for reinforcement learning).
+    ``env.unwrapped.action_to_gains(a)`` and ``gains_to_action(g)`` convert. Actions outside the box are
+    clipped; NaN, inf or a wrong shape raise ``ValueError``.
 
     ## Observation Space
 
@@ -148,11 +160,14 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
 
     ## Rewards
 
-    Dense and potential-based: ``r_t = Phi_{t-1} - Phi_t`` with ``Phi_t = log(1 + J_t)``, where ``J_t``
-    is the paper's eq.-21 objective (``dcmotor_env.metrics.objective``, weights ``weights``) of the run so
-    far, a rise or settling time still pending counting as the time elapsed; on the last step ``J`` is the
-    final objective. The return is ``log(1 + J_0) - log(1 + J)``: for a given scenario a lower objective
-    always means a higher return.
+    Dense and potential-based: ``r_t = Phi_{t-1} - Phi_t`` with ``Phi_t = log(1 + J_t / s)``, where
+    ``J_t`` is the paper's eq.-21 objective (``dcmotor_env.metrics.objective``, weights ``weights``) of the
+    run so far, a rise or settling time still pending counting as the time elapsed, and ``s =
+    reward_j_scale`` (default 1); on the last step ``J`` is the final objective. The return is
+    ``log(1 + J_0 / s) - log(1 + J / s)``: for a given scenario a lower objective always means a higher
+    return. With ``s`` well below the objectives (e.g. 1e-3; upward steps reach J ~ 0.01, downward ones
+    J ~ 1) the return is close to ``log(J_0 / J)``, so a 2x improvement counts the same on every kind of
+    step, as in the benchmark's J / J_oracle ratios.
 
     ## Starting State
 
@@ -175,13 +190,15 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Arguments
 
     ``gym.make("DCMotorPID-v0", preset="paper", gain_bounds=None, action_map="log",
-    action_decades=(3, 3, 4), weights=(1, 1, 1, 1), scenario=None, render_mode=None)``;
+    action_decades=(3, 3, 4), weights=(1, 1, 1, 1), scenario=None, render_mode=None,
+    reward_j_scale=1.0)``;
     ``preset`` is ``"paper"`` (no voltage limit), ``"realistic"`` (+-24 V, anti-windup) or a
     ``PlantConfig``. Unknown keywords raise ``TypeError``.
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version; the ``"residual"`` action map and ``reward_j_scale`` were added later (the
+      defaults are unchanged).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012
@@ -195,8 +212,11 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
         scenario: Scenario | Mapping[str, Any] | str | None = None,
         render_mode: str | None = None,
+        reward_j_scale: float = 1.0,
     ) -> None:
-        self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
+        self.config = EnvConfig.build(
+            preset, gain_bounds, action_map, action_decades, weights, scenario, reward_j_scale
+        )
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode = {render_mode!r}: must be None or one of {self.metadata['render_modes']}"
@@ -240,7 +260,9 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         sc = self.config.pick_scenario(options, self.np_random)
         self._scenario = sc
         self._mb.reset([sc], noise_keys=noise_keys(self._mb, [self.np_random]))
-        self._phi = float(potential(self._mb, self._w, np.zeros(1, dtype=bool))[0])
+        self._phi = float(
+            potential(self._mb, self._w, self.config.reward_j_scale, np.zeros(1, dtype=bool))[0]
+        )
         self._done = False
         self._history = []
         self._gains_history = []
@@ -259,7 +281,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         terminated = bool(mb.x[0, kn.X_DIV] != 0.0)
         truncated = bool(mb.ks[0, kn.K_STEP] >= mb.n_substeps[0]) and not terminated
         end = terminated or truncated
-        phi = float(potential(mb, self._w, np.array([end]))[0])
+        phi = float(potential(mb, self._w, self.config.reward_j_scale, np.array([end]))[0])
         reward = self._phi - phi
         self._phi = phi
         info = self._info(gains)

@@ -21,6 +21,9 @@ RAD_S_PER_RPM = 2.0 * math.pi / 60.0
 
 SIM_DT_S = 1e-4
 CONTROL_DT_S = 0.01
+#: The documented fixed PID (the ``fixed`` controller; the centre of the ``"residual"`` action map): a GA
+#: run (pop 50 x 50, eq. 21, unit weights) on Trial 1, paper preset: rise 8.7 ms, settling 16.7 ms.
+NOMINAL_GAINS = (2.05, 10.0, 0.009)
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
         scenario: Scenario | Mapping[str, Any] | str | None = None,
         render_mode: str | None = None,
+        reward_j_scale: float = 1.0,
     ) -> None:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r}: must be an int >= 1")
@@ -52,7 +53,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             raise ValueError(
                 f"render_mode = {render_mode!r}: the vector env does not render; use the single env"
             )
-        self.config = EnvConfig.build(preset, gain_bounds, action_map, action_decades, weights, scenario)
+        self.config = EnvConfig.build(
+            preset, gain_bounds, action_map, action_decades, weights, scenario, reward_j_scale
+        )
         self.num_envs = num_envs
         self.render_mode = None
         self.single_observation_space = self.config.observation_space()
@@ -89,7 +92,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         for i, s in zip(ids, scens, strict=True):
             self._scenarios[i] = s
         self._mb.reset(scens, ids, noise_keys=noise_keys(self._mb, [self._rngs[i] for i in ids]))
-        self._phi[ids] = potential(self._mb, self._w, np.zeros(self.num_envs, dtype=bool))[ids]
+        self._phi[ids] = potential(
+            self._mb, self._w, self.config.reward_j_scale, np.zeros(self.num_envs, dtype=bool)
+        )[ids]
         self._gains[ids] = 0.0
         self._autoreset[ids] = False
 
@@ -147,7 +152,7 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         terminated = mb.x[:, kn.X_DIV] != 0.0
         truncated = (mb.ks[:, kn.K_STEP] >= mb.n_substeps) & ~terminated
         end = terminated | truncated
-        phi = potential(mb, self._w, end)
+        phi = potential(mb, self._w, self.config.reward_j_scale, end)
         reward = self._phi - phi
         self._phi = phi
         ended = end & ~self._autoreset

@@ -124,6 +124,8 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
         progress=a.progress,
         n_envs=a.n_envs,
         hyperparams=parse_hyperparams(a.hyperparams),
+        env_kwargs=parse_hyperparams(a.env_kwargs, "--env-kwargs"),
+        conf_file=a.conf_file,
     )
     print(
         json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
@@ -293,8 +295,15 @@ def parser() -> argparse.ArgumentParser:
     _progress(tr)
 
     rl = add("train-sb3", "train a Stable-Baselines3 agent on DCMotorPID-v0", cmd_train_sb3)
-    rl.add_argument("--algo", required=True, choices=["ppo", "sac", "td3", "a2c"], help="SB3 algorithm")
-    rl.add_argument("--timesteps", type=int, required=True, help="environment steps to train for")
+    rl.add_argument(
+        "--algo", required=True, choices=["ppo", "sac", "td3", "a2c", "recurrentppo"], help="SB3 algorithm"
+    )
+    rl.add_argument(
+        "--timesteps", type=int, default=None, help="environment steps (default: the file's n_timesteps)"
+    )
+    rl.add_argument(
+        "--conf-file", default=None, help="RL Zoo hyperparameter file (default: agents/hyperparams/ALGO.yml)"
+    )
     rl.add_argument("--out", required=True, help="output folder (model.zip, model.json, tb/, monitor/)")
     rl.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
     rl.add_argument("--seed", type=int, default=0, help="training seed")
@@ -307,7 +316,18 @@ def parser() -> argparse.ArgumentParser:
         help="motors in the batched VecEnv (default: 4 for ppo/a2c, 1 for sac/td3)",
     )
     rl.add_argument(
-        "--hyperparams", nargs="*", default=[], metavar="KEY:VALUE", help="override DEFAULTS (RL Zoo syntax)"
+        "--hyperparams",
+        nargs="*",
+        default=[],
+        metavar="KEY:VALUE",
+        help="override the file's hyperparameters (RL Zoo syntax)",
+    )
+    rl.add_argument(
+        "--env-kwargs",
+        nargs="*",
+        default=[],
+        metavar="KEY:VALUE",
+        help="env options, e.g. action_map:residual action_decades:[1,1,1]",
     )
     _progress(rl, default=False)
 

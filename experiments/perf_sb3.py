@@ -17,6 +17,9 @@ from typing import Any
 
 import numpy as np
 
+#: PPO as ``train-sb3`` ran it before the batched VecEnv (4 Python envs from ``make_vec_env``)
+BEFORE = {"n_steps": 600, "batch_size": 300, "learning_rate": 3e-4, "gamma": 0.99, "n_epochs": 10}
+
 
 def _python_envs(n: int, seed: int) -> Any:
     import gymnasium as gym
@@ -61,15 +64,13 @@ def ppo_steps_per_s(venv: Any, timesteps: int, **hp: Any) -> float:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     import torch
 
-    from experiments.train_sb3 import DEFAULTS
-
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--timesteps", type=int, default=38_400, help="PPO steps per configuration")
     ap.add_argument("--n-envs", type=int, default=64, help="motors in the batched VecEnv")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     n = a.n_envs
-    before_hp = dict(DEFAULTS["ppo"])
+    before_hp = dict(BEFORE)
     # same epochs and learning rate; n_steps x n_envs per rollout and minibatches sized for the batch
     after_hp = {**before_hp, "n_steps": 150, "batch_size": 150 * n // 4}
     res = {

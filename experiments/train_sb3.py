@@ -10,8 +10,9 @@
 - OUT/model.zip with OUT/model.json beside it (env spec, preset, seed, timesteps requested and run,
   the exact hyperparameters, versions, sha256 of the zip).
 
-Default hyperparameters (``DEFAULTS``) are documented per algorithm; ``hyperparams`` overrides them
-(``--hyperparams n_steps:150 learning_rate:1e-4``, RL Zoo's syntax).
+Hyperparameters come from RL Zoo files, ``agents/hyperparams/ALGO.yml`` (``--conf-file`` another one),
+which ``python -m rl_zoo3.train`` reads too; ``hyperparams`` overrides them (``--hyperparams
+n_steps:150 learning_rate:1e-4``, RL Zoo's syntax).
 """
 
 from __future__ import annotations
@@ -28,29 +29,52 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
-from agents.sb3 import ALGOS, algo_class, sha256_file
+from agents.sb3 import ALGOS, POLICY, algo_class, sha256_file
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.scenario import Scenario
 
-#: Episodes are 150 steps (1.5 s): on-policy rollouts hold whole episodes; rewards are potential-based
-#: and small (a return of log(1 + J0) - log(1 + J)), so gamma = 0.99 sees the whole episode.
-_OFF_POLICY = {
-    "learning_starts": 1500,
-    "buffer_size": 200_000,
-    "batch_size": 256,
-    "learning_rate": 3e-4,
-    "gamma": 0.99,
-    "train_freq": 1,
-    "gradient_steps": 1,
-}
-DEFAULTS: dict[str, dict[str, Any]] = {
-    "ppo": {"n_steps": 600, "batch_size": 300, "learning_rate": 3e-4, "gamma": 0.99, "n_epochs": 10},
-    "a2c": {"n_steps": 150, "learning_rate": 7e-4, "gamma": 0.99},
-    "sac": dict(_OFF_POLICY),
-    "td3": dict(_OFF_POLICY),
-}
-N_ENVS = {"ppo": 4, "a2c": 4, "sac": 1, "td3": 1}
+HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
+ENV_KEY = "DCMotorPID-v0"
+#: keys of an RL Zoo entry that are not constructor arguments of the algorithm
+_ZOO_KEYS = ("n_envs", "n_timesteps", "policy")
+
+
+def load_conf(algo: str, path: str | Path | None = None) -> dict[str, Any]:
+    """The ``DCMotorPID-v0`` entry of an RL Zoo hyperparameter file (default: the repo's
+    ``agents/hyperparams/ALGO.yml``) as ``{"n_envs", "n_timesteps", "hyperparams"}``. Read with
+    ``yaml.safe_load``; ``policy_kwargs`` must be a mapping (RL Zoo also takes a Python string, which it
+    evaluates: refused here, nothing from a file is executed)."""
+    import yaml
+
+    p = Path(path) if path is not None else HYPERPARAMS / f"{algo}.yml"
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise ValueError(f"--conf-file {p}: cannot read it ({type(e).__name__}: {str(e)[:100]})") from None
+    if not isinstance(doc, dict) or not isinstance(doc.get(ENV_KEY), dict):
+        raise ValueError(f"--conf-file {p}: must map {ENV_KEY} to its hyperparameters (RL Zoo format)")
+    entry = dict(doc[ENV_KEY])
+    policy = entry.pop("policy", POLICY[algo])
+    if policy != POLICY[algo]:
+        raise ValueError(f"--conf-file {p}: policy = {policy!r}: must be {POLICY[algo]} for {algo}")
+    if not isinstance(entry.get("policy_kwargs", {}), dict):
+        raise ValueError(f"--conf-file {p}: policy_kwargs must be a mapping, not code to evaluate")
+    n_envs, n_timesteps = entry.pop("n_envs", 1), entry.pop("n_timesteps", None)
+    for name, val in (("n_envs", n_envs), ("n_timesteps", n_timesteps)):
+        if isinstance(val, float) and val.is_integer():
+            val = int(val)
+        if isinstance(val, bool) or not isinstance(val, int) or val < 1:
+            raise ValueError(f"--conf-file {p}: {name} = {val!r}: must be an int >= 1")
+    root = HYPERPARAMS.parent.parent
+    return {
+        "path": str(p.resolve().relative_to(root)) if p.resolve().is_relative_to(root) else str(p),
+        "n_envs": int(n_envs),
+        "n_timesteps": int(n_timesteps),
+        "hyperparams": check_hyperparams(algo, entry),
+    }
+
+
 INFO_KEYWORDS = ("objective", *INFO_METRICS)
 
 
@@ -74,7 +98,7 @@ def _median_objective(runs: Any) -> float:
 
 def train_sb3(
     algo: str,
-    timesteps: int,
+    timesteps: int | None,
     out: str | Path,
     *,
     preset: str = "paper",
@@ -84,23 +108,47 @@ def train_sb3(
     progress: bool = False,
     n_envs: int | None = None,
     hyperparams: dict[str, Any] | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    conf_file: str | Path | None = None,
 ) -> dict[str, Any]:
+    """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
+    ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it."""
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
-    if timesteps < 1:
-        raise ValueError(f"timesteps = {timesteps!r}: must be >= 1")
-    n_envs = N_ENVS[algo] if n_envs is None else n_envs
+    conf = load_conf(algo, conf_file)
+    timesteps = conf["n_timesteps"] if timesteps is None else timesteps
+    if isinstance(timesteps, bool) or not isinstance(timesteps, int) or timesteps < 1:
+        raise ValueError(f"--timesteps {timesteps!r}: must be an int >= 1")
+    n_envs = conf["n_envs"] if n_envs is None else n_envs
     checks = (("n_eval", n_eval, 1), ("eval_freq", eval_freq, 1), ("seed", seed, 0), ("n_envs", n_envs, 1))
     for name, val, lo in checks:
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
-    hp = {**DEFAULTS[algo], **check_hyperparams(algo, hyperparams or {})}
+    hp = {**conf["hyperparams"], **check_hyperparams(algo, hyperparams or {})}
+    ekw = {"preset": preset, **check_env_kwargs(env_kwargs or {})}
     from experiments.procs import folder_lock
 
     with folder_lock(out):
         return _train_sb3_locked(
-            algo, timesteps, Path(out), preset, seed, n_eval, eval_freq, progress, n_envs, hp
+            algo, timesteps, Path(out), ekw, seed, n_eval, eval_freq, progress, n_envs, hp, conf["path"]
         )
+
+
+def check_env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
+    """Env options for training (``action_map``, ``action_decades``, ``weights``, ``gain_bounds``,
+    ``reward_j_scale``), each
+    validated by building the env once (``preset`` has its own argument)."""
+    allowed = {"action_map", "action_decades", "weights", "gain_bounds", "reward_j_scale"}
+    for key in kw:
+        if key not in allowed:
+            raise ValueError(
+                f"--env-kwargs {key}: must be one of {sorted(allowed)} (--preset sets the preset)"
+            )
+    try:
+        gym.make("DCMotorPID-v0", **kw).close()
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"--env-kwargs {kw!r}: {e}") from None
+    return dict(kw)
 
 
 def check_hyperparams(algo: str, hp: dict[str, Any]) -> dict[str, Any]:
@@ -118,14 +166,14 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> dict[str, Any]:
     return dict(hp)
 
 
-def parse_hyperparams(items: list[str]) -> dict[str, Any]:
+def parse_hyperparams(items: list[str], flag: str = "--hyperparams") -> dict[str, Any]:
     """``["n_steps:150", "learning_rate:1e-4", "policy_kwargs:{\"net_arch\":[64,64]}"]`` -> dict (values
     parsed as JSON, else kept as strings), as RL Zoo's ``--hyperparams``."""
     out: dict[str, Any] = {}
     for item in items:
         key, sep, raw = item.partition(":")
         if not sep or not key:
-            raise ValueError(f"--hyperparams {item!r}: must be key:value")
+            raise ValueError(f"{flag} {item!r}: must be key:value")
         try:
             out[key] = json.loads(raw)
         except ValueError:
@@ -137,33 +185,34 @@ def _train_sb3_locked(
     algo: str,
     timesteps: int,
     out: Path,
-    preset: str,
+    env_kwargs: dict[str, Any],
     seed: int,
     n_eval: int,
     eval_freq: int,
     progress: bool,
     n_envs: int,
     hp: dict[str, Any],
+    conf_path: str,
 ) -> dict[str, Any]:
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
-    from stable_baselines3.common.monitor import Monitor
-    from stable_baselines3.common.vec_env import VecMonitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
     from agents.sb3 import SB3Controller
     from agents.sb3_vec import DCMotorSB3VecEnv
     from experiments.harness import evaluate
 
     torch.set_num_threads(1)
+    preset = env_kwargs["preset"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
     venv = VecMonitor(
-        DCMotorSB3VecEnv(n_envs, preset=preset),
+        DCMotorSB3VecEnv(n_envs, **env_kwargs),
         filename=str(out / "monitor" / "train"),
         info_keywords=INFO_KEYWORDS,
     )
     venv.seed(seed)
-    rollout = hp.get("n_steps", 1) * n_envs if algo in ("ppo", "a2c") else 1
+    rollout = hp.get("n_steps", 1) * n_envs if algo in ("ppo", "a2c", "recurrentppo") else 1
     planned = -(-timesteps // rollout) * rollout
     if planned != timesteps:
         print(
@@ -172,9 +221,13 @@ def _train_sb3_locked(
             file=sys.stderr,
         )
     held = Scenario.heldout(n_eval, 10_000 + seed)
-    eval_env = Monitor(CycleScenarios(gym.make("DCMotorPID-v0", preset=preset), held))
+    # a VecMonitor like the training env (EvalCallback warns when their types differ)
+    eval_env = VecMonitor(
+        DummyVecEnv([lambda: CycleScenarios(gym.make("DCMotorPID-v0", **env_kwargs), held)])
+    )
+    own_map = gym.make("DCMotorPID-v0", **env_kwargs).unwrapped.config.action_map  # type: ignore[attr-defined]
     model = algo_class(algo)(
-        "MlpPolicy",
+        POLICY[algo],
         venv,
         seed=seed,
         tensorboard_log=str(out / "tb"),
@@ -195,7 +248,9 @@ def _train_sb3_locked(
 
         def _on_step(self) -> bool:
             if self.n_calls % max(1, eval_freq // n_envs) == 0:
-                j = _median_objective(evaluate([("policy", SB3Controller(self.model, {}))], held, preset))
+                j = _median_objective(
+                    evaluate([("policy", SB3Controller(self.model, {}, action_map=own_map))], held, preset)
+                )
                 self.logger.record("eval/objective_median", j)
                 self.logger.dump(self.num_timesteps)  # at the step it belongs to, not at the next dump
                 self.history.append((self.num_timesteps, j))
@@ -230,7 +285,9 @@ def _train_sb3_locked(
     tmp = out / ".last.tmp.zip"
     model.save(str(tmp))
     tmp.replace(last_path)
-    final = _median_objective(evaluate([("policy", SB3Controller(model, {}))], held, preset))
+    final = _median_objective(
+        evaluate([("policy", SB3Controller(model, {}, action_map=own_map))], held, preset)
+    )
     if best_path.exists() and obj_cb.best[0] < final:
         best_path.replace(zip_path)
         chosen, chosen_j = obj_cb.best[1], obj_cb.best[0]
@@ -241,13 +298,14 @@ def _train_sb3_locked(
     meta = {
         "algo": algo,
         "env_id": dcmotor_env.ENV_ID,
-        "env_kwargs": {"preset": preset},
+        "env_kwargs": env_kwargs,
         "seed": seed,
         "timesteps": int(model.num_timesteps),
         "timesteps_requested": timesteps,
         "n_envs": n_envs,
         "vec_env": "agents.sb3_vec.DCMotorSB3VecEnv",
         "hyperparameters": hp,
+        "conf_file": conf_path,
         # the architecture, as JSON: agents.sb3 rebuilds the policy from it without unpickling
         "policy_kwargs": dict(hp.get("policy_kwargs", {})),
         "package_version": dcmotor_env.__version__,

@@ -181,3 +181,25 @@ def test_progress_bar_works(tmp_path: Path) -> None:
     meta = train_sb3("a2c", 40, tmp_path, seed=0, n_eval=1, eval_freq=40, progress=True,
                      hyperparams={"n_steps": 10})  # fmt: skip
     assert meta["timesteps"] == 40
+
+
+def test_a_model_trained_with_another_action_map_acts_through_its_gains(tmp_path: Path) -> None:
+    """A PPO trained on the residual map, benched in the default env: its actions are converted through
+    the gains they mean (the same gains as in its own env)."""
+    import gymnasium as gym
+
+    from agents.base import Task
+    from dcmotor_env.actions import ActionMap
+
+    kw = {"action_map": "residual", "action_decades": [1, 1, 1]}
+    meta = train_sb3("ppo", 300, tmp_path, seed=0, n_eval=1, eval_freq=300, n_envs=2,
+                     hyperparams={"n_steps": 150, "batch_size": 60}, env_kwargs=kw)  # fmt: skip
+    assert meta["env_kwargs"] == {"preset": "paper", **kw}
+    ctrl = SB3Controller.load(tmp_path)
+    own = gym.make("DCMotorPID-v0", **kw).unwrapped
+    obs = np.random.default_rng(3).uniform(-3, 3, (6, 5)).astype(np.float32)
+    raw, _ = ctrl.model.predict(obs, deterministic=True)
+    ctrl.reset(0, Task(None, None, ActionMap(), (1.0, 1.0, 1.0, 1.0), ()))  # type: ignore[arg-type]
+    np.testing.assert_allclose(ActionMap().to_gains(ctrl.act(obs, {})), own.action_to_gains(raw), rtol=1e-5)
+    with pytest.raises(ValueError, match="--env-kwargs preset"):
+        train_sb3("ppo", 300, tmp_path / "x", env_kwargs={"preset": "paper"})

@@ -35,12 +35,15 @@ def rollout(venv, actions: np.ndarray) -> tuple[list, list]:
 @pytest.mark.parametrize(
     "options", [None, [SHORT, {"scenario": "trial1"}, {}, {**SHORT, "setpoint_rpm": 300.0}]]
 )
-def test_identical_to_dummy_vec_env_with_autoreset(options) -> None:
+@pytest.mark.parametrize(
+    "kw", [{}, {"action_map": "residual", "action_decades": (1, 1, 1), "reward_j_scale": 1e-3}]
+)
+def test_identical_to_dummy_vec_env_with_autoreset(options, kw) -> None:
     """Random episodes (including divergences: random gains often diverge within 2 steps) and short
     scenarios, so that many auto-resets happen inside the 60 steps."""
     n, rng = 4, np.random.default_rng(0)
     acts = rng.uniform(-1, 1, (60, n, 3)).astype(np.float32)
-    ref, ours = dummy(n), DCMotorSB3VecEnv(n)
+    ref, ours = dummy(n, **kw), DCMotorSB3VecEnv(n, **kw)
     for v in (ref, ours):
         v.seed(7)
         if options is not None:

@@ -122,6 +122,25 @@ def test_action_map_round_trip_and_bounds() -> None:
         DCMotorPIDEnv(action_map="cubic")
 
 
+def test_residual_action_map_is_centred_on_the_fixed_pid() -> None:
+    """action 0 = (2.05, 10, 0.009); d decades either way, clipped to the box; round trip; and random
+    actions are mostly stable (the point of it for RL), unlike the default map's box."""
+    env = DCMotorPIDEnv(action_map="residual", action_decades=(1, 1, 1))
+    np.testing.assert_allclose(env.action_to_gains([0, 0, 0]), [2.05, 10.0, 0.009])
+    np.testing.assert_allclose(env.action_to_gains([1, -1, 1]), [10.0, 1.0, 0.09])  # Kp 20.5 clipped
+    np.testing.assert_allclose(env.action_to_gains([-1, 0, -1]), [0.205, 10.0, 0.0009])
+    g = np.array([1.3, 4.0, 0.02])
+    np.testing.assert_allclose(env.action_to_gains(env.gains_to_action(g)), g, rtol=1e-6)
+    assert env.gains_to_action([0.0, 0.0, 0.0]).tolist() == [-1.0, -1.0, -1.0]
+    rng = np.random.default_rng(0)
+    shares = []
+    for e in (env, DCMotorPIDEnv()):
+        r = simulate("trial1", e.action_to_gains(rng.uniform(-1, 1, (200, 3))), batch=True, record="none",
+                     features=False)  # fmt: skip
+        shares.append(float(np.mean(~r.diverged)))
+    assert shares[0] >= 0.8 and shares[0] > shares[1] + 0.3, shares  # 0.87 against 0.46
+
+
 def test_stable_share_of_random_actions() -> None:
     # the issue's bar: >= 10 % of uniformly random constant actions keep Trial 1 stable (paper preset)
     env = DCMotorPIDEnv()
@@ -175,6 +194,23 @@ def test_return_is_monotone_in_the_objective() -> None:
         assert ret == pytest.approx(np.log1p(j0) - np.log1p(info["objective"]), abs=1e-9)
     order = np.argsort(objs)
     assert np.all(np.diff(np.array(rets)[order]) < 0)
+
+
+@pytest.mark.parametrize("scale", [1e-3, 0.5])
+def test_reward_j_scale_gives_the_documented_return(scale: float) -> None:
+    """Return = log(1 + J0/s) - log(1 + J/s); with s = 1e-3 a 2x better objective is worth about log 2
+    on an upward step (J ~ 0.01) as on a downward one (J ~ 1), unlike the default s = 1."""
+    env = gym.make("DCMotorPID-v0", reward_j_scale=scale)
+    a = env.unwrapped.gains_to_action((2.05, 10.0, 0.009))
+    env.reset(options={"scenario": "trial1"})
+    ret, done = 0.0, False
+    while not done:
+        _obs, r, te, tr, info = env.step(a)
+        ret, done = ret + r, te or tr
+    j0 = 1000.0 + 100 * 1000 / 1500
+    assert ret == pytest.approx(np.log1p(j0 / scale) - np.log1p(info["objective"] / scale), abs=1e-9)
+    with pytest.raises(ValueError, match="reward_j_scale = 0"):
+        gym.make("DCMotorPID-v0", reward_j_scale=0)
 
 
 def test_divergence_terminates_with_finite_penalty() -> None:
