@@ -203,3 +203,24 @@ def test_a_model_trained_with_another_action_map_acts_through_its_gains(tmp_path
     np.testing.assert_allclose(ActionMap().to_gains(ctrl.act(obs, {})), own.action_to_gains(raw), rtol=1e-5)
     with pytest.raises(ValueError, match="--env-kwargs preset"):
         train_sb3("ppo", 300, tmp_path / "x", env_kwargs={"preset": "paper"})
+
+
+def test_recurrent_ppo_trains_loads_and_keeps_its_lstm_state(tmp_path: Path) -> None:
+    """RecurrentPPO (sb3-contrib): trained, loaded without unpickling, benched by name; its LSTM state
+    carries over the steps of an episode and is cleared at the next reset."""
+    meta = train_sb3("recurrentppo", 300, tmp_path, seed=0, n_eval=1, eval_freq=300, n_envs=2,
+                     hyperparams={"n_steps": 150, "batch_size": 60, "n_epochs": 1})  # fmt: skip
+    assert meta["algo"] == "recurrentppo"
+    ctrl = SB3Controller.load(tmp_path, algo="recurrentppo")
+    obs = np.zeros((3, 5), dtype=np.float32)
+    ctrl.reset(0)
+    first = [ctrl.act(obs, {}) for _ in range(3)]
+    ctrl.reset(0)
+    again = [ctrl.act(obs, {}) for _ in range(3)]
+    np.testing.assert_array_equal(np.array(first), np.array(again))
+    assert not np.array_equal(first[0], first[2])  # the state moved on between steps
+    runs = evaluate([("rppo", ctrl)], [__import__("dcmotor_env").Scenario.trial(1)])
+    assert np.isfinite(runs[0].objective)
+    from agents.registry import ControllerSpec
+
+    assert ControllerSpec.parse(f"recurrentppo={tmp_path}").name == "recurrentppo"
