@@ -21,6 +21,8 @@ import numpy as np
 from dcmotor_env._io import atomic_write_bytes
 
 FORMAT = "dcmotor-pid-checkpoint/2"
+#: the format before the per-field hashes; ``upgrade`` re-saves it
+OLD_FORMAT = "dcmotor-pid-checkpoint/1"
 WEIGHTS = "model.safetensors"
 META = "checkpoint.json"
 #: metadata keys that decide what the weights mean, with their JSON types; each leaf is hashed
@@ -104,7 +106,8 @@ def load(
         raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         have = meta.get("format") if isinstance(meta, dict) else None
-        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {FORMAT!r}")
+        hint = f"; re-save it with `python -m agents.checkpoint {d}`" if have == OLD_FORMAT else ""
+        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {FORMAT!r}{hint}")
     validate_meta(meta, meta_path)
     blob = w_path.read_bytes()
     if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
@@ -138,3 +141,33 @@ def validate_meta(meta: dict[str, Any], where: Path) -> None:
                 f"{where}: field {path} = {leaves[path]!r} was edited after training (its hash does not"
                 " match fields_sha256); restore the file or retrain"
             )
+
+
+def upgrade(directory: str | os.PathLike[str]) -> Path:
+    """Re-save a format-1 checkpoint in the current format: the weights must match their recorded
+    sha256; the metadata is taken as it stands (format 1 recorded no hash of it) and hashed from now on."""
+    from safetensors.numpy import load as st_load
+
+    d = Path(directory)
+    try:
+        meta = json.loads((d / META).read_text())
+        blob = (d / WEIGHTS).read_bytes()
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{d}: not a readable checkpoint folder ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != OLD_FORMAT:
+        raise CheckpointError(f"{d / META}: format = {meta.get('format')!r}: only {OLD_FORMAT!r} is upgraded")
+    if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
+        raise CheckpointError(f"{d / WEIGHTS}: corrupt or replaced (sha256 does not match {META})")
+    save(d, st_load(blob), meta)
+    return d
+
+
+if __name__ == "__main__":
+    import sys
+
+    for arg in sys.argv[1:]:
+        try:
+            print(f"upgraded {upgrade(arg)}")
+        except CheckpointError as e:
+            print(f"python -m agents.checkpoint: {e}", file=sys.stderr)
+            sys.exit(2)

@@ -69,7 +69,7 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 
 CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
 #: CMA-ES generations of the shipped LSTM's and ANN's closed-loop phase (agents/checkpoints/README.md)
-CLOSED_LOOP_GENERATIONS = 800
+CLOSED_LOOP_GENERATIONS = 1200
 
 
 def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
@@ -220,7 +220,7 @@ def full(
     from experiments.closed_loop import ClosedLoopConfig
     from experiments.gain_table import run as gain_table
     from experiments.train import ADAPTIVE_HIDDEN, TrainConfig, train
-    from experiments.train_sb3 import train_sb3
+    from experiments.train_sb3 import SHIPPED_RECIPE, train_sb3
 
     sc = {
         "n": 1000,
@@ -228,10 +228,10 @@ def full(
         "generations": LABELLER.generations,
         "epochs": 200,
         "closed_loop": CLOSED_LOOP_GENERATIONS,
-        "ppo": 2_400_000,
-        "sac": 50_000,
         **(scale or {}),
     }
+    # RL steps: the hyperparameter file's n_timesteps unless scaled
+    rl_steps: dict[str, int | None] = {a: (scale or {}).get(a) for a in ("ppo", "sac")}
     work = Path(work)
     data = work / "data"
     t0 = time.perf_counter()
@@ -252,7 +252,7 @@ def full(
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
     for algo in ("ppo", "sac"):
         if not (work / algo / "model.json").exists():
-            train_sb3(algo, sc[algo], work / algo, preset=preset)
+            train_sb3(algo, rl_steps[algo], work / algo, preset=preset, **SHIPPED_RECIPE[algo])
         print(f"[full] {algo}: {time.perf_counter() - t0:.0f} s")
     ctrls = [
         "fixed",

@@ -76,6 +76,18 @@ def load_conf(algo: str, path: str | Path | None = None) -> dict[str, Any]:
 
 
 INFO_KEYWORDS = ("objective", *INFO_METRICS)
+#: the residual action map and a log-ratio-like reward (``DCMotorPIDEnv``): how the shipped RL models learn
+RL_ENV_KWARGS: dict[str, Any] = {
+    "action_map": "residual",
+    "action_decades": [1, 1, 1],
+    "reward_j_scale": 1e-3,
+}
+#: the options (beyond the hyperparameter files) the shipped models were trained with
+#: (agents/checkpoints/README.md); ``reproduce --full`` uses them
+SHIPPED_RECIPE: dict[str, dict[str, Any]] = {
+    "ppo": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 500_000},
+    "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
+}
 
 
 class CycleScenarios(gym.Wrapper):
@@ -323,4 +335,40 @@ def _train_sb3_locked(
     atomic_write_text(out / "model.json", json.dumps(meta, indent=1) + "\n")
     venv.close()  # flushes and closes the Monitor files
     eval_env.close()
+    write_training_curve(out)
     return meta
+
+
+def _curve_points(meta: dict[str, Any]) -> list[tuple[float, float]]:
+    """The evaluations during training and the final one (at the last step)."""
+    pts = [(float(a), float(b)) for a, b in meta["eval"]["history"]]
+    if not pts or pts[-1][0] < meta["timesteps"]:
+        pts.append((float(meta["timesteps"]), float(meta["eval"]["final_objective_median"])))
+    return pts
+
+
+def write_training_curve(folder: str | Path) -> Path:
+    """OUT/training_curve.png from OUT/model.json: the evaluation objective against steps, the selected
+    model, and the documented fixed PID's median on the same evaluation conditions."""
+    from agents.fixed import FixedController
+    from experiments.figures import training_curve_figure
+    from experiments.harness import evaluate
+
+    d = Path(folder)
+    meta = json.loads((d / "model.json").read_text())
+    n_eval, seed = (
+        int(x) for x in meta["eval"]["scenarios"].removeprefix("Scenario.heldout(").rstrip(")").split(",")
+    )
+    held = Scenario.heldout(n_eval, seed)
+    fixed = _median_objective(evaluate([("fixed", FixedController())], held, meta["env_kwargs"]["preset"]))
+    path = d / "training_curve.png"
+    training_curve_figure(
+        path,
+        _curve_points(meta),
+        f"{meta['algo'].upper()} on DCMotorPID-v0, {meta['n_envs']} envs;"
+        f" evaluation: {meta['eval']['scenarios']}\n"
+        + ", ".join(f"{k}={v}" for k, v in meta["env_kwargs"].items()),
+        selected=meta["eval"]["selected_at_timesteps"],
+        references={"fixed PID (2.05, 10, 0.009)": fixed},
+    )
+    return path

@@ -116,3 +116,18 @@ def test_schema_types_removed_fields_and_old_format(tmp_path: Path) -> None:
     # fields outside the contract (results) may be annotated
     (d / ck.META).write_text(json.dumps({**good, "results": {"note": "edited"}}))
     ck.load(d)
+
+
+def test_a_format_1_checkpoint_is_refused_with_the_upgrade_command_and_upgrades(tmp_path: Path) -> None:
+    d = make(tmp_path)
+    meta = json.loads((d / ck.META).read_text())
+    old = {k: v for k, v in meta.items() if k != "fields_sha256"}
+    old["format"] = ck.OLD_FORMAT
+    (d / ck.META).write_text(json.dumps(old))
+    with pytest.raises(ck.CheckpointError, match=r"re-save it with `python -m agents\.checkpoint"):
+        ck.load(d)
+    ck.upgrade(d)
+    w, new = ck.load(d)
+    assert new["weights_sha256"] == meta["weights_sha256"] and new["fields_sha256"] == meta["fields_sha256"]
+    with pytest.raises(ck.CheckpointError, match="only"):
+        ck.upgrade(d)
