@@ -127,7 +127,7 @@ def test_a_format_1_checkpoint_is_refused_with_the_upgrade_command_and_upgrades(
     with pytest.raises(ck.CheckpointError, match=r"re-save it with `python -m agents\.checkpoint"):
         ck.load(d)
     ck.upgrade(d)
-    w, new = ck.load(d)
+    _, new = ck.load(d)
     assert new["weights_sha256"] == meta["weights_sha256"] and new["fields_sha256"] == meta["fields_sha256"]
     with pytest.raises(ck.CheckpointError, match="only"):
         ck.upgrade(d)
