@@ -131,6 +131,7 @@ class SB3Controller:
         self.path = path
         self.own_map = action_map or ActionMap()
         self.env_map = ActionMap()
+        self._state: Any = None  # a recurrent policy's LSTM state (None: an episode starts)
 
     @classmethod
     def load(
@@ -181,15 +182,11 @@ class SB3Controller:
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         if task is not None:
             self.env_map = task.action_map
-        self._state: Any = None  # a recurrent policy's LSTM state, cleared at every episode start
+        self._state = None
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         o = np.asarray(obs, dtype=np.float32)
-        if getattr(self, "_state", None) is None:
-            self._state = None
-            start = np.ones(o.shape[0] if o.ndim == 2 else 1, dtype=bool)
-        else:
-            start = np.zeros(o.shape[0] if o.ndim == 2 else 1, dtype=bool)
+        start = np.full(o.shape[0] if o.ndim == 2 else 1, self._state is None)
         action, self._state = self.model.predict(
             o, state=self._state, episode_start=start, deterministic=True
         )

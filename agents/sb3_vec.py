@@ -35,7 +35,6 @@ class DCMotorSB3VecEnv(VecEnv):
 
     def __init__(self, num_envs: int, **env_kwargs: Any) -> None:
         self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
-        self.env_kwargs = dict(env_kwargs)
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions: np.ndarray | None = None
         self.render_mode = None
@@ -49,7 +48,7 @@ class DCMotorSB3VecEnv(VecEnv):
         if any(o is not None for o in opts):
             options["scenarios"] = opts
         obs, info = self.venv.reset(seed=seeds, options=options)
-        self.reset_infos = self._split(info, np.zeros(self.num_envs, dtype=bool))
+        self.reset_infos = self._split(info)
         self._reset_seeds()
         self._reset_options()
         return obs
@@ -63,7 +62,7 @@ class DCMotorSB3VecEnv(VecEnv):
         obs, reward, terminated, truncated, info = self.venv.step(self._actions)
         self._actions = None
         dones = terminated | truncated
-        infos = self._split(info, dones)
+        infos = self._split(info)
         for i in np.flatnonzero(dones):
             infos[i]["TimeLimit.truncated"] = bool(truncated[i] and not terminated[i])
             infos[i]["terminal_observation"] = obs[i].copy()
@@ -71,11 +70,11 @@ class DCMotorSB3VecEnv(VecEnv):
             infos[i]["TimeLimit.truncated"] = False
         if dones.any():
             obs, fresh = self.venv.reset(options={"reset_mask": dones})
-            for i, d in zip(np.flatnonzero(dones), self._split(fresh, dones)[dones], strict=True):
+            for i, d in zip(np.flatnonzero(dones), self._split(fresh)[dones], strict=True):
                 self.reset_infos[i] = d
         return obs, reward.astype(np.float32), dones, infos
 
-    def _split(self, info: dict[str, Any], ended: np.ndarray) -> Any:
+    def _split(self, info: dict[str, Any]) -> Any:
         """The vector env's dict of arrays as one info dict per env (an object array, indexable by masks)."""
         n = self.num_envs
         out = np.empty(n, dtype=object)

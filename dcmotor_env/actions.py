@@ -6,7 +6,7 @@ stable gains are: the unfiltered derivative is unstable above Kd ~ 0.05, which a
 would leave to about 0.5 % of the Kd range (docs/model.md, "The env's action map, and why it is
 logarithmic"). ``"linear"``: ``g = lo + (hi - lo) u``. ``"residual"`` (for reinforcement learning):
 ``g = clip(g0 10^(d a), lo, hi)``, a multiplicative residual of ``d`` decades either way around the
-documented fixed PID ``g0 = RESIDUAL_BASE`` = (2.05, 10, 0.009): the action 0 is a stable controller (J =
+documented fixed PID ``g0 = NOMINAL_GAINS`` = (2.05, 10, 0.009): the action 0 is a stable controller (J =
 0.032 on Trial 1), where most of the default box diverges within a step or two.
 """
 
@@ -19,8 +19,6 @@ import numpy as np
 from dcmotor_env.params import NOMINAL_GAINS, GainBounds
 
 ACTION_MAPS = ("log", "linear", "residual")
-#: the gains the residual map is centred on: the documented fixed PID
-RESIDUAL_BASE = NOMINAL_GAINS
 
 
 @dataclass(frozen=True)
@@ -52,7 +50,7 @@ class ActionMap:
         if self.kind == "linear":
             return self._lo + self._span * u  # type: ignore[attr-defined]
         if self.kind == "residual":
-            g = np.asarray(RESIDUAL_BASE) * np.exp(self._c * (2.0 * u - 1.0))  # type: ignore[attr-defined]
+            g = np.asarray(NOMINAL_GAINS) * np.exp(self._c * (2.0 * u - 1.0))  # type: ignore[attr-defined]
             return np.minimum(np.maximum(g, self._lo), self._lo + self._span)  # type: ignore[attr-defined]
         return self._lo + self._scale * np.expm1(self._c * u)  # type: ignore[attr-defined]
 
@@ -66,9 +64,7 @@ class ActionMap:
             u = f
         elif self.kind == "residual":
             with np.errstate(divide="ignore"):  # a gain of 0 is the lowest action
-                a = np.log(np.maximum(g, 1e-300) / np.asarray(RESIDUAL_BASE)) / (
-                    np.asarray(self.decades) * np.log(10.0)
-                )
+                a = np.log(np.maximum(g, 1e-300) / np.asarray(NOMINAL_GAINS)) / self._c  # type: ignore[attr-defined]
             return np.clip(a, -1.0, 1.0).astype(np.float32)
         else:
             d = np.asarray(self.decades)

@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from dcmotor_env import _validate as v
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
@@ -44,12 +45,7 @@ class EnvConfig:
         scenario: Scenario | Mapping[str, Any] | str | None,
         reward_j_scale: float = 1.0,
     ) -> EnvConfig:
-        import math
-
-        if isinstance(reward_j_scale, bool) or not (
-            isinstance(reward_j_scale, (int, float)) and math.isfinite(reward_j_scale) and reward_j_scale > 0
-        ):
-            raise ValueError(f"reward_j_scale = {reward_j_scale!r}: must be a finite number > 0")
+        j_scale = v.positive("DCMotorPID-v0", "reward_j_scale", reward_j_scale)
         if gain_bounds is None:
             gb = GainBounds()
         elif isinstance(gain_bounds, GainBounds):
@@ -62,7 +58,7 @@ class EnvConfig:
             action_map=ActionMap(gb, action_map, tuple(action_decades)),  # type: ignore[arg-type]
             weights=mt.check_weights(weights),
             scenario=None if scenario is None else as_scenario(scenario),
-            reward_j_scale=float(reward_j_scale),
+            reward_j_scale=j_scale,
         )
 
     def observation_space(self) -> spaces.Box:

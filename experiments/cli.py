@@ -31,13 +31,8 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from experiments.label import DatasetError
     from experiments.procs import FolderBusy
 
-    return (
-        ValueError,
-        CheckpointError,
-        SB3LoadError,
-        DatasetError,
-        FolderBusy,
-    )  # GainTableError is a ValueError
+    # GainTableError is a ValueError
+    return (ValueError, CheckpointError, SB3LoadError, DatasetError, FolderBusy)
 
 
 def cmd_reproduce(a: argparse.Namespace) -> int:
@@ -313,7 +308,7 @@ def parser() -> argparse.ArgumentParser:
         "--n-envs",
         type=int,
         default=None,
-        help="motors in the batched VecEnv (default: 4 for ppo/a2c, 1 for sac/td3)",
+        help="motors in the batched VecEnv (default: the file's n_envs)",
     )
     rl.add_argument(
         "--hyperparams",

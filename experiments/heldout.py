@@ -69,6 +69,7 @@ def run(
     specs = [fixed, *parse_specs(controllers)]
     runs: list[Run] = evaluate(specs, scs, ds.preset, workers=workers, progress=progress)
     ref = ds.arrays["objective"][test]
+    plant = get_preset(ds.preset)
     oracle = [  # the labels' own runs: the GA's gains, held constant on each condition
         Run(
             "ga-oracle",
@@ -77,7 +78,7 @@ def run(
             0,
             {**{k: float(ds.metric(k)[i]) for k in METRIC_NAMES}, "diverged": bool(j >= DIVERGENCE_PENALTY)},
             float(j),
-            np.tile(ds.gains[i], (sc.grid(get_preset(ds.preset))[0], 1)),
+            np.tile(ds.gains[i], (sc.grid(plant)[0], 1)),
         )
         for i, sc, j in zip(test, scs, ref, strict=True)
     ]

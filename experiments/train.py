@@ -24,12 +24,11 @@ import numpy as np
 
 import dcmotor_env
 from agents import checkpoint as ck
-from agents.fixed import FixedController
 from agents.learned import FEATURE_SPECS
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM, get_preset
+from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.dataset import LabelDataset
@@ -95,7 +94,8 @@ def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarr
 
     keys = ("features", "setpoint_rpm", "omega_rpm")
     runs = evaluate([("train", ctrl)], scenarios, preset, trace_keys=keys)
-    t_steps = max(s.grid(get_preset(preset))[0] for s in scenarios)
+    plant = get_preset(preset)
+    t_steps = max(s.grid(plant)[0] for s in scenarios)
     feats = np.empty((len(runs), t_steps, ctrl.model_config.n_features))
     for k, r in enumerate(runs):
         f = feature_rows({key: r.trace[key] for key in keys}, ctrl.spec)
@@ -256,7 +256,7 @@ def _closed_loop_phase(
     ctrl = _controller(cfg.kind, weights, meta)
     median = ctrl.target_map.to_gains(np.median(ctrl.target_map.to_action(ds.gains[fit_idx]), axis=0))
     starts = {
-        "fixed": constant_head(ctrl, weights, FixedController().gains),
+        "fixed": constant_head(ctrl, weights, NOMINAL_GAINS),
         "median-label": constant_head(ctrl, weights, median),
     }
     best, summary = finetune_head(

@@ -36,8 +36,6 @@ from dcmotor_env.scenario import Scenario
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
 ENV_KEY = "DCMotorPID-v0"
-#: keys of an RL Zoo entry that are not constructor arguments of the algorithm
-_ZOO_KEYS = ("n_envs", "n_timesteps", "policy")
 
 
 def load_conf(algo: str, path: str | Path | None = None) -> dict[str, Any]:
@@ -148,8 +146,7 @@ def train_sb3(
 
 def check_env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
     """Env options for training (``action_map``, ``action_decades``, ``weights``, ``gain_bounds``,
-    ``reward_j_scale``), each
-    validated by building the env once (``preset`` has its own argument)."""
+    ``reward_j_scale``), validated by building the env once (``preset`` has its own argument)."""
     allowed = {"action_map", "action_decades", "weights", "gain_bounds", "reward_j_scale"}
     for key in kw:
         if key not in allowed:
@@ -218,11 +215,9 @@ def _train_sb3_locked(
     torch.set_num_threads(1)
     preset = env_kwargs["preset"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    venv = VecMonitor(
-        DCMotorSB3VecEnv(n_envs, **env_kwargs),
-        filename=str(out / "monitor" / "train"),
-        info_keywords=INFO_KEYWORDS,
-    )
+    train_env = DCMotorSB3VecEnv(n_envs, **env_kwargs)
+    own_map = train_env.venv.config.action_map  # what the policy's actions mean
+    venv = VecMonitor(train_env, filename=str(out / "monitor" / "train"), info_keywords=INFO_KEYWORDS)
     venv.seed(seed)
     rollout = hp.get("n_steps", 1) * n_envs if algo in ("ppo", "a2c", "recurrentppo") else 1
     planned = -(-timesteps // rollout) * rollout
@@ -237,7 +232,6 @@ def _train_sb3_locked(
     eval_env = VecMonitor(
         DummyVecEnv([lambda: CycleScenarios(gym.make("DCMotorPID-v0", **env_kwargs), held)])
     )
-    own_map = gym.make("DCMotorPID-v0", **env_kwargs).unwrapped.config.action_map  # type: ignore[attr-defined]
     model = algo_class(algo)(
         POLICY[algo],
         venv,
