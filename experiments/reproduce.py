@@ -68,8 +68,11 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 
 
 CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
-#: CMA-ES generations of the shipped LSTM's and ANN's closed-loop phase (agents/checkpoints/README.md)
-CLOSED_LOOP_GENERATIONS = 1200
+#: closed-loop phase of the shipped LSTM and ANN (their commands in agents/checkpoints/README.md)
+SHIPPED_CLOSED_LOOP: dict[str, dict[str, Any]] = {
+    "lstm": {"generations": 1800, "profile_share": 0.35},
+    "ann": {"generations": 1200, "profile_share": 0.25},
+}
 
 
 def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
@@ -227,7 +230,6 @@ def full(
         "population": LABELLER.population,
         "generations": LABELLER.generations,
         "epochs": 200,
-        "closed_loop": CLOSED_LOOP_GENERATIONS,
         **(scale or {}),
     }
     # RL steps: the hyperparameter file's n_timesteps unless scaled
@@ -244,7 +246,9 @@ def full(
     print(f"[full] gain table: {time.perf_counter() - t0:.0f} s")
     for kind in ("lstm", "ann"):
         if not (work / kind / "results.json").exists():
-            cl = ClosedLoopConfig(generations=sc["closed_loop"], minutes=60.0)
+            shipped = SHIPPED_CLOSED_LOOP[kind]
+            gens = sc.get("closed_loop", shipped["generations"])
+            cl = ClosedLoopConfig(generations=gens, minutes=60.0, profile_share=shipped["profile_share"])
             cfg = TrainConfig(
                 kind=kind, recipe="adaptive", hidden=ADAPTIVE_HIDDEN, epochs=sc["epochs"], closed_loop=cl
             )

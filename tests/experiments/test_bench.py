@@ -206,3 +206,15 @@ def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
     before = (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns
     full(tmp_path, scale=scale)  # every step's output exists: nothing is retrained
     assert (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns == before
+
+
+def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
+    """`reproduce --full` must remake what is shipped: its closed-loop settings are those recorded in the
+    shipped LSTM's and ANN's checkpoints (it once used 800 generations, then 1,200 for a 1,800 LSTM)."""
+    from agents import checkpoint as ck
+    from experiments.reproduce import SHIPPED_CLOSED_LOOP
+
+    for kind, want in SHIPPED_CLOSED_LOOP.items():
+        _, meta = ck.load(Path(__file__).resolve().parents[2] / "agents" / "checkpoints" / kind)
+        rec = meta["results"]["closed_loop"]["config"]
+        assert {k: rec[k] for k in want} == want, kind
