@@ -15,6 +15,7 @@ $(BIN)/dcmotor: pyproject.toml constraints.txt
 
 reproduce: $(BIN)/dcmotor
 	$(BIN)/dcmotor reproduce --out results
+	$(BIN)/dcmotor reproduce --preset realistic --out results/realistic
 
 test: $(BIN)/dcmotor
 	$(BIN)/python -m pytest -n 2 -q

@@ -28,9 +28,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents.base import Task
+from agents.learned import measured_speed_rpm
 from agents.sb3 import sha256_file
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM, get_preset
+from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
 
 SHIPPED = Path(__file__).resolve().parent / "checkpoints" / "gain-table"
 FORMAT = "dcmotor-pid-gain-table/1"
@@ -147,6 +148,9 @@ def load_table(
     table = GainTable.from_dict(d, str(p))
     if preset is not None and table.preset != preset:
         raise GainTableError(f"{p}: made for preset {table.preset!r}, not {preset!r}")
+    stale = plant_mismatch(table.meta.get("plant"), table.preset)
+    if stale:
+        raise GainTableError(f"{p}: {stale}")
     return table, p
 
 
@@ -180,7 +184,7 @@ class GainTableController:
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64))
-        w = np.atleast_1d(np.asarray(info["omega_rpm"], dtype=np.float64))
+        w = np.atleast_1d(np.asarray(measured_speed_rpm(info), dtype=np.float64))
         i_a = np.atleast_1d(np.asarray(info["current_a"], dtype=np.float64))
         start = self._sp is None or self._action is None or self._sp.shape != sp.shape
         if start:

@@ -18,7 +18,7 @@ from agents import checkpoint as ck
 from agents.base import Task
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, numpy_model
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM, GainBounds
+from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
 
 #: Inputs a checkpoint may be trained on. "paper": the paper's three PID features. "extended": those plus
 #: the set-point and the speed (rad/s), which say which operating condition the gains are for.
@@ -51,9 +51,15 @@ FEATURE_SPECS: dict[str, dict[str, Any]] = {
 #: the info entries each feature spec reads (what a rollout must record to rebuild the inputs)
 INFO_KEYS: dict[str, tuple[str, ...]] = {
     "paper": ("features",),
-    "extended": ("features", "setpoint_rpm", "omega_rpm"),
-    "adaptive": ("features", "setpoint_rpm", "omega_rpm", "current_a"),
+    "extended": ("features", "setpoint_rpm", "measured_omega_rpm"),
+    "adaptive": ("features", "setpoint_rpm", "measured_omega_rpm", "current_a"),
 }
+
+
+def measured_speed_rpm(info: dict[str, Any]) -> Any:
+    """The speed the drive measured (``info["measured_omega_rpm"]``; the true ``omega_rpm`` equals it
+    without a sensor model, and stands in for it in an info dict that lacks it)."""
+    return info["measured_omega_rpm"] if "measured_omega_rpm" in info else info["omega_rpm"]
 
 
 def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:
@@ -62,7 +68,7 @@ def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:
     if spec == "paper":
         return f
     sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64)) * RAD_S_PER_RPM
-    w = np.atleast_1d(np.asarray(info["omega_rpm"], dtype=np.float64)) * RAD_S_PER_RPM
+    w = np.atleast_1d(np.asarray(measured_speed_rpm(info), dtype=np.float64)) * RAD_S_PER_RPM
     if spec == "extended":
         return np.column_stack([f, sp, w])
     i_a = np.atleast_1d(np.asarray(info["current_a"], dtype=np.float64))
@@ -140,6 +146,9 @@ class LearnedGainController:
         if preset is not None:
             expect["preset"] = preset
         weights, meta = ck.load(d, expect=expect)
+        stale = plant_mismatch(meta.get("plant"), preset) if preset is not None else None
+        if stale:
+            raise ck.CheckpointError(f"{d}: {stale}")
         return cls(weights, meta, d)
 
     @property

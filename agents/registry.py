@@ -151,6 +151,8 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
     name, _, path = spec.partition("=")
     arg = path or None
     preset_name = preset if isinstance(preset, str) else getattr(preset, "name", None)
+    if arg is None and name in ARTIFACT_NAMES:
+        arg = shipped_artifact(name, _base_preset(preset_name))
     if name == "fixed":
         from agents.fixed import NOMINAL_GAINS, FixedController
 
@@ -212,6 +214,19 @@ def user_class(name: str) -> type:
     if not isinstance(obj, type):
         raise ValueError(f"controller {name!r}: {cls} is not a class")
     return obj
+
+
+#: controllers whose default is a shipped artifact
+ARTIFACT_NAMES = ("gain-table", "lstm", "ann", *SB3_NAMES)
+SHIPPED_ROOT = Path(__file__).resolve().parent / "checkpoints"
+
+
+def shipped_artifact(name: str, preset: str | None) -> str | None:
+    """Where the shipped artifact of ``name`` for ``preset`` lives: ``agents/checkpoints/NAME`` for the
+    paper preset (None: the loader's default), ``agents/checkpoints/PRESET/NAME`` for another."""
+    if preset in (None, "paper"):
+        return None
+    return str(SHIPPED_ROOT / str(preset) / name)
 
 
 def _base_preset(name: str | None) -> str | None:

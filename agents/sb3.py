@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.params import plant_mismatch
 
 ALGOS = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 #: the policy each algorithm trains here (RecurrentPPO: an LSTM policy, from sb3-contrib)
@@ -176,6 +177,9 @@ class SB3Controller:
             raise SB3LoadError(
                 f"{p}: trained for preset {meta.get('env_kwargs', {}).get('preset')!r}, not {preset!r}"
             )
+        stale = plant_mismatch(meta.get("plant"), preset) if preset is not None else None
+        if stale:
+            raise SB3LoadError(f"{p}: {stale}")
         policy, action_map = _policy_from_zip(p, meta)
         return cls(policy, meta, p, action_map)
 

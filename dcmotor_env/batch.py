@@ -19,9 +19,10 @@ from dcmotor_env.scenario import Profile, Scenario
 
 
 def feature_rows(x: np.ndarray) -> np.ndarray:
-    """(n, 3) features from kernel state rows: e = sp - w, the PID integral, the PID derivative."""
+    """(n, 3) features from kernel state rows: e = sp - y (y: the speed the PID measured last, the true
+    speed unless the plant has a sensor model), the PID integral, the PID derivative."""
     f = x[:, kn.X_SP : kn.X_D + 1].copy()
-    f[:, 0] -= x[:, kn.X_W]
+    f[:, 0] -= x[:, kn.X_Y]
     return f
 
 
@@ -54,6 +55,10 @@ class MotorBatch:
         self.coef = np.tile(zoh_coefficients(plant.motor, plant.dt_s), (n, 1))
         self.kt = np.full(n, plant.motor.kt)
         self.b = np.full(n, plant.motor.b)
+        self.ra = np.full(n, plant.motor.ra)
+        self.ke = np.full(n, plant.motor.ke)
+        self.counts_per_rad = plant.encoder_counts_per_rev / (2.0 * np.pi)
+        self.ewm_c = plant.dt_s / plant.ess_window_s if plant.ess_window_s > 0.0 else 0.0
         self.gains = np.zeros((n, 3))
         self._alloc_profiles(1, 1)
         self.n_segments = np.ones(n, dtype=np.int64)
@@ -116,7 +121,7 @@ class MotorBatch:
             if motor_params is not None:
                 mp = motor_params[j]
                 self.coef[b] = zoh_coefficients(mp, dt)
-                self.kt[b], self.b[b] = mp.kt, mp.b
+                self.kt[b], self.b[b], self.ra[b], self.ke[b] = mp.kt, mp.b, mp.ra, mp.ke
         w0 = np.array([s.omega0_rpm for s in scenarios]) * RAD_S_PER_RPM
         tl0 = self.tl_v[ids, 0]
         if self.noisy:
@@ -128,13 +133,29 @@ class MotorBatch:
                     ]
                 )
             self.noise_key[ids] = np.asarray(noise_keys, dtype=np.uint64)
-        x, ks = kn.initial_state(w0, tl0, self.sp_v[ids, 0], self.kt[ids], self.b[ids])
+        x, ks = kn.initial_state(
+            w0,
+            tl0,
+            self.sp_v[ids, 0],
+            self.kt[ids],
+            self.b[ids],
+            self.ra[ids],
+            self.ke[ids],
+            self.counts_per_rad,
+            dt,
+        )
+        if self.noisy:  # the noise of the measurement at t = 0 (the kernel draws those of later substeps)
+            x[:, kn.X_Y] += self.noise_std[ids] * kn.noise_samples(self.noise_key[ids], ks[:, kn.K_STEP])
+        # the derivative's previous input is its first one, so that D_0 = 0 (no kick at t = 0)
+        x[:, kn.X_EP] = (
+            -x[:, kn.X_Y] if self.plant.derivative_on == "measurement" else x[:, kn.X_SP] - x[:, kn.X_Y]
+        )
         self.x[ids] = x
         self.ks[ids] = ks
         self.gains[ids] = 0.0
         if self.stats:
             acc = np.zeros((ids.size, self.acc.shape[1], mt.NACC))
-            kn.init_accumulators(acc, self.sp_v[ids], w0)
+            kn.init_accumulators(acc, self.sp_v[ids], w0, self.ewm_c)
             self.acc[ids] = acc
 
     def advance(
@@ -164,6 +185,11 @@ class MotorBatch:
             self.level,
             self.noise_std if self.noisy else None,
             self.noise_key if self.noisy else None,
+            p.imax,
+            p.derivative_on == "measurement",
+            p.bumpless_start,
+            self.counts_per_rad,
+            self.ewm_c,
         )
 
     # -- read-outs -----------------------------------------------------------------------------------
@@ -183,6 +209,11 @@ class MotorBatch:
     @property
     def omega_rad_s(self) -> np.ndarray:
         return self.x[:, kn.X_W]
+
+    @property
+    def measured_omega_rad_s(self) -> np.ndarray:
+        """The speed the PID measured at the last substep (the true speed unless the plant has a sensor)."""
+        return self.x[:, kn.X_Y]
 
     @property
     def current_a(self) -> np.ndarray:

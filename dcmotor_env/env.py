@@ -14,7 +14,7 @@ from dcmotor_env import _validate as v
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.batch import MotorBatch
+from dcmotor_env.batch import MotorBatch, feature_rows
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario, as_scenario
 
@@ -85,9 +85,8 @@ def observe(mb: MotorBatch) -> np.ndarray:
     """(n, 5) float32 observations of a batch (layout ``OBS_NAMES``)."""
     x = mb.x
     raw = np.empty((mb.n, len(OBS_NAMES)))
-    raw[:, :3] = x[:, kn.X_SP : kn.X_D + 1]
-    raw[:, 0] -= x[:, kn.X_W]
-    raw[:, 3] = x[:, kn.X_W]
+    raw[:, :3] = feature_rows(x)
+    raw[:, 3] = x[:, kn.X_Y]  # what the drive measures, not the true speed
     raw[:, 4] = x[:, kn.X_SP]
     raw /= OBS_SCALES
     np.arcsinh(raw, out=raw)
@@ -153,6 +152,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     | 4     | set-point                | rad/s   | 100     |
 
     Entries 0-2 are the paper's three LSTM features; their raw SI values are in ``info["features"]``.
+    Error and speed are what the PID measured (``info["measured_omega_rpm"]``): the true speed, unless the
+    plant has an encoder or sensor noise (the ``realistic`` preset).
 
     ## Rewards
 
@@ -168,7 +169,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ## Starting State
 
     The motor runs in steady state at ``omega0_rpm`` under the initial load (i0 = (T_L + b w0) / Kt); the
-    PID integral is 0 and the first derivative sample is 0. The scenario comes from ``reset(options=...)``
+    PID integral is 0 (with ``bumpless_start``, as in ``realistic``: Ki I starts at the holding voltage)
+    and the first derivative sample is 0. The scenario comes from ``reset(options=...)``
     (keys of ``dcmotor_env.Scenario``: ``omega0_rpm``, ``setpoint_rpm``, ``load_torque_nm``,
     ``duration_s``, or ``{"scenario": "trial1" | "trial2" | "trial3", "seed": s}``; missing keys are drawn
     at random), else the ``scenario`` argument, else a random condition from the paper's ranges
@@ -179,7 +181,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ``truncated`` when the scenario's ``duration_s`` has elapsed (1.5 s = 150 steps by default, 500 for
     Trial 3); ``terminated`` when the motor diverges (non-finite state or |w| above the plant's
     ``omega_limit_rpm``), which costs the finite divergence penalty in the objective.
-    ``info`` holds ``time_s``, ``omega_rpm``, ``setpoint_rpm``, ``voltage_v``, ``current_a``,
+    ``info`` holds ``time_s``, ``omega_rpm`` (true), ``measured_omega_rpm``, ``setpoint_rpm``,
+    ``voltage_v``, ``current_a``,
     ``load_torque_nm``, ``gains`` and ``features`` after every step, and ``metrics`` (for a multi-step
     profile: the mean over segments, with ``metrics["segments"]``) and ``objective`` on the last one.
 
@@ -188,13 +191,16 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ``gym.make("DCMotorPID-v0", preset="paper", gain_bounds=None, action_map="log",
     action_decades=(3, 3, 4), weights=(1, 1, 1, 1), scenario=None, render_mode=None,
     reward_j_scale=1.0)``;
-    ``preset`` is ``"paper"`` (no voltage limit), ``"realistic"`` (+-24 V, anti-windup) or a
-    ``PlantConfig``. Unknown keywords raise ``TypeError``.
+    ``preset`` is ``"paper"`` (no voltage limit), ``"realistic"`` (a drive: +-24 V, 80 A, anti-windup,
+    filtered derivative on the measurement, bumpless start, 20-bit encoder) or a ``PlantConfig``.
+    Unknown keywords raise ``TypeError``.
 
     ## Version History
 
     * v0: initial version; the ``"residual"`` action map and ``reward_j_scale`` were added later (the
-      defaults are unchanged).
+      defaults are unchanged). Later still: the drive features of ``PlantConfig`` and
+      ``info["measured_omega_rpm"]``; the ``realistic`` preset now uses them (the ``paper`` preset and its
+      trajectories are unchanged).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012
@@ -293,11 +299,11 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     def _info(self, gains: np.ndarray) -> dict[str, Any]:
         mb = self._mb
         x = mb.x[0].tolist()
-        f = mb.x[0, kn.X_SP : kn.X_D + 1].copy()
-        f[0] -= x[kn.X_W]
+        f = feature_rows(mb.x[:1])[0]
         return {
             "time_s": int(mb.ks[0, kn.K_STEP]) * mb.plant.dt_s,
             "omega_rpm": x[kn.X_W] * RPM_PER_RAD_S,
+            "measured_omega_rpm": x[kn.X_Y] * RPM_PER_RAD_S,
             "setpoint_rpm": x[kn.X_SP] * RPM_PER_RAD_S,
             "voltage_v": x[kn.X_V],
             "current_a": x[kn.X_I],

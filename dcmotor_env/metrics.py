@@ -37,7 +37,10 @@ import numpy as np
 A_SP, A_REF, A_S, A_W0, A_RISE, A_SETTLE, A_DOWN, A_PEAK, A_TPEAK = range(9)
 A_T10, A_T90, A_SETTLE_STEP, A_IAE, A_ISE, A_ITAE, A_ENERGY, A_VPEAK, A_IPEAK = range(9, 18)
 A_ERR, A_T, A_N, A_DIV, A_T0 = range(18, 23)
-NACC = 23
+# A_EWM: exponentially weighted mean of |w - sp| [rpm]; A_WIN: its weight per sample (0: not kept, and eq. 21
+# takes the last sample's error, the paper's; ``PlantConfig.ess_window_s`` sets it)
+A_EWM, A_WIN = 23, 24
+NACC = 25
 
 RISE_BAND = 0.1
 SETTLE_BAND = 0.02
@@ -101,6 +104,7 @@ def acc_begin(acc: np.ndarray, m: int, sp: float, y0: float, t0: float) -> None:
     acc[A_N, m] = 0.0
     acc[A_DIV, m] = 0.0
     acc[A_T0, m] = t0
+    acc[A_EWM, m] = 0.0
 
 
 # The update is split in groups: the kernel runs each in its own loop over motors, because LLVM vectorises
@@ -202,6 +206,14 @@ def acc_sums(
 
 
 @nb.njit(cache=True, inline="always")
+def acc_window(acc: np.ndarray, m: int, y: float, live: float) -> None:
+    """The windowed steady-state error: EWM <- EWM + c (|w - sp| - EWM), c = ``acc[A_WIN]`` (= h / tau)."""
+    ew = acc[A_EWM, m]
+    a = abs(y - acc[A_SP, m])
+    acc[A_EWM, m] = ew + acc[A_WIN, m] * (a - ew) if live > 0.0 else ew
+
+
+@nb.njit(cache=True, inline="always")
 def acc_update(
     acc: np.ndarray, m: int, t: float, h: float, y: float, volt: float, cur: float, live: float
 ) -> None:
@@ -220,6 +232,8 @@ def _acc_trace(acc: np.ndarray, t: np.ndarray, y: np.ndarray, volt: np.ndarray, 
             acc[A_DIV, 0] = 1.0
             return
         acc_update(acc, 0, t[j], t[j] - tp, y[j], volt[j], cur[j], 1.0)
+        if acc[A_WIN, 0] > 0.0:
+            acc_window(acc, 0, y[j], 1.0)
         tp = t[j]
 
 
@@ -284,6 +298,8 @@ def finalize(row: np.ndarray) -> dict[str, Any]:
         "start_time_s": float(row[A_T0]),
         "duration_s": float(row[A_T]),
         "diverged": bool(row[A_DIV] != 0.0),
+        # only for a plant that scores it (``PlantConfig.ess_window_s``): eq. 21 then uses it
+        **({"steady_state_error_window_rpm": float(row[A_EWM])} if row[A_WIN] > 0.0 else {}),
     }
 
 
@@ -296,11 +312,14 @@ def step_metrics(
     voltage_v: Sequence[float] | np.ndarray | None = None,
     current_a: Sequence[float] | np.ndarray | None = None,
     t0_s: float = 0.0,
+    ess_window_s: float = 0.0,
 ) -> dict[str, Any]:
     """Metrics of one step response sampled at ``t_s`` (from ``omega0_rpm`` at ``t0_s`` to ``setpoint_rpm``).
 
     A non-finite sample marks the run as diverged; the metrics then cover the samples before it.
     ``energy_j``, ``peak_voltage_v`` and ``peak_current_a`` are 0 unless voltage and current are given.
+    ``ess_window_s`` > 0 adds ``steady_state_error_window_rpm`` (``PlantConfig.ess_window_s``; uniform
+    sample spacing assumed), which eq. 21 then uses.
     """
     t = np.asarray(t_s, dtype=np.float64).ravel() - float(t0_s)
     y = np.asarray(omega_rpm, dtype=np.float64).ravel()
@@ -317,8 +336,10 @@ def step_metrics(
     cur = zeros if current_a is None else np.asarray(current_a, dtype=np.float64).ravel()
     if volt.shape != y.shape or cur.shape != y.shape:
         raise ValueError("voltage_v and current_a must have the same length as omega_rpm")
-    acc = np.empty((NACC, 1))
+    acc = np.zeros((NACC, 1))
     acc_begin(acc, 0, sp, w0, float(t0_s))
+    if ess_window_s > 0.0 and t.size > 1:
+        acc[A_WIN, 0] = (t[1] - t[0]) / ess_window_s
     _acc_trace(acc, t, y, volt, cur)
     return finalize(acc[:, 0])
 
@@ -328,6 +349,7 @@ def segment_metrics(
     omega_rpm: np.ndarray,
     setpoint_profile: Sequence[tuple[float, float]],
     omega0_rpm: float,
+    ess_window_s: float = 0.0,
     **traces: np.ndarray,
 ) -> list[dict[str, Any]]:
     """Per-segment metrics of a piecewise-constant set-point profile ``[(t_start, sp), ...]``.
@@ -346,7 +368,11 @@ def segment_metrics(
         before = np.nonzero(t <= t_start + eps)[0]
         y0 = float(y[before[-1]]) if before.size else float(omega0_rpm)
         seg_traces = {name: np.asarray(a)[sel] for name, a in traces.items()}
-        out.append(step_metrics(t[sel], y[sel], float(sp), y0, t0_s=float(t_start), **seg_traces))
+        out.append(
+            step_metrics(
+                t[sel], y[sel], float(sp), y0, t0_s=float(t_start), ess_window_s=ess_window_s, **seg_traces
+            )
+        )
     return out
 
 
@@ -378,6 +404,9 @@ def check_weights(weights: Sequence[float]) -> tuple[float, float, float, float]
 def objective(metrics: Mapping[str, Any], weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)) -> float:
     """Eq. 21: ``J = w1 rise_time + w2 settling_time + w3 |overshoot| + w4 |steady_state_error|``.
 
+    The steady-state error is ``steady_state_error_window_rpm`` where the plant scores one (the window
+    mean, ``PlantConfig.ess_window_s``), else the last sample's ``steady_state_error_rpm`` (the paper).
+
     Units s, s, %, rpm. Lower is better. Always finite: an undefined term (never rose, never settled)
     costs ``UNDEFINED_TERM_PENALTY``; a diverged run costs ``DIVERGENCE_PENALTY``.
     """
@@ -387,7 +416,7 @@ def objective(metrics: Mapping[str, Any], weights: Sequence[float] = (1.0, 1.0, 
             float(metrics["rise_time_s"]),
             float(metrics["settling_time_s"]),
             float(metrics["overshoot_pct"]),
-            float(metrics["steady_state_error_rpm"]),
+            float(metrics.get("steady_state_error_window_rpm", metrics["steady_state_error_rpm"])),
             w,
             bool(metrics.get("diverged", False)),
         )
@@ -433,6 +462,27 @@ def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: b
             rise = r[A_RISE] if r[A_RISE] >= 0.0 else pending
             settle = r[A_SETTLE] if r[A_SETTLE] >= 0.0 else pending
             peak = r[A_PEAK] if r[A_PEAK] > -np.inf else r[A_S] * (r[A_W0] - r[A_SP])
-            out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, r[A_ERR], w, r[A_DIV] != 0.0)
+            err = r[A_EWM] if r[A_WIN] > 0.0 else r[A_ERR]
+            out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, err, w, r[A_DIV] != 0.0)
         out[b] /= n
     return out
+
+
+#: samples of the window-mean steady-state error: the last 0.1 s at the 0.01 s control period
+WINDOW_SAMPLES = 10
+
+
+def window_error_rpm(omega_rpm: Any, setpoint_rpm: Any, n: int = WINDOW_SAMPLES) -> float:
+    """Window-mean steady-state error: mean |w - sp| over the last ``n`` samples of a trace [rpm].
+
+    Eq. 21 takes its steady-state error from the last sample alone, so one sample of noise-driven ripple
+    decides it; this averages the ripple out (the robustness suite reports both)."""
+    w = np.asarray(omega_rpm, dtype=np.float64).ravel()
+    sp = np.asarray(setpoint_rpm, dtype=np.float64).ravel()
+    if w.shape != sp.shape or w.size == 0:
+        raise ValueError(
+            f"omega_rpm and setpoint_rpm must be equal-length non-empty traces, got {w.shape}, {sp.shape}"
+        )
+    if n < 1:
+        raise ValueError(f"n = {n!r}: must be >= 1")
+    return float(np.mean(np.abs(w[-n:] - sp[-n:])))

@@ -24,6 +24,8 @@ CONTROL_DT_S = 0.01
 #: The documented fixed PID (the ``fixed`` controller; the centre of the ``"residual"`` action map): a GA
 #: run (pop 50 x 50, eq. 21, unit weights) on Trial 1, paper preset: rise 8.7 ms, settling 16.7 ms.
 NOMINAL_GAINS = (2.05, 10.0, 0.009)
+#: ``PlantConfig.derivative_on``: what the PID's derivative acts on.
+DERIVATIVE_ON = ("error", "measurement")
 
 
 @dataclass(frozen=True)
@@ -67,15 +69,31 @@ class MotorParams:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """Motor plus the things around it that change the closed loop: supply limit, anti-windup, filter.
+    """Motor plus the drive around it: supply and current limits, anti-windup, PID form, speed sensor.
 
-    ``voltage_limit_v``: ``None`` is the paper's ideal amplifier (no limit); a number clips V to +-limit.
-    ``anti_windup``: conditional integration (the integral is frozen while the unclipped V is beyond the
-    limit); requires a voltage limit. ``derivative_filter_tau_s``: first-order filter on de/dt
-    (0 = off, the paper's law). ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as
-    divergence; the motor is frozen there and the env terminates the episode. ``speed_noise_std_rpm``:
-    Gaussian noise on the speed the PID measures, drawn anew every substep (the motor and the metrics see
-    the true speed); 0 = a perfect sensor, the paper's case.
+    Every drive feature is off by default, which is the paper's idealisation (docs/model.md, "The discrete
+    PID law as implemented", gives each one's equation).
+
+    ``voltage_limit_v`` [V]: ``None`` is the paper's ideal amplifier (no limit); a number clips V to
+    +-limit. ``current_limit_a`` [A]: ``None`` = none; a number makes the drive's current regulator cap
+    the voltage each substep so that the armature current at the end of the substep is within +-limit
+    (exactly on it when it binds; the supply limit still wins if both cannot hold). ``anti_windup``:
+    conditional integration (the integral is frozen while the unclipped V is beyond the voltage or
+    current limit); requires one of them. ``derivative_on``: ``"error"`` (the paper: D acts on
+    e = sp - y, so a set-point step kicks V) or ``"measurement"`` (D acts on -y: no set-point kick; the
+    same as ``"error"`` while sp is constant). ``derivative_filter_tau_s`` [s]: first-order filter on
+    the derivative (0 = off, the paper's law). ``bumpless_start``: the integral starts at V_ss / Ki
+    (V_ss = the voltage holding omega0 under the initial load; Ki of the first gains, if > 0), so that
+    at zero error the PID outputs exactly V_ss from t = 0; off: the integral starts at 0 (the paper).
+    ``encoder_counts_per_rev``: 0 = the PID measures the true speed; n > 0: speed = counts of an
+    n-count-per-revolution encoder (quadrature edges) counted over each substep, i.e. quantised to
+    2 pi / (n dt) rad/s. ``speed_noise_std_rpm`` [rpm]: Gaussian noise added to the measured speed,
+    drawn anew every substep; 0 = none. The motor and the metrics always see the true speed.
+    ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as divergence; the motor is
+    frozen there and the env terminates the episode. ``ess_window_s`` [s] is how eq. 21 is scored on this
+    plant: 0 = its steady-state error is |w - sp| at the last sample (the paper); tau > 0 = the mean of
+    |w - sp| weighted exp(-(T - t) / tau) over each segment (metric ``steady_state_error_window_rpm``),
+    so that ripple an encoder or sensor noise drives is averaged rather than sampled once.
     """
 
     name: str = "paper"
@@ -87,6 +105,11 @@ class PlantConfig:
     derivative_filter_tau_s: float = 0.0
     omega_limit_rpm: float = 60000.0
     speed_noise_std_rpm: float = 0.0
+    current_limit_a: float | None = None
+    derivative_on: str = "error"
+    bumpless_start: bool = False
+    encoder_counts_per_rev: int = 0
+    ess_window_s: float = 0.0
 
     def __post_init__(self) -> None:
         o = "PlantConfig"
@@ -105,10 +128,27 @@ class PlantConfig:
             object.__setattr__(
                 self, "voltage_limit_v", v.positive(o, "voltage_limit_v", self.voltage_limit_v)
             )
-        if not isinstance(self.anti_windup, bool):
-            raise ValueError(f"{o}.anti_windup = {self.anti_windup!r}: must be a bool")
-        if self.anti_windup and self.voltage_limit_v is None:
-            raise ValueError(f"{o}.anti_windup = True: needs a voltage_limit_v (got None)")
+        if self.current_limit_a is not None:
+            object.__setattr__(
+                self, "current_limit_a", v.positive(o, "current_limit_a", self.current_limit_a)
+            )
+        for name in ("anti_windup", "bumpless_start"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{o}.{name} = {getattr(self, name)!r}: must be a bool")
+        if self.anti_windup and self.voltage_limit_v is None and self.current_limit_a is None:
+            raise ValueError(
+                f"{o}.anti_windup = True: needs a voltage_limit_v or a current_limit_a (got neither)"
+            )
+        if self.derivative_on not in DERIVATIVE_ON:
+            raise ValueError(f"{o}.derivative_on = {self.derivative_on!r}: must be one of {DERIVATIVE_ON}")
+        object.__setattr__(self, "ess_window_s", v.non_negative(o, "ess_window_s", self.ess_window_s))
+        if 0.0 < self.ess_window_s < self.dt_s:
+            raise ValueError(
+                f"{o}.ess_window_s = {self.ess_window_s!r}: must be 0 (off) or >= dt_s = {self.dt_s!r}"
+            )
+        n = self.encoder_counts_per_rev
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"{o}.encoder_counts_per_rev = {n!r}: must be an int >= 0 (0 = no encoder)")
         object.__setattr__(
             self,
             "derivative_filter_tau_s",
@@ -126,6 +166,22 @@ class PlantConfig:
     @property
     def vmax(self) -> float:
         return math.inf if self.voltage_limit_v is None else self.voltage_limit_v
+
+    @property
+    def imax(self) -> float:
+        return math.inf if self.current_limit_a is None else self.current_limit_a
+
+    @property
+    def drive_features(self) -> bool:
+        """Whether any feature beyond the paper's law, a voltage clip and a filter is on (the kernel runs
+        a variant with them only then, so the paper's loop stays as fast as it was)."""
+        return (
+            self.speed_noise_std_rpm > 0.0
+            or self.current_limit_a is not None
+            or self.derivative_on != "error"
+            or self.bumpless_start
+            or self.encoder_counts_per_rev > 0
+        )
 
     @property
     def derivative_alpha(self) -> float:
@@ -153,8 +209,22 @@ class PlantConfig:
 PRESETS: dict[str, PlantConfig] = {
     # Exactly the paper: ideal amplifier, no limits.
     "paper": PlantConfig(name="paper"),
-    # A +-24 V supply (the motor's rated back-EMF at 6000 rpm) with conditional-integration anti-windup.
-    "realistic": PlantConfig(name="realistic", voltage_limit_v=24.0, anti_windup=True),
+    # A drive: +-24 V supply (the back-EMF at 6000 rpm) and an 80 A current limit (1.5x the 54.2 A that
+    # holds 3000 rpm against 0.5 N m, the top of the operating range), conditional-integration anti-windup,
+    # a filtered derivative on the measurement, a bumpless start and a 20-bit encoder (2^20 counts per
+    # revolution: speed quantised to 0.572 rpm per 1e-4 s sample); eq. 21 scored with a 0.05 s window
+    # mean of the error, since the last sample alone is decided by encoder-driven ripple (docs/model.md).
+    "realistic": PlantConfig(
+        name="realistic",
+        voltage_limit_v=24.0,
+        current_limit_a=80.0,
+        anti_windup=True,
+        derivative_on="measurement",
+        derivative_filter_tau_s=1e-3,
+        bumpless_start=True,
+        encoder_counts_per_rev=2**20,
+        ess_window_s=0.05,
+    ),
 }
 
 
@@ -165,6 +235,18 @@ def get_preset(preset: str | PlantConfig) -> PlantConfig:
     if isinstance(preset, str) and preset in PRESETS:
         return PRESETS[preset]
     raise ValueError(f"preset = {preset!r}: must be one of {sorted(PRESETS)} or a PlantConfig")
+
+
+def plant_mismatch(recorded: Any, preset: str) -> str | None:
+    """Why an artifact's recorded ``PlantConfig.to_dict()`` is not the current preset ``preset`` (None:
+    it is, or the artifact predates the recording): a preset redefined since training is refused."""
+    if recorded is None:
+        return None
+    now = get_preset(preset).to_dict()
+    if recorded == now:
+        return None
+    diff = sorted(k for k in set(now) | set(recorded) if now.get(k) != recorded.get(k))
+    return f"made for an earlier definition of preset {preset!r} (differs in {diff}); retrain it"
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,9 @@ import scipy.linalg
 
 from dcmotor_env.params import MotorParams
 
-#: Layout of one row of discrete coefficients used by the kernel.
-COEF_NAMES = ("a11", "a12", "a21", "a22", "bv1", "bv2", "bt1", "bt2")
+#: Layout of one row of discrete coefficients used by the kernel: (Ad, Bd) of (i, w), then the exact shaft
+#: angle increment over the step, ``theta[k+1] - theta[k] = c1 i + c2 w + cv V + ct T_L`` (the encoder).
+COEF_NAMES = ("a11", "a12", "a21", "a22", "bv1", "bv2", "bt1", "bt2", "th_i", "th_w", "th_v", "th_t")
 NCOEF = len(COEF_NAMES)
 
 
@@ -30,12 +31,18 @@ def continuous_matrices(p: MotorParams) -> tuple[np.ndarray, np.ndarray]:
 @lru_cache(maxsize=256)
 def _zoh(p: MotorParams, dt: float) -> tuple[float, ...]:
     a, b = continuous_matrices(p)
-    m = np.zeros((4, 4))
+    # augmented with the angle (d theta / dt = w): state (i, w, theta), inputs (V, T_L)
+    m = np.zeros((5, 5))
     m[:2, :2] = a
-    m[:2, 2:] = b
+    m[2, 1] = 1.0
+    m[:2, 3:] = b
     e = scipy.linalg.expm(m * dt)
-    ad, bd = e[:2, :2], e[:2, 2:]
-    return (ad[0, 0], ad[0, 1], ad[1, 0], ad[1, 1], bd[0, 0], bd[1, 0], bd[0, 1], bd[1, 1])
+    ad, bd = e[:2, :2], e[:2, 3:]
+    th = e[2]
+    return (
+        ad[0, 0], ad[0, 1], ad[1, 0], ad[1, 1], bd[0, 0], bd[1, 0], bd[0, 1], bd[1, 1],
+        th[0], th[1], th[3], th[4],
+    )  # fmt: skip
 
 
 def zoh_coefficients(p: MotorParams, dt: float) -> np.ndarray:

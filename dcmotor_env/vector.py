@@ -179,6 +179,7 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         info: dict[str, Any] = {
             "time_s": mb.ks[:, kn.K_STEP] * mb.plant.dt_s,
             "omega_rpm": x[:, kn.X_W] * RPM_PER_RAD_S,
+            "measured_omega_rpm": x[:, kn.X_Y] * RPM_PER_RAD_S,
             "setpoint_rpm": x[:, kn.X_SP] * RPM_PER_RAD_S,
             "voltage_v": x[:, kn.X_V].copy(),
             "current_a": x[:, kn.X_I].copy(),

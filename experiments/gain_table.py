@@ -22,6 +22,7 @@ import dcmotor_env
 from agents.ga import GAConfig, tune_many
 from agents.gain_table import GainTable
 from dcmotor_env._io import atomic_write_text
+from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import DEFAULT_DURATION_S, Scenario
 from experiments.label import LabelConfig
 
@@ -64,6 +65,7 @@ def build(
         "objective": np.array([r.objective for r in res]).reshape(shape[:3]).tolist(),
         "objective_change": np.array([r.objective for r in res_c]).reshape(shape[:3]).tolist(),
         "hold_s": HOLD_S,
+        "plant": get_preset(preset).to_dict(),
         "seconds": round(time.perf_counter() - t0, 1),
         "package_version": dcmotor_env.__version__,
     }

@@ -35,7 +35,7 @@ class PurePythonPIDEnv(gym.Env):
     def __init__(self) -> None:
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (3,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
-        self.c = tuple(float(x) for x in zoh_coefficients(PRESETS["paper"].motor, 1e-4))
+        self.c = tuple(float(x) for x in zoh_coefficients(PRESETS["paper"].motor, 1e-4)[:8])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         super().reset(seed=seed)
@@ -87,7 +87,7 @@ def numpy_batch(
     n: int, n_sub: int, gains: np.ndarray, w0: np.ndarray, sp: np.ndarray, tl: np.ndarray
 ) -> np.ndarray:
     """Plain numpy baseline of the same law (one vectorised step per substep); returns final speed."""
-    a11, a12, a21, a22, bv1, bv2, bt1, bt2 = zoh_coefficients(PRESETS["paper"].motor, 1e-4)
+    a11, a12, a21, a22, bv1, bv2, bt1, bt2 = zoh_coefficients(PRESETS["paper"].motor, 1e-4)[:8]
     kp, ki, kd = gains.T
     w = w0.copy()
     i = (tl + 5e-3 * w0) / 0.0382

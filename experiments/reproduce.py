@@ -68,17 +68,29 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 
 
 CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
-#: closed-loop phase of the shipped LSTM and ANN (their commands in agents/checkpoints/README.md)
-SHIPPED_CLOSED_LOOP: dict[str, dict[str, Any]] = {
-    "lstm": {"generations": 1800, "profile_share": 0.35},
-    "ann": {"generations": 1200, "profile_share": 0.25},
+#: closed-loop phase of the shipped LSTM and ANN per preset (their commands in agents/checkpoints/README.md)
+SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {
+        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35},
+        "ann": {"generations": 1200, "minutes": 60.0, "profile_share": 0.25},
+    },
+    "realistic": {
+        "lstm": {"generations": 600, "minutes": 20.0, "profile_share": 0.35},
+        "ann": {"generations": 300, "minutes": 8.0, "profile_share": 0.25},
+    },
+}
+#: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
+SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
+    "paper": {"ppo": None, "sac": None},
+    "realistic": {"ppo": 6_000_000, "sac": 20_000},
 }
 
 
 def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
-    """Rise time with the full supply voltage from t = 0 (no controller respecting the supply rises
-    faster); None without a voltage limit. A proportional gain of 10 per rad/s saturates the supply until
-    the speed is within 2.4 rad/s of the set-point, so the rise happens at full voltage."""
+    """Rise time with the full supply voltage from t = 0, held back only by the current limit if the
+    plant has one (no controller respecting the drive's limits rises faster); None without a voltage
+    limit. A proportional gain of 10 per rad/s saturates the supply until the speed is within 2.4 rad/s
+    of the set-point, so the rise happens at full voltage (or full current)."""
     from dcmotor_env import get_preset, simulate
 
     plant = get_preset(preset)
@@ -88,7 +100,9 @@ def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
     m = r.metrics
     assert isinstance(m, dict)
     k = round(m["rise_time_s"] / plant.dt_s) - 1
-    assert np.all(np.abs(r.voltage_v[: k + 1]) >= plant.voltage_limit_v - 1e-9), "not saturated"
+    at_v = np.abs(r.voltage_v[: k + 1]) >= plant.voltage_limit_v - 1e-9
+    at_i = np.abs(r.current_a[: k + 1]) >= plant.imax * (1 - 1e-9)
+    assert np.all(at_v | at_i), "not saturated"
     return float(m["rise_time_s"])
 
 
@@ -179,7 +193,8 @@ def run(
     if all(b is not None for b in bounds.values()):
         md += [
             "",
-            "Reference: the physical rise-time bound, full supply voltage from t = 0: "
+            "Reference: the physical rise-time bound, full supply voltage from t = 0"
+            + (" within the current limit: " if plant.current_limit_a is not None else ": ")
             + ", ".join(f"Trial {k} {1e3 * b:.1f} ms" for k, b in bounds.items() if b is not None)
             + " (rise times of the controllers: "
             + "; ".join(
@@ -192,13 +207,19 @@ def run(
     for name in names:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
     if robustness:
+        from experiments.robustness import noise_sweep
         from experiments.robustness import table as robustness_table
 
+        pairs = list(zip([s.label for s in specs], ctrls, strict=True))
         md += [
             "",
             "## Robustness (the same controllers, motor constants off nominal, sensor noise, a load step)",
             "",
-            robustness_table(list(zip([s.label for s in specs], ctrls, strict=True)), preset, progress),
+            robustness_table(pairs, preset, progress),
+            "",
+            "## Sensor noise: eq. 21, IAE and the window-mean error",
+            "",
+            noise_sweep(pairs, preset, progress)[0],
         ]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
@@ -232,8 +253,10 @@ def full(
         "epochs": 200,
         **(scale or {}),
     }
-    # RL steps: the hyperparameter file's n_timesteps unless scaled
-    rl_steps: dict[str, int | None] = {a: (scale or {}).get(a) for a in ("ppo", "sac")}
+    # RL steps: the shipped models' (the hyperparameter file's n_timesteps for paper) unless scaled
+    rl_steps: dict[str, int | None] = {
+        a: (scale or {}).get(a, SHIPPED_RL_STEPS[preset][a]) for a in ("ppo", "sac")
+    }
     work = Path(work)
     data = work / "data"
     t0 = time.perf_counter()
@@ -246,9 +269,11 @@ def full(
     print(f"[full] gain table: {time.perf_counter() - t0:.0f} s")
     for kind in ("lstm", "ann"):
         if not (work / kind / "results.json").exists():
-            shipped = SHIPPED_CLOSED_LOOP[kind]
+            shipped = SHIPPED_CLOSED_LOOP[preset][kind]
             gens = sc.get("closed_loop", shipped["generations"])
-            cl = ClosedLoopConfig(generations=gens, minutes=60.0, profile_share=shipped["profile_share"])
+            cl = ClosedLoopConfig(
+                generations=gens, minutes=shipped["minutes"], profile_share=shipped["profile_share"]
+            )
             cfg = TrainConfig(
                 kind=kind, recipe="adaptive", hidden=ADAPTIVE_HIDDEN, epochs=sc["epochs"], closed_loop=cl
             )

@@ -20,6 +20,7 @@ import numpy as np
 from agents.registry import parse_specs
 from dcmotor_env import Scenario, get_preset
 from dcmotor_env._io import atomic_write_text
+from dcmotor_env.metrics import window_error_rpm
 from experiments.harness import evaluate, objectives
 
 CASES: dict[str, dict[str, float]] = {
@@ -70,12 +71,72 @@ def table(controllers: Sequence[tuple[str, Any]], preset: str = "paper", progres
     return "\n".join([head, "|---|" + "---|" * len(controllers), *rows])
 
 
+#: speed-sensor noise levels of the noise sweep [rpm per 1e-4 s sample], on top of the preset's encoder
+NOISE_LEVELS_RPM = (0.0, 1.0, 10.0)
+#: the sweep's targets (issue "realistic preset"): IAE at 1 rpm and at 10 rpm within these of noise-free
+IAE_RATIO_TARGETS = {1.0: 1.2, 10.0: 3.0}
+
+
+def noise_sweep(
+    controllers: Sequence[tuple[str, Any]], preset: str = "paper", progress: bool = False
+) -> tuple[str, dict[str, dict[float, dict[str, float]]]]:
+    """Trials 1-2 at each ``NOISE_LEVELS_RPM``: eq. 21 (scores the last sample and the peak, so it
+    scores noise-driven ripple of the true speed), IAE [rpm s] and its ratio to the noise-free run, and
+    the window-mean steady-state error (mean |w - sp| over the last 0.1 s, ``metrics.window_error_rpm``);
+    all means over the two trials, and whether any run diverged. Returns (Markdown, figures)."""
+    base = get_preset(preset)
+    figs: dict[str, dict[float, dict[str, float]]] = {label: {} for label, _ in controllers}
+    for sigma in NOISE_LEVELS_RPM:
+        plant = base.replace(name=f"{base.name}:noise {sigma:g} rpm", speed_noise_std_rpm=sigma)
+        runs = evaluate(
+            list(controllers),
+            scenarios()["trials 1-2"],
+            plant,
+            progress=progress,
+            trace_keys=("omega_rpm", "setpoint_rpm"),
+        )
+        for label, _ in controllers:
+            mine = [r for r in runs if r.controller == label]
+            figs[label][sigma] = {
+                "objective": float(np.mean([r.objective for r in mine])),
+                "iae": float(np.mean([r.metrics["iae"] for r in mine])),
+                "window_error_rpm": float(
+                    np.mean([window_error_rpm(r.trace["omega_rpm"], r.trace["setpoint_rpm"]) for r in mine])
+                ),
+                "diverged": float(any(r.diverged for r in mine)),
+            }
+    rows = []
+    for label, _ in controllers:
+        f = figs[label]
+        for sigma in NOISE_LEVELS_RPM:
+            ratio = f[sigma]["iae"] / f[0.0]["iae"]
+            target = IAE_RATIO_TARGETS.get(sigma)
+            ok = "" if target is None else (" ✓" if ratio <= target and not f[sigma]["diverged"] else " ✗")
+            c = f[sigma]
+            rows.append(
+                f"| {label} | {sigma:g} | {c['objective']:.4g} | {c['iae']:.4g} | {ratio:.2f}{ok} |"
+                f" {c['window_error_rpm']:.3g} | {'yes' if c['diverged'] else 'no'} |"
+            )
+    head = [
+        f"Trials 1-2 (means), preset `{base.name}` plus Gaussian speed-sensor noise σ per 1e-4 s sample.",
+        "Target: IAE within 1.2x of noise-free at 1 rpm and 3x at 10 rpm, no divergence (✓ / ✗).",
+        "",
+        "| controller | σ [rpm] | eq. 21 | IAE [rpm s] | IAE / noise-free | window-mean error [rpm]"
+        " | diverged |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    return "\n".join([*head, *rows]), figs
+
+
 def run(
     controllers: Sequence[str], preset: str = "paper", out: str | Path | None = None, progress: bool = False
 ) -> str:
     specs = parse_specs(controllers)
     plant = get_preset(preset)
-    t = table([(s.label, s.build(plant)) for s in specs], preset, progress)
+    built = [(s.label, s.build(plant)) for s in specs]
+    t = table(built, preset, progress)
+    sweep, _ = noise_sweep(built, preset, progress)
+    t = t + "\n\n## Sensor noise\n\n" + sweep
     print(t)
     if out is not None:
         atomic_write_text(Path(out) / "robustness.md", "# Robustness\n\n" + t + "\n")

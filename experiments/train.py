@@ -374,6 +374,7 @@ def _train_locked(
             "n_test": int(split.test.size),
         },
         "preset": ds.preset,
+        "plant": get_preset(ds.preset).to_dict(),
         "env_id": dcmotor_env.ENV_ID,
         "package_version": dcmotor_env.__version__,
         "train_config": {**asdict(cfg), "hidden": list(cfg.hidden)},

@@ -32,6 +32,7 @@ import dcmotor_env
 from agents.sb3 import ALGOS, POLICY, algo_class, sha256_file
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
+from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
@@ -305,6 +306,7 @@ def _train_sb3_locked(
         "algo": algo,
         "env_id": dcmotor_env.ENV_ID,
         "env_kwargs": env_kwargs,
+        "plant": get_preset(env_kwargs["preset"]).to_dict(),
         "seed": seed,
         "timesteps": int(model.num_timesteps),
         "timesteps_requested": timesteps,

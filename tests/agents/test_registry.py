@@ -28,3 +28,24 @@ def test_names_paths_and_user_classes() -> None:
         make_controller("pid2000")
     with pytest.raises(ValueError, match="cannot import"):
         make_controller("no_such_module:Thing")
+
+
+def test_each_preset_has_its_own_shipped_artifacts_and_stale_ones_are_refused(tmp_path) -> None:
+    import json
+
+    from agents.gain_table import GainTableError, load_table
+    from agents.registry import SHIPPED_ROOT, shipped_artifact
+    from dcmotor_env.params import PRESETS
+
+    assert shipped_artifact("lstm", "paper") is None  # the loaders' own default
+    assert shipped_artifact("ppo", "realistic") == str(SHIPPED_ROOT / "realistic" / "ppo")
+    # an artifact records the preset's full settings; one made under an earlier definition is refused
+    d = json.loads((SHIPPED_ROOT / "gain-table" / "table.json").read_text())
+    d["meta"]["plant"] = PRESETS["paper"].replace(current_limit_a=50.0).to_dict()
+    p = tmp_path / "table.json"
+    p.write_text(json.dumps(d))
+    with pytest.raises(GainTableError, match=r"earlier definition of preset 'paper'.*current_limit_a"):
+        load_table(p)
+    d["meta"]["plant"] = PRESETS["paper"].to_dict()
+    p.write_text(json.dumps(d))
+    assert load_table(p)[0].preset == "paper"

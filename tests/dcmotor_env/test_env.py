@@ -270,3 +270,23 @@ def test_env_registered_on_import() -> None:
     assert dcmotor_env.ENV_ID in gym.registry
     spec = gym.spec("DCMotorPID-v0")
     assert spec.max_episode_steps is None and spec.vector_entry_point is not None
+
+
+def test_the_agent_sees_the_measured_speed_not_the_true_one() -> None:
+    # A drive with an encoder and sensor noise: the observation's error and speed, info["features"] and
+    # info["measured_omega_rpm"] are what the PID measured; info["omega_rpm"] is the true speed.
+    from dcmotor_env.params import PRESETS, RPM_PER_RAD_S
+
+    plant = PRESETS["realistic"].replace(speed_noise_std_rpm=10.0)
+    env = gym.make("DCMotorPID-v0", preset=plant)
+    _, info = env.reset(seed=3, options={"scenario": "trial1"})
+    for _ in range(3):
+        obs, _, _, _, info = env.step(np.zeros(3, dtype=np.float32))
+    y, w = info["measured_omega_rpm"], info["omega_rpm"]
+    assert 0.0 < abs(y - w) < 60.0  # noisy and quantised, but a reading of the same speed
+    e = info["features"][0]
+    assert e == pytest.approx((info["setpoint_rpm"] - y) / RPM_PER_RAD_S, rel=1e-12)
+    assert obs[3] == pytest.approx(np.arcsinh(y / RPM_PER_RAD_S / 100.0), rel=1e-6)
+    # without a sensor model the two are the same number
+    _, info = gym.make("DCMotorPID-v0").reset(seed=3)
+    assert info["measured_omega_rpm"] == info["omega_rpm"]

@@ -23,7 +23,7 @@ r = simulate("trial1", g, batch=True, record="none", features=False, stats=level
 out = {"objective": float(r.objective[0])}
 if level == "full":
     out["iae"] = r.metrics[0]["iae"]
-fn = kernel._KERNELS[({"objective": 1, "full": 2}[level], n >= kernel.PARALLEL_MIN_MOTORS, False)]
+fn = kernel._KERNELS[({"objective": 1, "full": 2}[level], n >= kernel.PARALLEL_MIN_MOTORS, False, False)]
 out["cache_hits"] = sum(fn.stats.cache_hits.values())
 print(json.dumps(out))
 """

@@ -147,7 +147,13 @@ def test_kernel_streamed_metrics_equal_trace_metrics(seed: int) -> None:
     for preset in ("paper", "realistic"):
         r = simulate(sc, gains, preset=preset)
         ref = mt.step_metrics(
-            r.t_s, r.omega_rpm, sc.setpoint_at(0), sc.omega0_rpm, voltage_v=r.voltage_v, current_a=r.current_a
+            r.t_s,
+            r.omega_rpm,
+            sc.setpoint_at(0),
+            sc.omega0_rpm,
+            voltage_v=r.voltage_v,
+            current_a=r.current_a,
+            ess_window_s=r.plant.ess_window_s,
         )
         _close(r.metrics, ref)
         assert r.objective == pytest.approx(mt.objective(ref), rel=1e-12)
@@ -157,7 +163,13 @@ def test_profile_metrics_segment_by_segment() -> None:
     sc = Scenario.trial(3, seed=7)
     r = simulate(sc, (2.0, 10.0, 0.005), preset="realistic")
     segs = mt.segment_metrics(
-        r.t_s, r.omega_rpm, sc.setpoint_profile, sc.omega0_rpm, voltage_v=r.voltage_v, current_a=r.current_a
+        r.t_s,
+        r.omega_rpm,
+        sc.setpoint_profile,
+        sc.omega0_rpm,
+        ess_window_s=r.plant.ess_window_s,
+        voltage_v=r.voltage_v,
+        current_a=r.current_a,
     )
     assert len(segs) == len(r.segments) == 5
     for a, b in zip(r.segments, segs, strict=True):
@@ -168,3 +180,23 @@ def test_profile_metrics_segment_by_segment() -> None:
     agg = r.metrics
     assert agg["rise_time_s"] == pytest.approx(np.mean([s["rise_time_s"] for s in segs]))
     assert len(agg["segments"]) == 5
+
+
+def test_window_error_is_the_exponentially_weighted_mean() -> None:
+    # The realistic preset's eq. 21 takes the error as sum_k c (1 - c)^(n-1-k) |e_k| (c = dt / tau), the
+    # closed form of the streamed recursion; the paper preset keeps the last sample.
+    sc = Scenario(500.0, 1500.0, 0.2, 0.3)
+    r = simulate(sc, (2.05, 10.0, 0.009), preset="realistic")
+    c = 1e-4 / 0.05
+    a = np.abs(r.omega_rpm - 1500.0)
+    n = a.size
+    closed = float(np.sum(c * (1 - c) ** (n - 1 - np.arange(n)) * a))
+    assert r.metrics["steady_state_error_window_rpm"] == pytest.approx(closed, rel=1e-9)
+    m = r.metrics
+    expect = m["rise_time_s"] + m["settling_time_s"] + abs(m["overshoot_pct"]) + closed
+    assert r.objective == pytest.approx(expect, rel=1e-9)
+    paper = simulate(sc, (2.05, 10.0, 0.009))
+    assert "steady_state_error_window_rpm" not in paper.metrics
+    pm = paper.metrics
+    last = pm["rise_time_s"] + pm["settling_time_s"] + abs(pm["overshoot_pct"]) + pm["steady_state_error_rpm"]
+    assert paper.objective == pytest.approx(last, rel=1e-12)

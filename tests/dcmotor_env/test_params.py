@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import numpy as np
 import pytest
 
 from dcmotor_env import PRESETS, GainBounds, MotorParams, PlantConfig, get_preset
@@ -45,6 +46,34 @@ def test_plant_validation() -> None:
         PlantConfig(voltage_limit_v=0)
     with pytest.raises(ValueError, match="preset"):
         get_preset("fast")
+    # the drive features name the field, the value and the rule
+    with pytest.raises(ValueError, match=r"current_limit_a = -1.*> 0"):
+        PlantConfig(current_limit_a=-1)
+    with pytest.raises(ValueError, match=r"derivative_on = 'setpoint'.*'measurement'"):
+        PlantConfig(derivative_on="setpoint")
+    with pytest.raises(ValueError, match=r"bumpless_start = 1: must be a bool"):
+        PlantConfig(bumpless_start=1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"encoder_counts_per_rev = 1.5"):
+        PlantConfig(encoder_counts_per_rev=1.5)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"ess_window_s = 1e-05.*>= dt_s"):
+        PlantConfig(ess_window_s=1e-5)
+    # anti-windup needs a limit to act on: a current limit alone is one
+    assert PlantConfig(current_limit_a=30.0, anti_windup=True).anti_windup
+
+
+def test_paper_preset_has_every_drive_feature_off_and_realistic_has_them_on() -> None:
+    p, r = PRESETS["paper"], PRESETS["realistic"]
+    assert not p.drive_features and p.ess_window_s == 0.0 and p.voltage_limit_v is None
+    assert r.drive_features
+    assert (r.voltage_limit_v, r.current_limit_a, r.derivative_on, r.bumpless_start) == (
+        24.0,
+        80.0,
+        "measurement",
+        True,
+    )
+    assert r.encoder_counts_per_rev == 2**20 and r.derivative_filter_tau_s == 1e-3 and r.ess_window_s == 0.05
+    # the current limit leaves headroom over the largest holding current of the operating range
+    assert r.current_limit_a > 1.4 * r.motor.steady_current_a(3000.0 * np.pi / 30, 0.5)
 
 
 def test_plant_round_trip() -> None:

@@ -6,8 +6,10 @@ import control
 import numpy as np
 import pytest
 
-from dcmotor_env import MotorParams, PlantConfig, Scenario, simulate
+from dcmotor_env import MotorParams, PlantConfig, Scenario, kernel, simulate
+from dcmotor_env.batch import MotorBatch
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
+from dcmotor_env.params import PRESETS
 from dcmotor_env.plant import continuous_matrices, discrete_matrices
 from experiments.reference import RPM, closed_loop
 
@@ -55,24 +57,182 @@ def test_initial_state_is_steady() -> None:
     assert r.omega_rpm[0] == pytest.approx(x1[1] * RPM, rel=1e-12)
 
 
+CLIP = PlantConfig(name="clip", voltage_limit_v=24.0, anti_windup=True)
+
+
+def reference_of(plant: PlantConfig) -> dict:
+    """The reference's options for a plant config (the reference shares no code with the kernel)."""
+    return {
+        "vmax": plant.voltage_limit_v,
+        "anti_windup": plant.anti_windup,
+        "imax": plant.current_limit_a,
+        "derivative_on": plant.derivative_on,
+        "tau": plant.derivative_filter_tau_s,
+        "bumpless": plant.bumpless_start,
+        "counts_per_rev": plant.encoder_counts_per_rev,
+    }
+
+
 @pytest.mark.parametrize(
-    ("preset", "gains", "sp", "tl"),
+    ("plant", "gains", "w0", "sp", "tl"),
     [
-        ("paper", (2.05, 10.0, 0.009), 1500.0, 0.2),
-        ("paper", (10.0, 10.0, 0.0), 2000.0, 0.05),
-        ("realistic", (2.05, 10.0, 0.009), 1500.0, 0.2),
-        ("realistic", (5.0, 10.0, 0.02), 300.0, 0.4),
+        (PlantConfig(), (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),
+        (PlantConfig(), (10.0, 10.0, 0.0), 500.0, 2000.0, 0.05),
+        (CLIP, (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),
+        (CLIP, (5.0, 10.0, 0.02), 500.0, 300.0, 0.4),
+        # the realistic drive: current limit (binding on the 0 -> 3000 rpm step), derivative on the
+        # filtered measurement, bumpless start, 18-bit encoder
+        (PRESETS["realistic"], (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),
+        (PRESETS["realistic"], (10.0, 10.0, 0.02), 0.0, 3000.0, 0.5),
+        (PRESETS["realistic"], (3.0, 10.0, 0.005), 2500.0, 1000.0, 0.3),
+        # each feature alone
+        (PlantConfig(name="i", current_limit_a=30.0), (5.0, 10.0, 0.01), 500.0, 2500.0, 0.2),
+        (
+            PlantConfig(name="i-aw", current_limit_a=30.0, anti_windup=True),
+            (5.0, 10.0, 0.0),
+            500.0,
+            2500.0,
+            0.2,
+        ),
+        (PlantConfig(name="dm", derivative_on="measurement"), (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),
+        (PlantConfig(name="f", derivative_filter_tau_s=2e-3), (2.05, 10.0, 0.03), 500.0, 1500.0, 0.2),
+        (PlantConfig(name="bl", bumpless_start=True), (2.05, 10.0, 0.009), 2500.0, 1000.0, 0.3),
+        (PlantConfig(name="enc", encoder_counts_per_rev=4096), (1.0, 5.0, 0.0), 500.0, 1500.0, 0.2),
     ],
+    ids=lambda x: x.name if isinstance(x, PlantConfig) else None,
 )
-def test_closed_loop_matches_solve_ivp(preset: str, gains: tuple, sp: float, tl: float) -> None:
-    sc = Scenario(500.0, sp, tl, 0.05)
-    r = simulate(sc, gains, preset=preset)
-    vmax = 24.0 if preset == "realistic" else None
-    w, i, v, _ = closed_loop(500.0, sp, tl, gains, sc.n_substeps, vmax=vmax, anti_windup=vmax is not None)
+def test_closed_loop_matches_solve_ivp(
+    plant: PlantConfig, gains: tuple, w0: float, sp: float, tl: float
+) -> None:
+    sc = Scenario(w0, sp, tl, 0.03)
+    r = simulate(sc, gains, preset=plant)
+    w, i, v, _ = closed_loop(w0, sp, tl, gains, sc.n_substeps, **reference_of(plant))
     err_w = np.max(np.abs(r.omega_rpm - w))
     assert err_w < 1e-6 * max(1.0, np.max(np.abs(w)))
     np.testing.assert_allclose(r.current_a, i, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(r.voltage_v, v, rtol=1e-6, atol=1e-6)
+
+
+def test_sensor_noise_matches_solve_ivp() -> None:
+    # The reference gets the kernel's noise samples (the generator is tested in test_noise.py); the law
+    # that uses them (encoder count, then noise, then the derivative on the measurement) is its own.
+    plant = PRESETS["realistic"].replace(speed_noise_std_rpm=10.0)
+    sc = Scenario(500.0, 1500.0, 0.2, 0.02)
+    r = simulate(sc, (2.05, 10.0, 0.009), preset=plant, noise_seed=5)
+    key = np.random.SeedSequence(5, spawn_key=(0,)).generate_state(1, np.uint64)[0]
+    noise = [10.0 / RPM * kernel.speed_noise(key, k) for k in range(sc.n_substeps)]
+    w, _i, v, _ = closed_loop(
+        500.0, 1500.0, 0.2, (2.05, 10.0, 0.009), sc.n_substeps, **reference_of(plant), noise_rad_s=noise
+    )
+    np.testing.assert_allclose(r.omega_rpm, w, rtol=1e-9, atol=1e-8)
+    np.testing.assert_allclose(r.voltage_v, v, rtol=1e-6, atol=1e-6)
+
+
+def test_current_limit_holds_at_every_sample_and_inside_substeps() -> None:
+    # 0 -> 3000 rpm against 0.5 N m asks for far more than 80 A: the drive holds the limit exactly at the
+    # samples, and the exact solution between samples passes it by at most 1e-4 relative.
+    plant = PRESETS["realistic"]
+    sc = Scenario(0.0, 3000.0, 0.5, 0.05)
+    r = simulate(sc, (10.0, 10.0, 0.02), preset=plant)
+    assert np.max(np.abs(r.current_a)) == pytest.approx(80.0, rel=1e-12)
+    assert np.sum(np.isclose(np.abs(r.current_a), 80.0, rtol=1e-9)) > 20  # it binds for a while
+    peak: list[float] = []
+    closed_loop(0.0, 3000.0, 0.5, (10.0, 10.0, 0.02), 200, **reference_of(plant), peak_current=peak)
+    assert max(peak) <= 80.0 * (1 + 1e-4)
+    # without the limit the same loop draws more (the 24 V supply is then what bounds it)
+    free = simulate(sc, (10.0, 10.0, 0.02), preset=plant.replace(current_limit_a=None))
+    assert np.max(np.abs(free.current_a)) > 95.0
+
+
+def test_bumpless_start_holds_omega0_exactly() -> None:
+    # Zero error at t = 0 (set-point = omega0): Ki I starts at the holding voltage, so V(0) = V_ss and the
+    # motor stays at omega0; without it the PID drops V to 0 and the speed sags.
+    p = MotorParams()
+    w0 = 2000.0 / RPM
+    v_ss = p.steady_voltage_v(w0, 0.3)
+    plant = PlantConfig(name="bl", bumpless_start=True)
+    r = simulate(Scenario(2000.0, 2000.0, 0.3, 0.2), (2.05, 10.0, 0.009), preset=plant)
+    assert r.voltage_v[0] == pytest.approx(v_ss, rel=1e-12)
+    assert np.max(np.abs(r.omega_rpm - 2000.0)) < 1e-9
+    assert np.max(np.abs(r.voltage_v - v_ss)) < 1e-9
+    cold = simulate(Scenario(2000.0, 2000.0, 0.3, 0.2), (2.05, 10.0, 0.009))
+    assert cold.voltage_v[0] == pytest.approx(0.0, abs=1e-12) and np.min(cold.omega_rpm) < 1990.0
+    # and on a downward step it removes the undershoot that winding the integral back up costs
+    down = Scenario(2692.6, 2320.5, 0.061, 1.5)
+    g = (3.40, 10.0, 0.0054)
+    assert simulate(down, g, preset=plant).objective < 0.2 * simulate(down, g).objective
+
+
+def test_derivative_on_measurement_has_no_setpoint_kick() -> None:
+    # Trial 3's set-point steps: on the error, Kd * 500 rpm / dt alone is 4712 V at t = 1 s; on the
+    # measurement the derivative sees only the speed, which cannot jump.
+    sc = Scenario.trial(3)
+    g = (2.05, 10.0, 0.009)
+    on_e = simulate(sc, g, record="substep")
+    on_y = simulate(sc, g, preset=PlantConfig(name="dm", derivative_on="measurement"))
+    k = 10000  # the substep at t = 1 s
+    assert on_e.voltage_v[k] > 4000.0
+    kick_free = on_y.voltage_v[k] - on_y.voltage_v[k - 1]
+    # the jump is the proportional and integral part only: (Kp + Ki dt) * 500 rpm
+    assert abs(kick_free) == pytest.approx((2.05 + 10.0 * 1e-4) * 500.0 / RPM, rel=0.05)
+    # while the set-point is constant the two forms are the same law (Trial 1: one step at t = 0)
+    a = simulate("trial1", g)
+    b = simulate("trial1", g, preset=PlantConfig(name="dm", derivative_on="measurement"))
+    np.testing.assert_allclose(a.omega_rpm, b.omega_rpm, rtol=1e-12, atol=1e-9)
+
+
+def test_derivative_filter_step_response_is_first_order() -> None:
+    # A unit ramp of the derivative's input gives a unit step of its slope; the filtered derivative then
+    # follows the discrete first-order response 1 - a^k (a = tau / (tau + dt)), i.e. 1 - exp(-t / tau)
+    # up to O(dt / tau).
+    tau, dt = 1e-3, 1e-4
+    plant = PlantConfig(name="f", derivative_filter_tau_s=tau)
+    mb = MotorBatch(plant, 1)
+    # measure D with Kp = Ki = 0 and a tiny Kd on a coasting motor whose error grows ~linearly
+    mb.reset([Scenario(1000.0, 1000.0, 0.5, 0.01)])
+    d = []
+    for _ in range(40):
+        mb.advance(np.array([[0.0, 0.0, 0.0]]), 1)
+        d.append(mb.features()[0, 2])
+    d = np.array(d)
+    # reference: filter the backward difference of the same error sequence
+    w = MotorBatch(PlantConfig(), 1)
+    w.reset([Scenario(1000.0, 1000.0, 0.5, 0.01)])
+    raw = []
+    for _ in range(40):
+        w.advance(np.array([[0.0, 0.0, 0.0]]), 1)
+        raw.append(w.features()[0, 2])
+    a = tau / (tau + dt)
+    expect, prev = [], 0.0
+    for r_k in raw:
+        prev = a * prev + (1 - a) * r_k
+        expect.append(prev)
+    np.testing.assert_allclose(d, expect, rtol=1e-9, atol=1e-9)
+    # for a constant raw derivative the response is exactly 1 - a^(k+1) of it
+    c = 123.0
+    resp = [(1 - a) * sum(a**j for j in range(k + 1)) * c for k in range(40)]
+    np.testing.assert_allclose(resp, [c * (1 - a ** (k + 1)) for k in range(40)], rtol=1e-12)
+    assert 1 - a**10 == pytest.approx(1 - np.exp(-10 * dt / tau), abs=0.05)
+
+
+def test_encoder_quantises_the_measured_speed() -> None:
+    # At a steady 1500 rpm, a 4096-count encoder counted every 1e-4 s reads multiples of
+    # 60 / (4096 dt) = 146.5 rpm, whose mean over whole counts is the true speed.
+    # (a bumpless start with a negligible Ki holds the motor at its steady voltage)
+    plant = PlantConfig(name="enc", encoder_counts_per_rev=4096, bumpless_start=True)
+    mb = MotorBatch(plant, 1)
+    mb.reset([Scenario(1500.0, 1500.0, 0.0, 0.2)])
+    ys = []
+    for _ in range(2000):
+        mb.advance(np.array([[0.0, 1e-9, 0.0]]), 1)
+        ys.append(mb.measured_omega_rad_s[0] * RPM)
+    step = 60.0 / (4096 * 1e-4)
+    ys = np.array(ys)
+    assert np.allclose(ys / step, np.round(ys / step), atol=1e-9)
+    assert set(np.round(ys / step).astype(int)) <= {10, 11}  # 1500 / 146.5 = 10.24
+    assert abs(mb.omega_rad_s[0] * RPM - 1500.0) < 1e-6
+    # counts are whole, so the mean over 2000 samples is the true speed within 2 counts / 2000 samples
+    assert np.mean(ys) == pytest.approx(1500.0, abs=2 * step / 2000)
 
 
 def test_open_loop_and_energy_balance_against_solve_ivp() -> None:

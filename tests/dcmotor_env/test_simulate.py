@@ -68,8 +68,8 @@ def test_integral_action_removes_steady_state_error() -> None:
         assert abs(r.omega_rpm[-1] - sp) < 2.0
 
 
-def test_realistic_voltage_limit_and_anti_windup(trial1: Scenario) -> None:
-    r = simulate(trial1, G, preset="realistic")
+def test_voltage_limit_and_anti_windup(trial1: Scenario) -> None:
+    r = simulate(trial1, G, preset=PlantConfig(name="clip-aw", voltage_limit_v=24.0, anti_windup=True))
     assert np.max(np.abs(r.voltage_v)) <= 24.0
     assert r.metrics["peak_voltage_v"] == pytest.approx(24.0)
     no_aw = PlantConfig(name="clip-only", voltage_limit_v=24.0)

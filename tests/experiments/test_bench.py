@@ -175,8 +175,14 @@ def test_bench_cli_bad_input_is_one_line_exit_2(
 
 
 def test_shipped_checkpoints_refused_for_another_preset(tmp_path: Path) -> None:
-    argv = ["bench", "--controllers", "lstm", "--scenarios", "trials", "--preset", "realistic"]
-    assert main([*argv, "--out", str(tmp_path / "y"), "--no-progress"]) == 2
+    # `lstm` alone means the preset's own shipped model; the paper preset's, named, is refused
+    for spec in (
+        "lstm=agents/checkpoints/lstm",
+        "ppo=agents/checkpoints/ppo",
+        "gain-table=agents/checkpoints/gain-table",
+    ):
+        argv = ["bench", "--controllers", spec, "--scenarios", "trials", "--preset", "realistic"]
+        assert main([*argv, "--out", str(tmp_path / "y"), "--no-progress"]) == 2, spec
 
 
 def test_robustness_table(tmp_path: Path) -> None:
@@ -214,7 +220,9 @@ def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
     from agents import checkpoint as ck
     from experiments.reproduce import SHIPPED_CLOSED_LOOP
 
-    for kind, want in SHIPPED_CLOSED_LOOP.items():
-        _, meta = ck.load(Path(__file__).resolve().parents[2] / "agents" / "checkpoints" / kind)
-        rec = meta["results"]["closed_loop"]["config"]
-        assert {k: rec[k] for k in want} == want, kind
+    root = Path(__file__).resolve().parents[2] / "agents" / "checkpoints"
+    for preset, kinds in SHIPPED_CLOSED_LOOP.items():
+        for kind, want in kinds.items():
+            _, meta = ck.load(root / kind if preset == "paper" else root / preset / kind)
+            rec = meta["results"]["closed_loop"]["config"]
+            assert {k: rec[k] for k in want} == want, (preset, kind)
