@@ -89,3 +89,20 @@ def test_readme_table1_is_the_main_jobs(main_job: dict[str, object]) -> None:
         key = by_label[row[0]]
         ours = [row[1], row[3], row[5]]
         assert ours == [sig(m[key]) for m in lstm], row[0]
+
+
+def test_readme_realistic_tables_are_the_main_jobs(tmp_path: Path) -> None:
+    # `make reproduce`'s second command: the realistic drive with its own shipped artifacts
+    from experiments import reproduce
+
+    recs = reproduce.run(tmp_path, "realistic", workers=1, robustness=False)
+    rows = table_after(README, "| eq. 21, realistic (lower is better)")
+    quoted = {r[0]: r[1:4] for r in rows[1:]}
+    produced: dict[str, list[str]] = {}
+    for r in recs:
+        produced.setdefault(r["controller"], []).append(sig(r["objective"]))
+    assert quoted == produced
+    lstm = [r["metrics"] for r in recs if r["controller"] == "lstm"]
+    by_label = {v: k for k, v in reproduce.LABELS.items()}
+    for row in table_after(README, "| metric | Trial 1 realistic")[1:]:
+        assert [row[1], row[3], row[5]] == [sig(m[by_label[row[0]]]) for m in lstm], row[0]
