@@ -108,10 +108,12 @@ def batch_case(n: int, rng: np.random.Generator) -> tuple[list, np.ndarray]:
     return scs, gains
 
 
-def kernel_rate(n: int, level: str, repeats: int, rng: np.random.Generator) -> tuple[float, np.ndarray]:
+def kernel_rate(
+    n: int, level: str, repeats: int, rng: np.random.Generator, preset: str = "paper"
+) -> tuple[float, np.ndarray]:
     """motor-substeps/s of one 1.5 s kernel call over n motors (best of ``repeats``), and final speeds."""
     scs, gains = batch_case(n, rng)
-    mb = MotorBatch(PRESETS["paper"], n, stats=level)
+    mb = MotorBatch(PRESETS[preset], n, stats=level)
     best = math.inf
     for _ in range(repeats):
         mb.reset(scs)
@@ -161,6 +163,13 @@ def main(argv: list[str] | None = None) -> None:
             f"{n:>6} {rates['none']:11.3e} {rates['objective']:11.3e} {rates['full']:11.3e} {np_rate:11.3e}"
             f" {rates['objective'] / np_rate:10.1f}"
         )
+
+    print("\n== the realistic drive's kernel variant (current limit, encoder, ...) against the paper's ==")
+    print(f"{'N':>6} {'paper':>11} {'realistic':>11} {'ratio':>7}   (objective level, motor-substeps/s)")
+    for n in (50, 1000):
+        paper, _ = kernel_rate(n, "objective", 3, np.random.default_rng(n))
+        real, _ = kernel_rate(n, "objective", 3, np.random.default_rng(n), "realistic")
+        print(f"{n:>6} {paper:11.3e} {real:11.3e} {paper / real:7.2f}")
 
     print("\n== peak memory, N motors x 1.5 s, no trace (tracemalloc, Python + numpy allocations) ==")
     for n in (1000, 10000) if not args.quick else (1000, 2000):
