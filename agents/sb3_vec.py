@@ -27,7 +27,15 @@ from dcmotor_env.vector import DCMotorPIDVectorEnv
 
 #: metrics copied to top-level info keys when an episode ends (VecMonitor's ``info_keywords``)
 INFO_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
-_STEP_KEYS = ("time_s", "omega_rpm", "setpoint_rpm", "voltage_v", "current_a", "load_torque_nm")
+_STEP_KEYS = (
+    "time_s",
+    "omega_rpm",
+    "measured_omega_rpm",
+    "setpoint_rpm",
+    "voltage_v",
+    "current_a",
+    "load_torque_nm",
+)
 
 
 class DCMotorSB3VecEnv(VecEnv):

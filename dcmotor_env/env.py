@@ -182,9 +182,10 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     Trial 3); ``terminated`` when the motor diverges (non-finite state or |w| above the plant's
     ``omega_limit_rpm``), which costs the finite divergence penalty in the objective.
     ``info`` holds ``time_s``, ``omega_rpm`` (true), ``measured_omega_rpm``, ``setpoint_rpm``,
-    ``voltage_v``, ``current_a``,
-    ``load_torque_nm``, ``gains`` and ``features`` after every step, and ``metrics`` (for a multi-step
-    profile: the mean over segments, with ``metrics["segments"]``) and ``objective`` on the last one.
+    ``voltage_v`` (the voltage over the last substep; after reset the steady voltage that held omega0),
+    ``current_a``, ``load_torque_nm``, ``gains`` and ``features`` after every step, and ``metrics`` (for a
+    multi-step profile: the mean over segments, with ``metrics["segments"]``) and ``objective`` on the
+    last one.
 
     ## Arguments
 
@@ -200,7 +201,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     * v0: initial version; the ``"residual"`` action map and ``reward_j_scale`` were added later (the
       defaults are unchanged). Later still: the drive features of ``PlantConfig`` and
       ``info["measured_omega_rpm"]``; the ``realistic`` preset now uses them (the ``paper`` preset and its
-      trajectories are unchanged).
+      trajectories are unchanged; ``info["voltage_v"]`` after reset is now the holding voltage, not 0).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012

@@ -21,8 +21,10 @@ substep loop outside and the motor loop inside, so the motor loop vectorises (SI
 
 from __future__ import annotations
 
+import hashlib
 import math
 import types
+from pathlib import Path
 
 import numba as nb
 import numpy as np
@@ -39,7 +41,12 @@ from dcmotor_env.metrics import (
     acc_sums,
     acc_window,
 )
+from dcmotor_env import metrics as _metrics
 from dcmotor_env.params import RPM_PER_RAD_S
+
+# numba keys its on-disk cache by this file's timestamp only: the metrics functions it inlines (and NACC)
+# could change under a stale cache. Their source's digest goes into each variant's name, so they cannot.
+_METRICS_DIGEST = hashlib.sha256(Path(_metrics.__file__).read_bytes()).hexdigest()[:10]
 
 # Float state per motor.
 # X_SP and X_TL are the set-point [rad/s] and load in force from the current time on.
@@ -368,7 +375,7 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
     # Each variant gets its own name: numba's on-disk cache is keyed by the function's qualified name and
     # source line, so variants sharing one name would load each other's machine code.
     variant = "_noisy" if noisy else "_drive" if drive else ""
-    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}{variant}"
+    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}{variant}_{_METRICS_DIGEST}"
     impl = types.FunctionType(
         _advance_impl.__code__.replace(co_name=name, co_qualname=name),
         _advance_impl.__globals__,
@@ -470,7 +477,7 @@ def noise_samples(key: np.ndarray, k: np.ndarray) -> np.ndarray:
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=False)  # not cached: it inlines metrics.acc_begin (see _METRICS_DIGEST); compiles in < 1 s
 def _init_acc(acc: np.ndarray, sp_v: np.ndarray, w_rpm: np.ndarray, ewm_c: float) -> None:
     tmp = np.zeros((NACC, 1))
     for b in range(acc.shape[0]):

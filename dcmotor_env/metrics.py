@@ -37,10 +37,11 @@ import numpy as np
 A_SP, A_REF, A_S, A_W0, A_RISE, A_SETTLE, A_DOWN, A_PEAK, A_TPEAK = range(9)
 A_T10, A_T90, A_SETTLE_STEP, A_IAE, A_ISE, A_ITAE, A_ENERGY, A_VPEAK, A_IPEAK = range(9, 18)
 A_ERR, A_T, A_N, A_DIV, A_T0 = range(18, 23)
-# A_EWM: exponentially weighted mean of |w - sp| [rpm]; A_WIN: its weight per sample (0: not kept, and eq. 21
-# takes the last sample's error, the paper's; ``PlantConfig.ess_window_s`` sets it)
-A_EWM, A_WIN = 23, 24
-NACC = 25
+# A_EWM: exponentially weighted sum of |w - sp| [rpm] and A_WSUM the sum of its weights (their ratio is the
+# weighted mean); A_WIN: the weight c per sample (0: not kept, and eq. 21 takes the last sample's error,
+# the paper's; ``PlantConfig.ess_window_s`` sets it)
+A_EWM, A_WIN, A_WSUM = 23, 24, 25
+NACC = 26
 
 RISE_BAND = 0.1
 SETTLE_BAND = 0.02
@@ -105,6 +106,7 @@ def acc_begin(acc: np.ndarray, m: int, sp: float, y0: float, t0: float) -> None:
     acc[A_DIV, m] = 0.0
     acc[A_T0, m] = t0
     acc[A_EWM, m] = 0.0
+    acc[A_WSUM, m] = 0.0
 
 
 # The update is split in groups: the kernel runs each in its own loop over motors, because LLVM vectorises
@@ -207,10 +209,22 @@ def acc_sums(
 
 @nb.njit(cache=True, inline="always")
 def acc_window(acc: np.ndarray, m: int, y: float, live: float) -> None:
-    """The windowed steady-state error: EWM <- EWM + c (|w - sp| - EWM), c = ``acc[A_WIN]`` (= h / tau)."""
+    """The windowed steady-state error: S <- S + c (|w - sp| - S) and W <- W + c (1 - W), c = ``acc[A_WIN]``
+    (= h / tau); S / W is the mean of |w - sp| with weights (1 - c)^(n-1-k), normalised even for a segment
+    of a few samples."""
     ew = acc[A_EWM, m]
+    ws = acc[A_WSUM, m]
     a = abs(y - acc[A_SP, m])
-    acc[A_EWM, m] = ew + acc[A_WIN, m] * (a - ew) if live > 0.0 else ew
+    c = acc[A_WIN, m]
+    on = live > 0.0
+    acc[A_EWM, m] = ew + c * (a - ew) if on else ew
+    acc[A_WSUM, m] = ws + c * (1.0 - ws) if on else ws
+
+
+@nb.njit(cache=True, inline="always")
+def window_error(row: np.ndarray) -> float:
+    """The windowed error of a finished accumulator row (0 before its first sample)."""
+    return row[A_EWM] / row[A_WSUM] if row[A_WSUM] > 0.0 else 0.0
 
 
 @nb.njit(cache=True, inline="always")
@@ -299,7 +313,7 @@ def finalize(row: np.ndarray) -> dict[str, Any]:
         "duration_s": float(row[A_T]),
         "diverged": bool(row[A_DIV] != 0.0),
         # only for a plant that scores it (``PlantConfig.ess_window_s``): eq. 21 then uses it
-        **({"steady_state_error_window_rpm": float(row[A_EWM])} if row[A_WIN] > 0.0 else {}),
+        **({"steady_state_error_window_rpm": float(window_error(row))} if row[A_WIN] > 0.0 else {}),
     }
 
 
@@ -313,13 +327,15 @@ def step_metrics(
     current_a: Sequence[float] | np.ndarray | None = None,
     t0_s: float = 0.0,
     ess_window_s: float = 0.0,
+    sample_dt_s: float | None = None,
 ) -> dict[str, Any]:
     """Metrics of one step response sampled at ``t_s`` (from ``omega0_rpm`` at ``t0_s`` to ``setpoint_rpm``).
 
     A non-finite sample marks the run as diverged; the metrics then cover the samples before it.
     ``energy_j``, ``peak_voltage_v`` and ``peak_current_a`` are 0 unless voltage and current are given.
-    ``ess_window_s`` > 0 adds ``steady_state_error_window_rpm`` (``PlantConfig.ess_window_s``; uniform
-    sample spacing assumed), which eq. 21 then uses.
+    ``ess_window_s`` > 0 adds ``steady_state_error_window_rpm`` (``PlantConfig.ess_window_s``), which eq.
+    21 then uses; its weight per sample is ``sample_dt_s / ess_window_s`` (default spacing: that of
+    ``t_s``, uniform sampling assumed; give it for a trace of one sample).
     """
     t = np.asarray(t_s, dtype=np.float64).ravel() - float(t0_s)
     y = np.asarray(omega_rpm, dtype=np.float64).ravel()
@@ -338,8 +354,11 @@ def step_metrics(
         raise ValueError("voltage_v and current_a must have the same length as omega_rpm")
     acc = np.zeros((NACC, 1))
     acc_begin(acc, 0, sp, w0, float(t0_s))
-    if ess_window_s > 0.0 and t.size > 1:
-        acc[A_WIN, 0] = (t[1] - t[0]) / ess_window_s
+    if ess_window_s > 0.0:
+        h = sample_dt_s if sample_dt_s is not None else (t[1] - t[0] if t.size > 1 else None)
+        if h is None or not h > 0.0:
+            raise ValueError("ess_window_s needs sample_dt_s > 0 for a trace of fewer than two samples")
+        acc[A_WIN, 0] = h / ess_window_s
     _acc_trace(acc, t, y, volt, cur)
     return finalize(acc[:, 0])
 
@@ -359,6 +378,7 @@ def segment_metrics(
     """
     t = np.asarray(t_s, dtype=np.float64)
     y = np.asarray(omega_rpm, dtype=np.float64)
+    h = float(t[1] - t[0]) if t.size > 1 else None  # the trace's spacing, also for one-sample segments
     out = []
     starts = [float(a) for a, _ in setpoint_profile]
     eps = 1e-9
@@ -370,7 +390,14 @@ def segment_metrics(
         seg_traces = {name: np.asarray(a)[sel] for name, a in traces.items()}
         out.append(
             step_metrics(
-                t[sel], y[sel], float(sp), y0, t0_s=float(t_start), ess_window_s=ess_window_s, **seg_traces
+                t[sel],
+                y[sel],
+                float(sp),
+                y0,
+                t0_s=float(t_start),
+                ess_window_s=ess_window_s,
+                sample_dt_s=h,
+                **seg_traces,
             )
         )
     return out
@@ -462,7 +489,7 @@ def objective_rows(acc: np.ndarray, n_seg: np.ndarray, w: np.ndarray, partial: b
             rise = r[A_RISE] if r[A_RISE] >= 0.0 else pending
             settle = r[A_SETTLE] if r[A_SETTLE] >= 0.0 else pending
             peak = r[A_PEAK] if r[A_PEAK] > -np.inf else r[A_S] * (r[A_W0] - r[A_SP])
-            err = r[A_EWM] if r[A_WIN] > 0.0 else r[A_ERR]
+            err = window_error(r) if r[A_WIN] > 0.0 else r[A_ERR]
             out[b] += eq21(rise, settle, peak / r[A_REF] * 100.0, err, w, r[A_DIV] != 0.0)
         out[b] /= n
     return out

@@ -92,7 +92,7 @@ class PlantConfig:
     ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as divergence; the motor is
     frozen there and the env terminates the episode. ``ess_window_s`` [s] is how eq. 21 is scored on this
     plant: 0 = its steady-state error is |w - sp| at the last sample (the paper); tau > 0 = the mean of
-    |w - sp| weighted exp(-(T - t) / tau) over each segment (metric ``steady_state_error_window_rpm``),
+    |w - sp| over each segment with weights exp(-(T - t) / tau), normalised (metric ``steady_state_error_window_rpm``),
     so that ripple an encoder or sensor noise drives is averaged rather than sampled once.
     """
 
@@ -238,10 +238,15 @@ def get_preset(preset: str | PlantConfig) -> PlantConfig:
 
 
 def plant_mismatch(recorded: Any, preset: str) -> str | None:
-    """Why an artifact's recorded ``PlantConfig.to_dict()`` is not the current preset ``preset`` (None:
-    it is, or the artifact predates the recording): a preset redefined since training is refused."""
+    """Why an artifact's recorded ``PlantConfig.to_dict()`` is not the current preset ``preset`` (None: it
+    is): a preset redefined since training is refused. An artifact without the record predates it; that is
+    accepted for ``paper`` only, the one preset whose definition never changed."""
     if recorded is None:
-        return None
+        if preset == "paper":
+            return None
+        return (
+            f"records no plant settings: made before preset {preset!r} got its current definition; retrain it"
+        )
     now = get_preset(preset).to_dict()
     if recorded == now:
         return None

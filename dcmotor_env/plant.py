@@ -31,14 +31,18 @@ def continuous_matrices(p: MotorParams) -> tuple[np.ndarray, np.ndarray]:
 @lru_cache(maxsize=256)
 def _zoh(p: MotorParams, dt: float) -> tuple[float, ...]:
     a, b = continuous_matrices(p)
-    # augmented with the angle (d theta / dt = w): state (i, w, theta), inputs (V, T_L)
-    m = np.zeros((5, 5))
+    m = np.zeros((4, 4))
     m[:2, :2] = a
-    m[2, 1] = 1.0
-    m[:2, 3:] = b
+    m[:2, 2:] = b
     e = scipy.linalg.expm(m * dt)
-    ad, bd = e[:2, :2], e[:2, 3:]
-    th = e[2]
+    ad, bd = e[:2, :2], e[:2, 2:]
+    # the angle (d theta / dt = w) from the augmented system (i, w, theta), inputs (V, T_L); Ad and Bd
+    # above stay those of the 4 x 4 exponential, bit for bit (the 5 x 5 one differs in the last ulp)
+    m5 = np.zeros((5, 5))
+    m5[:2, :2] = a
+    m5[2, 1] = 1.0
+    m5[:2, 3:] = b
+    th = scipy.linalg.expm(m5 * dt)[2]
     return (
         ad[0, 0], ad[0, 1], ad[1, 0], ad[1, 1], bd[0, 0], bd[1, 0], bd[0, 1], bd[1, 1],
         th[0], th[1], th[3], th[4],

@@ -49,3 +49,10 @@ def test_each_preset_has_its_own_shipped_artifacts_and_stale_ones_are_refused(tm
     d["meta"]["plant"] = PRESETS["paper"].to_dict()
     p.write_text(json.dumps(d))
     assert load_table(p)[0].preset == "paper"
+
+
+def test_an_artifact_without_plant_settings_is_refused_except_for_paper() -> None:
+    from dcmotor_env.params import plant_mismatch
+
+    assert plant_mismatch(None, "paper") is None  # shipped paper artifacts predate the record
+    assert "records no plant settings" in str(plant_mismatch(None, "realistic"))

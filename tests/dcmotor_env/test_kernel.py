@@ -90,3 +90,16 @@ def test_batch_contract() -> None:
         MotorBatch(PRESETS["paper"], 2, stats="some")
     with pytest.raises(ValueError, match="at least one"):
         MotorBatch(PRESETS["paper"], 0)
+
+
+def test_variant_names_carry_the_metrics_source_digest() -> None:
+    # Regression: numba keys a cache entry by the kernel file's timestamp, so a change to the metrics it
+    # inlines (a new accumulator slot) once ran stale machine code; the digest in the name prevents it.
+    import hashlib
+    from pathlib import Path
+
+    from dcmotor_env import kernel, metrics
+
+    digest = hashlib.sha256(Path(metrics.__file__).read_bytes()).hexdigest()[:10]
+    for fn in kernel._KERNELS.values():
+        assert fn.py_func.__name__.endswith(digest)

@@ -183,14 +183,15 @@ def test_profile_metrics_segment_by_segment() -> None:
 
 
 def test_window_error_is_the_exponentially_weighted_mean() -> None:
-    # The realistic preset's eq. 21 takes the error as sum_k c (1 - c)^(n-1-k) |e_k| (c = dt / tau), the
-    # closed form of the streamed recursion; the paper preset keeps the last sample.
+    # The realistic preset's eq. 21 takes the error as the mean of |e_k| with weights (1 - c)^(n-1-k)
+    # (c = dt / tau), the closed form of the streamed recursion; the paper preset keeps the last sample.
     sc = Scenario(500.0, 1500.0, 0.2, 0.3)
     r = simulate(sc, (2.05, 10.0, 0.009), preset="realistic")
     c = 1e-4 / 0.05
     a = np.abs(r.omega_rpm - 1500.0)
     n = a.size
-    closed = float(np.sum(c * (1 - c) ** (n - 1 - np.arange(n)) * a))
+    wts = (1 - c) ** (n - 1 - np.arange(n))
+    closed = float(np.sum(wts * a) / np.sum(wts))
     assert r.metrics["steady_state_error_window_rpm"] == pytest.approx(closed, rel=1e-9)
     m = r.metrics
     expect = m["rise_time_s"] + m["settling_time_s"] + abs(m["overshoot_pct"]) + closed
@@ -200,3 +201,21 @@ def test_window_error_is_the_exponentially_weighted_mean() -> None:
     pm = paper.metrics
     last = pm["rise_time_s"] + pm["settling_time_s"] + abs(pm["overshoot_pct"]) + pm["steady_state_error_rpm"]
     assert paper.objective == pytest.approx(last, rel=1e-12)
+
+
+def test_window_error_of_short_and_one_sample_segments() -> None:
+    # Regression: a one-sample segment once lost its window (the trace path had no sample spacing) and
+    # fell back to the last-sample error, while the kernel used the window; and the window was an
+    # unnormalised sum, scoring a constant error e as e (1 - exp(-T / tau)) on a short segment.
+    sc = Scenario(500.0, [[0.0, 1500.0], [0.1, 1600.0], [0.1001, 1500.0]], 0.2, 0.15)
+    r = simulate(sc, (2.05, 10.0, 0.009), preset="realistic")
+    segs = mt.segment_metrics(
+        r.t_s, r.omega_rpm, sc.setpoint_profile, sc.omega0_rpm, ess_window_s=r.plant.ess_window_s
+    )
+    assert all("steady_state_error_window_rpm" in s for s in segs)
+    one = segs[1]  # the 1e-4 s segment: its one sample's error is its window mean
+    assert one["steady_state_error_window_rpm"] == pytest.approx(abs(r.omega_rpm[1000] - 1600.0), rel=1e-12)
+    assert r.objective == pytest.approx(mt.episode_objective(segs), rel=1e-12)
+    assert mt.aggregate(segs)["steady_state_error_window_rpm"] >= 0.0
+    with pytest.raises(ValueError, match="sample_dt_s"):
+        mt.step_metrics([0.1], [1500.0], 1500.0, 500.0, ess_window_s=0.05)
