@@ -29,6 +29,7 @@ from pathlib import Path
 import numba as nb
 import numpy as np
 
+from dcmotor_env import metrics as _metrics
 from dcmotor_env.metrics import (
     A_DIV,
     A_WIN,
@@ -41,7 +42,6 @@ from dcmotor_env.metrics import (
     acc_sums,
     acc_window,
 )
-from dcmotor_env import metrics as _metrics
 from dcmotor_env.params import RPM_PER_RAD_S
 
 # numba keys its on-disk cache by this file's timestamp only: the metrics functions it inlines (and NACC)
