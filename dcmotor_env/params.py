@@ -92,8 +92,9 @@ class PlantConfig:
     ``omega_limit_rpm``: |w| beyond this (or a non-finite state) counts as divergence; the motor is
     frozen there and the env terminates the episode. ``ess_window_s`` [s] is how eq. 21 is scored on this
     plant: 0 = its steady-state error is |w - sp| at the last sample (the paper); tau > 0 = the mean of
-    |w - sp| over each segment with weights exp(-(T - t) / tau), normalised (metric ``steady_state_error_window_rpm``),
-    so that ripple an encoder or sensor noise drives is averaged rather than sampled once.
+    |w - sp| over each segment with weights exp(-(T - t) / tau), normalised (metric
+    ``steady_state_error_window_rpm``), so that ripple an encoder or sensor noise drives is averaged rather
+    than sampled once.
     """
 
     name: str = "paper"
