@@ -75,7 +75,7 @@ SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
         "ann": {"generations": 1200, "minutes": 60.0, "profile_share": 0.25},
     },
     "realistic": {
-        "lstm": {"generations": 600, "minutes": 20.0, "profile_share": 0.35},
+        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35},
         "ann": {"generations": 300, "minutes": 8.0, "profile_share": 0.25},
     },
 }
