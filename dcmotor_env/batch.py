@@ -133,6 +133,11 @@ class MotorBatch:
                     ]
                 )
             self.noise_key[ids] = np.asarray(noise_keys, dtype=np.uint64)
+        noise0 = (
+            self.noise_std[ids] * kn.noise_samples(self.noise_key[ids], np.zeros(ids.size, dtype=np.int64))
+            if self.noisy
+            else 0.0
+        )
         x, ks = kn.initial_state(
             w0,
             tl0,
@@ -143,12 +148,8 @@ class MotorBatch:
             self.ke[ids],
             self.counts_per_rad,
             dt,
-        )
-        if self.noisy:  # the noise of the measurement at t = 0 (the kernel draws those of later substeps)
-            x[:, kn.X_Y] += self.noise_std[ids] * kn.noise_samples(self.noise_key[ids], ks[:, kn.K_STEP])
-        # the derivative's previous input is its first one, so that D_0 = 0 (no kick at t = 0)
-        x[:, kn.X_EP] = (
-            -x[:, kn.X_Y] if self.plant.derivative_on == "measurement" else x[:, kn.X_SP] - x[:, kn.X_Y]
+            noise0,
+            self.plant.derivative_on == "measurement",
         )
         self.x[ids] = x
         self.ks[ids] = ks

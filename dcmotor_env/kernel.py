@@ -500,25 +500,27 @@ def initial_state(
     ke: np.ndarray | float = 0.0,
     counts_per_rad: float = 0.0,
     dt: float = 1e-4,
+    noise0_rad_s: np.ndarray | float = 0.0,
+    d_meas: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Float and int state of motors in steady state at omega0 under the initial load; PID at rest.
 
     The integral starts at 0 (bumpless: the kernel sets it on the first substep, from the holding voltage
-    ``X_V`` = Ra i0 + Ke omega0 and the first Ki) and the first derivative sample is 0 (no kick). The shaft
-    angle and its count start at 0.
+    ``X_V`` = Ra i0 + Ke omega0 and the first Ki) and the first derivative sample is 0 (no kick: the
+    derivative's previous input is its first one). The shaft angle and its count start at 0;
+    ``noise0_rad_s`` is the sensor noise of the measurement at t = 0 (the kernel draws the later ones).
     """
     n = omega0_rad_s.shape[0]
     x = np.zeros((n, NX))
     x[:, X_I] = (load0_nm + b * omega0_rad_s) / kt
     x[:, X_W] = omega0_rad_s
-    x[:, X_EP] = sp0_rad_s - omega0_rad_s
     x[:, X_SP] = sp0_rad_s
     x[:, X_TL] = load0_nm
     x[:, X_V] = ra * x[:, X_I] + ke * omega0_rad_s
-    # the measurement at t = 0: the true speed, or the counts of the substep before (the angle is 0 now);
-    # the sensor noise of sample 0 is added by MotorBatch.reset
+    # the measurement at t = 0: the true speed, or the counts of the substep before (the angle is 0 now)
     prev = np.floor(-omega0_rad_s * dt * counts_per_rad)
-    x[:, X_Y] = -prev / (counts_per_rad * dt) if counts_per_rad > 0 else omega0_rad_s
+    x[:, X_Y] = (-prev / (counts_per_rad * dt) if counts_per_rad > 0 else omega0_rad_s) + noise0_rad_s
+    x[:, X_EP] = -x[:, X_Y] if d_meas else sp0_rad_s - x[:, X_Y]
     ks = np.zeros((n, NK), dtype=np.int64)
     return x, ks
 
