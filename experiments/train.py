@@ -89,10 +89,10 @@ def _atomic_torch_save(obj: Any, path: Path) -> None:
 def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop runs of ``ctrl`` on ``scenarios`` through the evaluation harness: the raw inputs it saw
     at each decision (N, T, n) and each run's objective. After a divergence the last inputs are repeated."""
-    from agents.learned import feature_rows
+    from agents.learned import INFO_KEYS, feature_rows
     from experiments.harness import evaluate
 
-    keys = ("features", "setpoint_rpm", "omega_rpm")
+    keys = INFO_KEYS[ctrl.spec]
     runs = evaluate([("train", ctrl)], scenarios, preset, trace_keys=keys)
     plant = get_preset(preset)
     t_steps = max(s.grid(plant)[0] for s in scenarios)

@@ -217,3 +217,23 @@ def test_constant_head_applies_exactly_the_given_gains(kind: str, data: Path, tm
     run = evaluate([("c", _controller(kind, {**weights, **constant_head(ctrl, weights, g)}, meta))],
                    [__import__("dcmotor_env").Scenario.trial(3)], workers=1)[0]  # fmt: skip
     np.testing.assert_allclose(run.gains, np.tile(g, (len(run.gains), 1)), rtol=2e-3)
+
+
+def test_rollout_inputs_are_what_the_controller_saw() -> None:
+    # Regression: `rollout` (DAgger's data) once traced a hand-typed copy of the info keys, without the
+    # measured speed and the current: the adaptive spec could not be rebuilt, and on a drive with an
+    # encoder the speed input would have been the true speed instead of the measured one.
+    from agents.learned import INFO_KEYS, feature_rows
+    from dcmotor_env import Scenario
+    from experiments.train import rollout
+
+    ctrl = LSTMController.load("agents/checkpoints/realistic/lstm", preset="realistic")
+    scs = [Scenario.trial(1)]
+    feats, obj = rollout(ctrl, scs, "realistic")
+    runs = evaluate([("x", ctrl)], scs, "realistic", trace_keys=INFO_KEYS[ctrl.spec])
+    want = feature_rows({k: runs[0].trace[k] for k in INFO_KEYS[ctrl.spec]}, ctrl.spec)
+    np.testing.assert_array_equal(feats[0], want)
+    assert obj[0] == runs[0].objective
+    # the speed input is the encoder's reading, not the true speed
+    true = evaluate([("x", ctrl)], scs, "realistic", trace_keys=("omega_rpm",))[0].trace["omega_rpm"]
+    assert not np.array_equal(feats[0][:, 4], np.asarray(true) * np.pi / 30)
