@@ -29,11 +29,12 @@ import numpy as np
 
 from agents.base import Task
 from agents.learned import measured_speed_rpm
+from agents.registry import SHIPPED_ROOT, shipped_artifact
 from agents.sb3 import sha256_file
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
 
-SHIPPED = Path(__file__).resolve().parent / "checkpoints" / "gain-table"
+SHIPPED = SHIPPED_ROOT / "gain-table"
 FORMAT = "dcmotor-pid-gain-table/1"
 AXES = ("omega0_rpm", "setpoint_rpm", "load_torque_nm")
 
@@ -136,7 +137,7 @@ class GainTable:
 def load_table(
     path: str | os.PathLike[str] | None = None, preset: str | None = None
 ) -> tuple[GainTable, Path]:
-    p = Path(path) if path is not None else SHIPPED
+    p = Path(path if path is not None else shipped_artifact("gain-table", preset) or SHIPPED)
     if p.is_dir():
         p = p / "table.json"
     if not p.is_file():

@@ -17,6 +17,7 @@ import numpy as np
 from agents import checkpoint as ck
 from agents.base import Task
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, numpy_model
+from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
 
@@ -75,7 +76,7 @@ def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:
     return np.column_stack([f, sp, w, i_a])
 
 
-SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+SHIPPED = SHIPPED_ROOT
 
 
 class LearnedGainController:
@@ -141,7 +142,7 @@ class LearnedGainController:
         preset: str | None = None,
     ) -> LearnedGainController:
         """Load a checkpoint folder (None: the shipped one). ``preset`` refuses one made for another."""
-        d = Path(path) if path is not None else SHIPPED / cls.kind
+        d = Path(path if path is not None else shipped_artifact(cls.kind, preset) or SHIPPED / cls.kind)
         expect: dict[str, Any] = {"model_kind": cls.kind}
         if preset is not None:
             expect["preset"] = preset

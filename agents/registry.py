@@ -151,8 +151,6 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
     name, _, path = spec.partition("=")
     arg = path or None
     preset_name = preset if isinstance(preset, str) else getattr(preset, "name", None)
-    if arg is None and name in ARTIFACT_NAMES:
-        arg = shipped_artifact(name, _base_preset(preset_name))
     if name == "fixed":
         from agents.fixed import NOMINAL_GAINS, FixedController
 
@@ -216,14 +214,14 @@ def user_class(name: str) -> type:
     return obj
 
 
-#: controllers whose default is a shipped artifact
-ARTIFACT_NAMES = ("gain-table", "lstm", "ann", *SB3_NAMES)
+#: where the shipped artifacts live (agents/checkpoints/README.md)
 SHIPPED_ROOT = Path(__file__).resolve().parent / "checkpoints"
 
 
 def shipped_artifact(name: str, preset: str | None) -> str | None:
     """Where the shipped artifact of ``name`` for ``preset`` lives: ``agents/checkpoints/NAME`` for the
-    paper preset (None: the loader's default), ``agents/checkpoints/PRESET/NAME`` for another."""
+    paper preset (None: the loader's default), ``agents/checkpoints/PRESET/NAME`` for another. The
+    loaders call it when given no path, so ``load(preset=...)`` picks the preset's own artifact."""
     if preset in (None, "paper"):
         return None
     return str(SHIPPED_ROOT / str(preset) / name)

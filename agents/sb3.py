@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import plant_mismatch
 
@@ -34,7 +35,7 @@ POLICY = {
     "a2c": "MlpPolicy",
     "recurrentppo": "MlpLstmPolicy",
 }
-SHIPPED = Path(__file__).resolve().parent / "checkpoints"
+SHIPPED = SHIPPED_ROOT
 
 
 class SB3LoadError(RuntimeError):
@@ -142,7 +143,11 @@ class SB3Controller:
         model whose metadata records another algorithm (None: take the recorded one)."""
         if path is None and algo is None:
             raise ValueError("SB3Controller.load: give a path or the algo of a shipped model")
-        p = Path(path) if path is not None else SHIPPED / str(algo) / "model.zip"
+        p = Path(
+            path
+            if path is not None
+            else shipped_artifact(str(algo), preset) or SHIPPED / str(algo) / "model.zip"
+        )
         if p.is_dir():
             p = p / "model.zip"
         meta_p = metadata_path(p)

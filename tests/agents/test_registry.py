@@ -56,3 +56,19 @@ def test_an_artifact_without_plant_settings_is_refused_except_for_paper() -> Non
 
     assert plant_mismatch(None, "paper") is None  # shipped paper artifacts predate the record
     assert "records no plant settings" in str(plant_mismatch(None, "realistic"))
+
+
+def test_loaders_pick_the_presets_own_artifact_without_a_path() -> None:
+    # Regression: the per-preset default was chosen in make_controller only, so a loader called directly
+    # with preset="realistic" loaded the paper preset's artifact and refused it.
+    from agents.gain_table import GainTableController
+    from agents.lstm import LSTMController
+    from agents.registry import SHIPPED_ROOT
+    from agents.sb3 import SB3Controller
+
+    assert LSTMController.load(preset="realistic").path == SHIPPED_ROOT / "realistic" / "lstm"
+    assert (
+        SB3Controller.load(algo="ppo", preset="realistic").path
+        == SHIPPED_ROOT / "realistic" / "ppo" / "model.zip"
+    )
+    assert GainTableController.load(preset="realistic").table.preset == "realistic"
