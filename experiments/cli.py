@@ -11,6 +11,8 @@ import json
 import sys
 from collections.abc import Callable
 
+from agents.registry import SB3_NAMES
+
 PRESETS = ["paper", "realistic"]
 
 
@@ -290,9 +292,7 @@ def parser() -> argparse.ArgumentParser:
     _progress(tr)
 
     rl = add("train-sb3", "train a Stable-Baselines3 agent on DCMotorPID-v0", cmd_train_sb3)
-    rl.add_argument(
-        "--algo", required=True, choices=["ppo", "sac", "td3", "a2c", "recurrentppo"], help="SB3 algorithm"
-    )
+    rl.add_argument("--algo", required=True, choices=SB3_NAMES, help="SB3 algorithm")
     rl.add_argument(
         "--timesteps", type=int, default=None, help="environment steps (default: the file's n_timesteps)"
     )

@@ -36,7 +36,7 @@ from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
-ENV_KEY = "DCMotorPID-v0"
+ENV_KEY = dcmotor_env.ENV_ID  # the RL Zoo files are keyed by the env id
 
 
 def load_conf(algo: str, path: str | Path | None = None) -> dict[str, Any]:
@@ -155,7 +155,7 @@ def check_env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
                 f"--env-kwargs {key}: must be one of {sorted(allowed)} (--preset sets the preset)"
             )
     try:
-        gym.make("DCMotorPID-v0", **kw).close()
+        gym.make(dcmotor_env.ENV_ID, **kw).close()
     except (TypeError, ValueError) as e:
         raise ValueError(f"--env-kwargs {kw!r}: {e}") from None
     return dict(kw)
@@ -231,7 +231,7 @@ def _train_sb3_locked(
     held = Scenario.heldout(n_eval, 10_000 + seed)
     # a VecMonitor like the training env (EvalCallback warns when their types differ)
     eval_env = VecMonitor(
-        DummyVecEnv([lambda: CycleScenarios(gym.make("DCMotorPID-v0", **env_kwargs), held)])
+        DummyVecEnv([lambda: CycleScenarios(gym.make(dcmotor_env.ENV_ID, **env_kwargs), held)])
     )
     model = algo_class(algo)(
         POLICY[algo],
