@@ -77,6 +77,7 @@ def cmd_label(a: argparse.Namespace) -> int:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
+    from dcmotor_env.params import GainBounds
     from experiments.closed_loop import ClosedLoopConfig
     from experiments.train import TrainConfig, train
 
@@ -84,8 +85,15 @@ def cmd_train(a: argparse.Namespace) -> int:
         hidden = tuple(int(h) for h in a.hidden.split(","))
     except ValueError:
         raise ValueError(f"--hidden {a.hidden!r}: must be comma-separated integers, e.g. 128,64") from None
+    box = {}
+    for flag, val in (("--gain-low", a.gain_low), ("--gain-high", a.gain_high)):
+        try:
+            box[flag] = tuple(float(x) for x in val.split(","))
+        except ValueError:
+            raise ValueError(f"{flag} {val!r}: must be 3 comma-separated numbers (Kp,Ki,Kd)") from None
     cfg = TrainConfig(
         hidden=hidden,
+        gain_bounds=GainBounds(box["--gain-low"], box["--gain-high"]),
         closed_loop=ClosedLoopConfig(
             generations=a.closed_loop_generations,
             minutes=a.closed_loop_minutes,
@@ -102,7 +110,9 @@ def cmd_train(a: argparse.Namespace) -> int:
         dagger_rounds=a.dagger_rounds,
         dagger_epochs=a.dagger_epochs,
     )
-    res = train(a.data, a.out, cfg, resume=a.resume, progress=a.progress, force=a.force)
+    res = train(
+        a.data, a.out, cfg, resume=a.resume, progress=a.progress, force=a.force, workers=a.workers or None
+    )
     print(json.dumps(res, indent=1))
     return 0
 
@@ -284,6 +294,22 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="weight of the worst 10 %% of log-ratios in the fitness",
+    )
+    tr.add_argument(
+        "--gain-low",
+        default="0,0,0",
+        help="lower bounds Kp,Ki,Kd of the action head's gains (not --recipe paper)",
+    )
+    tr.add_argument(
+        "--gain-high",
+        default="10,10,10",
+        help="upper bounds Kp,Ki,Kd of the action head's gains (not --recipe paper)",
+    )
+    tr.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        help="processes of the closed-loop phase (default: all cores; the weights do not depend on it)",
     )
     tr.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after supervised training")
     tr.add_argument("--dagger-epochs", type=int, default=25, help="epochs per DAgger round")

@@ -9,10 +9,15 @@ diverging condition does not drown the rest). Every candidate of a generation se
 through the evaluation harness (one vector-env block per candidate). Every ``val_every`` generations the
 current mean is scored on fixed validation conditions (geometric mean of J / J_label); the best head on
 validation, the imitation head included, is kept. Test conditions are never seen.
+
+The candidates of a generation are scored in ``workers`` processes; a candidate's fitness is the same
+number whichever process scores it (the harness's fixed block size), so the result does not depend on
+``workers``.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -104,6 +109,38 @@ def log_ratios(j: np.ndarray, j_ref: np.ndarray, clip: float) -> np.ndarray:
     return np.minimum(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), clip)
 
 
+def with_head(weights: dict[str, np.ndarray], theta: np.ndarray) -> dict[str, np.ndarray]:
+    """``weights`` with the output layer replaced by the flat vector ``theta`` (``HEAD_KEYS`` order)."""
+    out = dict(weights)
+    o = 0
+    for k in HEAD_KEYS:
+        n = weights[k].size
+        out[k] = np.asarray(theta[o : o + n]).reshape(weights[k].shape).astype(weights[k].dtype)
+        o += n
+    if o != np.size(theta):
+        raise ValueError(f"head vector of {np.size(theta)} numbers, the model's head has {o}")
+    return out
+
+
+def head_objectives(
+    make_controller: Callable[[dict[str, np.ndarray]], Any],
+    weights: dict[str, np.ndarray],
+    thetas: Sequence[np.ndarray],
+    scs: Sequence[Scenario],
+    preset: str,
+) -> list[np.ndarray]:
+    """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call per head)."""
+    return [
+        np.array(
+            [
+                r.objective
+                for r in evaluate([("candidate", make_controller(with_head(weights, t)))], scs, preset)
+            ]
+        )
+        for t in thetas
+    ]
+
+
 def finetune_head(
     make_controller: Callable[[dict[str, np.ndarray]], Any],
     weights: dict[str, np.ndarray],
@@ -116,30 +153,26 @@ def finetune_head(
     seed: int,
     log: Callable[[str, float, int], None] | None = None,
     starts: dict[str, dict[str, np.ndarray]] | None = None,
+    workers: int = 1,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
 
     ``starts``: other heads to start from (name -> ``HEAD_KEYS`` arrays), e.g. one that outputs constant
     gains; the search starts from whichever of them and the imitation head scores best on validation.
     An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
-    stable gains give it a slope to descend."""
+    stable gains give it a slope to descend. ``workers``: processes that score a generation's candidates
+    (the result does not depend on it)."""
     import cma
+    from joblib import delayed
 
-    shapes = [weights[k].shape for k in HEAD_KEYS]
-    sizes = [int(np.prod(s)) for s in shapes]
+    from experiments.procs import parallel
+
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers = {workers!r}: must be an int >= 1")
     theta0 = np.concatenate([weights[k].ravel() for k in HEAD_KEYS]).astype(np.float64)
 
-    def with_head(theta: np.ndarray) -> dict[str, np.ndarray]:
-        out = dict(weights)
-        o = 0
-        for k, shp, n in zip(HEAD_KEYS, shapes, sizes, strict=True):
-            out[k] = theta[o : o + n].reshape(shp).astype(weights[k].dtype)
-            o += n
-        return out
-
     def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
-        runs = evaluate([("candidate", make_controller(with_head(theta)))], scs, preset)
-        return np.array([r.objective for r in runs])
+        return head_objectives(make_controller, weights, [theta], scs, preset)[0]
 
     def val_score(theta: np.ndarray) -> float:
         return float(np.exp(np.mean(log_ratios(objective(theta, val_all), val_ref_all, cfg.clip_log_ratio))))
@@ -180,28 +213,36 @@ def finetune_head(
     g = 0
     history: list[tuple[int, float]] = [(0, best_val)]
     n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
-    while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
-        g += 1
-        pick = rng.choice(n_steps, size=min(cfg.batch - n_prof, n_steps), replace=False)
-        pick_p = rng.choice(len(tr_profiles), size=min(n_prof, len(tr_profiles)), replace=False)
-        scs = [train_scs[i] for i in pick] + [tr_profiles[i] for i in pick_p]
-        ref = np.concatenate([train_ref[pick], tr_prof_ref[pick_p]])
-        cands = es.ask()
-        fit = [
-            fitness_of(log_ratios(objective(np.asarray(c), scs), ref, cfg.clip_log_ratio), cfg.cvar)
-            for c in cands
-        ]
-        es.tell(cands, fit)
-        if log:
-            log("closed_loop/train_mean_log_ratio", float(np.mean(fit)), g)
-            log("closed_loop/sigma", float(es.sigma), g)
-        if g % cfg.val_every == 0 or g == cfg.generations:
-            v = val_score(np.asarray(es.mean))
-            history.append((g, v))
+    with parallel(workers) as pool:
+        while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
+            g += 1
+            pick = rng.choice(n_steps, size=min(cfg.batch - n_prof, n_steps), replace=False)
+            pick_p = rng.choice(len(tr_profiles), size=min(n_prof, len(tr_profiles)), replace=False)
+            scs = [train_scs[i] for i in pick] + [tr_profiles[i] for i in pick_p]
+            ref = np.concatenate([train_ref[pick], tr_prof_ref[pick_p]])
+            cands = es.ask()
+            groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
+            parts = pool(
+                delayed(head_objectives)(
+                    make_controller, weights, [np.asarray(cands[i]) for i in grp], scs, preset
+                )
+                for grp in groups
+            )
+            fit = [
+                fitness_of(log_ratios(j, ref, cfg.clip_log_ratio), cfg.cvar)
+                for j in itertools.chain.from_iterable(parts)
+            ]
+            es.tell(cands, fit)
             if log:
-                log("closed_loop/val_geomean_ratio", v, g)
-            if v < best_val:
-                best_val, best_theta = v, np.asarray(es.mean).copy()
+                log("closed_loop/train_mean_log_ratio", float(np.mean(fit)), g)
+                log("closed_loop/sigma", float(es.sigma), g)
+            if g % cfg.val_every == 0 or g == cfg.generations:
+                v = val_score(np.asarray(es.mean))
+                history.append((g, v))
+                if log:
+                    log("closed_loop/val_geomean_ratio", v, g)
+                if v < best_val:
+                    best_val, best_theta = v, np.asarray(es.mean).copy()
     summary = {
         "config": cfg.to_dict(),
         "generations_run": g,
@@ -216,4 +257,4 @@ def finetune_head(
         "n_val_conditions": len(val_scs),
         "n_val_profiles": n_prof_val,
     }
-    return with_head(best_theta), summary
+    return with_head(weights, best_theta), summary

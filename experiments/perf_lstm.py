@@ -50,20 +50,63 @@ def main() -> None:
     t_torch = per_call(torch_step, 2000)
     f = np.random.default_rng(0).normal(size=(1, cfg.n_features)).astype(np.float32)
     t_np = per_call(lambda: ctrl.net.step(f), 5000)
-    info = {"features": np.array([10.0, 0.1, 5.0]), "setpoint_rpm": 1500.0, "omega_rpm": 1400.0}
+    info = _info(1)
     t_ctrl = per_call(lambda: ctrl.act(None, info), 5000)  # type: ignore[arg-type]
     print(f"torch nn.LSTM step (batch 1):       {t_torch * 1e6:7.1f} us")
     print(f"numpy LSTM step:                    {t_np * 1e6:7.1f} us")
     print(f"LSTMController.act (full decision): {t_ctrl * 1e6:7.1f} us")
     print(f"ratio act / torch step: {t_ctrl / t_torch:.2f} (goal <= 0.75)")
     n = 1024
-    vinfo = {
-        "features": np.random.default_rng(1).normal(size=(n, 3)),
-        "setpoint_rpm": np.full(n, 1500.0),
-        "omega_rpm": np.full(n, 1400.0),
-    }
+    vinfo = _info(n)
     t_b = per_call(lambda: ctrl.act(None, vinfo), 200)  # type: ignore[arg-type]
     print(f"LSTMController.act, {n} envs batched: {t_b * 1e6:7.0f} us ({t_b / n * 1e6:.2f} us per env)")
+    closed_loop_generations(ctrl)
+
+
+def _info(n: int) -> dict:
+    """A real info dict (every entry a controller may read) after 5 steps of ``n`` envs on Trial 1."""
+    from dcmotor_env.scenario import Scenario
+    from dcmotor_env.vector import DCMotorPIDVectorEnv
+
+    venv = DCMotorPIDVectorEnv(num_envs=n)
+    venv.reset(seed=0, options={"scenarios": [Scenario.trial(1)] * n})
+    for _ in range(5):
+        _, _, _, _, info = venv.step(np.zeros((n, 3)))
+    venv.close()
+    return info if n > 1 else {k: v[0] for k, v in info.items() if not k.startswith("_")}
+
+
+def closed_loop_generations(ctrl: object, generations: int = 12) -> None:
+    from dataclasses import replace
+
+    from agents import checkpoint as ck
+    from agents.lstm import LSTMController
+    from dcmotor_env.scenario import Scenario
+    from experiments.closed_loop import ClosedLoopConfig, finetune_head
+    from experiments.harness import evaluate
+
+    weights, meta = ck.load(ctrl.path)  # type: ignore[attr-defined]
+    shipped = ClosedLoopConfig(**meta["results"]["closed_loop"]["config"])
+    cfg = replace(shipped, generations=generations, val_every=generations, n_val=16)
+    train, val = Scenario.heldout(256, 31), Scenario.heldout(16, 32)
+
+    def ref(scs: list[Scenario]) -> np.ndarray:  # the shipped head's own J: ratios start at 1
+        return np.array([r.objective for r in evaluate([("c", ctrl)], scs)])  # type: ignore[list-item]
+
+    ref_t, ref_v = ref(train), ref(val)
+    out, secs = {}, {}
+    for w in (1, 2):
+        t0 = time.perf_counter()
+        out[w], _ = finetune_head(
+            lambda x: LSTMController(x, meta), weights, "paper", train, ref_t, val, ref_v, cfg, 0, workers=w
+        )
+        secs[w] = (time.perf_counter() - t0) / generations
+    same = all(np.array_equal(out[1][k], out[2][k]) for k in out[1])
+    print(
+        f"closed-loop CMA-ES generation (batch {cfg.batch}, population {cfg.popsize}, profiles"
+        f" {cfg.profile_share}): 1 process {secs[1]:.3f} s, 2 processes {secs[2]:.3f} s;"
+        f" ratio {secs[1] / secs[2]:.2f}x; same head: {same}"
+    )
 
 
 if __name__ == "__main__":

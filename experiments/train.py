@@ -28,7 +28,7 @@ from agents.learned import FEATURE_SPECS
 from agents.models import ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, get_preset
+from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, GainBounds, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.closed_loop import ClosedLoopConfig
 from experiments.dataset import LabelDataset
@@ -67,6 +67,10 @@ class TrainConfig:
     dagger_epochs: int = 25
     #: CMA-ES on the closed-loop objective after imitation (``experiments.closed_loop``; 0 generations: off)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
+    #: the box the action head's gains live in (recipes ``extended`` and ``adaptive``; labels outside it
+    #: are clipped onto it). The default is the env's (0, 10)^3; a box of gains that are each stable,
+    #: such as Kd in [1e-3, 0.05] (docs/model.md, "A box of stable gains"), keeps a scheduler from diverging
+    gain_bounds: GainBounds = field(default_factory=GainBounds)
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "patience", "eval_every"):
@@ -78,6 +82,13 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.recipe = {self.recipe!r}: must be one of {RECIPES}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction = {self.val_fraction!r}: must be in (0, 1)")
+        if not isinstance(self.gain_bounds, GainBounds):
+            raise ValueError(f"TrainConfig.gain_bounds = {self.gain_bounds!r}: must be a GainBounds")
+        if self.recipe == "paper" and self.gain_bounds != GainBounds():
+            raise ValueError(
+                f"TrainConfig.gain_bounds = {self.gain_bounds!r}: the paper recipe's softplus head has no"
+                " box; gain bounds need recipe 'extended' or 'adaptive'"
+            )
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
@@ -240,7 +251,13 @@ def constant_head(ctrl: Any, weights: dict[str, np.ndarray], gains: Any) -> dict
 
 
 def _closed_loop_phase(
-    cfg: TrainConfig, out: Path, ds: LabelDataset, fit_idx: np.ndarray, val_idx: np.ndarray, writer_dir: Path
+    cfg: TrainConfig,
+    out: Path,
+    ds: LabelDataset,
+    fit_idx: np.ndarray,
+    val_idx: np.ndarray,
+    writer_dir: Path,
+    workers: int,
 ) -> None:
     """CMA-ES on the head of the selected checkpoint (``experiments.closed_loop``); keeps the best on
     validation and records the phase in the checkpoint and in ``closed_loop.json``."""
@@ -271,6 +288,7 @@ def _closed_loop_phase(
         cfg.seed,
         log=lambda tag, v, step: writer.add_scalar(tag, v, step),
         starts=starts,
+        workers=workers,
     )
     writer.close()
     results = {**meta["results"], "closed_loop": {k: v for k, v in summary.items() if k != "history"}}
@@ -287,8 +305,11 @@ def train(
     progress: bool = True,
     stop_after: int | None = None,
     force: bool = False,
+    workers: int | None = None,
 ) -> dict[str, Any]:
     """Train and write the checkpoint into ``out``; returns the training results.
+
+    ``workers``: processes of the closed-loop phase (None: all cores); the weights do not depend on it.
 
     ``stop_after`` ends the run after that many epochs as an interruption would (tests of ``resume``).
     """
@@ -301,7 +322,12 @@ def train(
                 f"--out {out}: holds a finished checkpoint; pass --force to overwrite it, or choose another"
                 " --out"
             )
-        return _train_locked(data, out, cfg, resume, progress, stop_after)
+        from joblib import cpu_count
+
+        w = cpu_count() if workers is None else workers
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ValueError(f"workers = {workers!r}: must be an int >= 1 (or None: all cores)")
+        return _train_locked(data, out, cfg, resume, progress, stop_after, w)
 
 
 def _train_locked(
@@ -311,6 +337,7 @@ def _train_locked(
     resume: bool,
     progress: bool,
     stop_after: int | None,
+    workers: int,
 ) -> dict[str, Any]:
     import torch
     from torch.utils.tensorboard import SummaryWriter
@@ -337,7 +364,7 @@ def _train_locked(
     flat = raw[split.train].reshape(-1, raw.shape[-1])
     mean, std = flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-12)
     x_all = ((raw - mean) / std).astype(np.float32)
-    amap = ActionMap()
+    amap = ActionMap(cfg.gain_bounds)
     if cfg.recipe == "paper":
         y_all = ds.gains.astype(np.float32)
         scale = np.maximum(y_all[split.train].std(axis=0), 1e-6).astype(np.float32)
@@ -512,7 +539,7 @@ def _train_locked(
             writer_dir=out / "tb",
         )
     if cfg.closed_loop.generations and not (out / "closed_loop.json").exists():
-        _closed_loop_phase(cfg, out, ds, fit_idx, val_idx, writer_dir=out / "tb")
+        _closed_loop_phase(cfg, out, ds, fit_idx, val_idx, out / "tb", workers)
     # test-set figures of the selected weights
     weights, meta = ck.load(out)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})

@@ -281,3 +281,23 @@ def test_forward_euler_would_be_unstable_where_zoh_is_not() -> None:
     assert (
         np.all(np.isfinite(big.omega_rpm)) and np.max(np.abs(big.omega_rpm)) < PlantConfig().omega_limit_rpm
     )
+
+
+def test_the_stable_gain_box_holds_under_any_switching() -> None:
+    """docs/model.md, "A box of stable gains": gains switched every 0.01 s between the corners of
+    Kp in [0, 10], Ki in [0, 10], Kd in [1e-3, 0.05] never diverge; widen Kd either way and they do."""
+    from dcmotor_env.actions import ActionMap
+    from dcmotor_env.params import GainBounds
+
+    scs = Scenario.heldout(48, 5)
+    n = scs[0].grid(PRESETS["paper"])[0]
+    corners = np.sign(np.random.default_rng(0).uniform(-1, 1, (len(scs), n, 3)))
+
+    def diverged(low: tuple[float, ...], high: tuple[float, ...]) -> int:
+        g = ActionMap(GainBounds(low, high)).to_gains(corners)
+        r = simulate(scs, g, "paper", batch=True, record="none", stats="objective")
+        return int(np.sum(np.asarray(r.objective) >= DIVERGENCE_PENALTY))
+
+    assert diverged((0, 0, 1e-3), (10, 10, 0.05)) == 0
+    assert diverged((0, 0, 1e-4), (10, 10, 0.05)) > 0  # Kp 10 needs some derivative
+    assert diverged((0, 0, 1e-3), (10, 10, 0.055)) > 0  # above the derivative's limit (0.0527)

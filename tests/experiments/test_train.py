@@ -182,6 +182,39 @@ def test_closed_loop_trains_on_profiles_too(data: Path, tmp_path: Path) -> None:
     assert p == training_profiles(3, 0) and p != training_profiles(3, 1)
 
 
+def test_closed_loop_weights_do_not_depend_on_the_workers(data: Path, tmp_path: Path) -> None:
+    from experiments.closed_loop import ClosedLoopConfig
+
+    # the candidates of a generation are scored in worker processes: same fitness, same weights
+    cl = ClosedLoopConfig(generations=2, batch=6, popsize=5, val_every=1, n_val=3, n_profiles=4)
+    cfg = TrainConfig(recipe="adaptive", closed_loop=cl, **SMALL)
+    train(data, tmp_path / "one", cfg, progress=False, workers=1)
+    train(data, tmp_path / "two", cfg, progress=False, workers=2)
+    w1, _ = ck.load(tmp_path / "one")
+    w2, _ = ck.load(tmp_path / "two")
+    assert all(np.array_equal(w1[k], w2[k]) for k in w1)
+    h1 = json.loads((tmp_path / "one" / "closed_loop.json").read_text())["history"]
+    assert h1 == json.loads((tmp_path / "two" / "closed_loop.json").read_text())["history"]
+    with pytest.raises(ValueError, match="workers = 0"):
+        train(data, tmp_path / "bad", cfg, progress=False, workers=0)
+
+
+def test_gain_bounds_hold_every_gain_the_scheduler_applies(data: Path, tmp_path: Path) -> None:
+    from dcmotor_env.params import GainBounds
+    from dcmotor_env.scenario import Scenario
+
+    box = GainBounds((0.0, 0.0, 1e-3), (10.0, 10.0, 0.05))
+    train(data, tmp_path / "b", TrainConfig(recipe="adaptive", gain_bounds=box, **SMALL), progress=False)
+    ctrl = LSTMController.load(tmp_path / "b")
+    am = ctrl.meta["target_space"]["action_map"]
+    assert (am["low"], am["high"]) == ([0.0, 0.0, 1e-3], [10.0, 10.0, 0.05])
+    runs = evaluate([("b", ctrl)], [*Scenario.heldout(8, 3), Scenario.trial(3)])
+    g = np.concatenate([r.gains for r in runs])
+    assert np.all(g >= np.array(box.low) - 1e-12) and np.all(g <= np.array(box.high) + 1e-12)
+    with pytest.raises(ValueError, match="gain_bounds"):
+        TrainConfig(recipe="paper", gain_bounds=box)
+
+
 def test_train_refuses_to_overwrite_a_finished_checkpoint(data: Path, tmp_path: Path) -> None:
     from experiments.cli import main
 
