@@ -92,30 +92,10 @@ def load(
     expect: dict[str, Any] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a checkpoint folder; ``expect`` maps metadata keys to required values (e.g. preset)."""
-    from safetensors import SafetensorError
-    from safetensors.numpy import load as st_load
-
     d = Path(directory)
-    meta_path, w_path = d / META, d / WEIGHTS
-    for p in (meta_path, w_path):
-        if not p.is_file():
-            raise CheckpointError(f"{p}: missing (a checkpoint folder holds {META} and {WEIGHTS})")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
-        have = meta.get("format") if isinstance(meta, dict) else None
-        hint = f"; re-save it with `python -m agents.checkpoint {d}`" if have == OLD_FORMAT else ""
-        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {FORMAT!r}{hint}")
-    validate_meta(meta, meta_path)
-    blob = w_path.read_bytes()
-    if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
-        raise CheckpointError(f"{w_path}: corrupt or replaced (sha256 does not match {META})")
-    try:
-        weights = st_load(blob)
-    except (SafetensorError, ValueError) as e:
-        raise CheckpointError(f"{w_path}: unreadable safetensors file ({e})") from None
+    meta, blob = _read(d, FORMAT)
+    validate_meta(meta, d / META)
+    weights = _weights(d, meta, blob)
     for key, want in (expect or {}).items():
         have = meta.get(key)
         if have != want:
@@ -124,6 +104,37 @@ def load(
                 "train a checkpoint for this setting or pass a matching one"
             )
     return weights, meta
+
+
+def _read(d: Path, fmt: int, note: str = "") -> tuple[dict[str, Any], bytes]:
+    """The folder's metadata (a JSON object of format ``fmt``) and its weights file's bytes."""
+    meta_path, w_path = d / META, d / WEIGHTS
+    for p in (meta_path, w_path):
+        if not p.is_file():
+            raise CheckpointError(f"{p}: missing (a checkpoint folder holds {META} and {WEIGHTS})")
+    try:
+        meta = json.loads(meta_path.read_text())
+        blob = w_path.read_bytes()
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None
+    have = meta.get("format") if isinstance(meta, dict) else None
+    if have != fmt:
+        hint = f"; re-save it with `python -m agents.checkpoint {d}`" if have == OLD_FORMAT else note
+        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {fmt!r}{hint}")
+    return meta, blob
+
+
+def _weights(d: Path, meta: dict[str, Any], blob: bytes) -> dict[str, np.ndarray]:
+    """The weights, once their bytes match the recorded sha256 (safetensors: nothing is executed)."""
+    from safetensors import SafetensorError
+    from safetensors.numpy import load as st_load
+
+    if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
+        raise CheckpointError(f"{d / WEIGHTS}: corrupt or replaced (sha256 does not match {META})")
+    try:
+        return st_load(blob)
+    except (SafetensorError, ValueError) as e:
+        raise CheckpointError(f"{d / WEIGHTS}: unreadable safetensors file ({e})") from None
 
 
 def validate_meta(meta: dict[str, Any], where: Path) -> None:
@@ -146,19 +157,9 @@ def validate_meta(meta: dict[str, Any], where: Path) -> None:
 def upgrade(directory: str | os.PathLike[str]) -> Path:
     """Re-save a format-1 checkpoint in the current format: the weights must match their recorded
     sha256; the metadata is taken as it stands (format 1 recorded no hash of it) and hashed from now on."""
-    from safetensors.numpy import load as st_load
-
     d = Path(directory)
-    try:
-        meta = json.loads((d / META).read_text())
-        blob = (d / WEIGHTS).read_bytes()
-    except (OSError, ValueError) as e:
-        raise CheckpointError(f"{d}: not a readable checkpoint folder ({e})") from None
-    if not isinstance(meta, dict) or meta.get("format") != OLD_FORMAT:
-        raise CheckpointError(f"{d / META}: format = {meta.get('format')!r}: only {OLD_FORMAT!r} is upgraded")
-    if hashlib.sha256(blob).hexdigest() != meta.get("weights_sha256"):
-        raise CheckpointError(f"{d / WEIGHTS}: corrupt or replaced (sha256 does not match {META})")
-    save(d, st_load(blob), meta)
+    meta, blob = _read(d, OLD_FORMAT, f" (only format {OLD_FORMAT!r} is upgraded)")
+    save(d, _weights(d, meta, blob), meta)
     return d
 
 

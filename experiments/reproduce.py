@@ -240,6 +240,7 @@ def full(
     from dataclasses import replace
 
     from agents.ga import LABELLER
+    from dcmotor_env.params import GainBounds
     from experiments import label
     from experiments.closed_loop import ClosedLoopConfig
     from experiments.gain_table import run as gain_table
@@ -274,8 +275,14 @@ def full(
             cl = ClosedLoopConfig(
                 generations=gens, minutes=shipped["minutes"], profile_share=shipped["profile_share"]
             )
+            box = shipped.get("gain_bounds")
             cfg = TrainConfig(
-                kind=kind, recipe="adaptive", hidden=ADAPTIVE_HIDDEN, epochs=sc["epochs"], closed_loop=cl
+                kind=kind,
+                recipe="adaptive",
+                hidden=ADAPTIVE_HIDDEN,
+                epochs=sc["epochs"],
+                closed_loop=cl,
+                gain_bounds=GainBounds(*box) if box else GainBounds(),
             )
             train(data, work / kind, cfg)
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")

@@ -131,3 +131,8 @@ def test_a_format_1_checkpoint_is_refused_with_the_upgrade_command_and_upgrades(
     assert new["weights_sha256"] == meta["weights_sha256"] and new["fields_sha256"] == meta["fields_sha256"]
     with pytest.raises(ck.CheckpointError, match="only"):
         ck.upgrade(d)
+    # upgrade reads a folder as load does: a JSON that is not an object is a clear error, nothing changes
+    (d / ck.META).write_text("[1, 2]")
+    with pytest.raises(ck.CheckpointError, match="format = None"):
+        ck.upgrade(d)
+    assert (d / ck.META).read_text() == "[1, 2]"

@@ -225,4 +225,9 @@ def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
         for kind, want in kinds.items():
             _, meta = ck.load(root / kind if preset == "paper" else root / preset / kind)
             rec = meta["results"]["closed_loop"]["config"]
-            assert {k: rec[k] for k in want} == want, (preset, kind)
+            cl = {k: v for k, v in want.items() if k != "gain_bounds"}
+            assert {k: rec[k] for k in cl} == cl, (preset, kind)
+            # the action head's box (TrainConfig.gain_bounds; the env's (0, 10)^3 when not given)
+            box = meta["train_config"].get("gain_bounds", {"low": [0.0] * 3, "high": [10.0] * 3})
+            low, high = want.get("gain_bounds", ((0.0,) * 3, (10.0,) * 3))
+            assert (list(box["low"]), list(box["high"])) == (list(low), list(high)), (preset, kind)
