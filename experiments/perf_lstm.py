@@ -76,7 +76,7 @@ def _info(n: int) -> dict:
     return info if n > 1 else {k: v[0] for k, v in info.items() if not k.startswith("_")}
 
 
-def closed_loop_generations(ctrl: object, generations: int = 12) -> None:
+def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
     from dataclasses import replace
 
     from agents import checkpoint as ck

@@ -68,11 +68,17 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 
 
 CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
-#: closed-loop phase of the shipped LSTM and ANN per preset (their commands in agents/checkpoints/README.md)
+#: closed-loop phase of the shipped LSTM and ANN per preset, and the action head's box where one was given
+#: (``gain_bounds`` = (low, high); otherwise the env's); their commands are in agents/checkpoints/README.md
 SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35},
-        "ann": {"generations": 1200, "minutes": 60.0, "profile_share": 0.25},
+        "ann": {
+            "generations": 1200,
+            "minutes": 60.0,
+            "profile_share": 0.25,
+            "gain_bounds": ((0.0, 0.0, 1e-3), (10.0, 10.0, 0.05)),
+        },
     },
     "realistic": {
         "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35},
@@ -207,19 +213,19 @@ def run(
     for name in names:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
     if robustness:
-        from experiments.robustness import noise_sweep
-        from experiments.robustness import table as robustness_table
+        from experiments.robustness import tables
 
         pairs = list(zip([s.label for s in specs], ctrls, strict=True))
+        rob, sweep = tables(pairs, preset, progress)
         md += [
             "",
             "## Robustness (the same controllers, motor constants off nominal, sensor noise, a load step)",
             "",
-            robustness_table(pairs, preset, progress),
+            rob,
             "",
             "## Sensor noise: eq. 21, IAE and the window-mean error",
             "",
-            noise_sweep(pairs, preset, progress)[0],
+            sweep,
         ]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))

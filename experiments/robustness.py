@@ -42,9 +42,16 @@ def scenarios() -> dict[str, list[Scenario]]:
     return {"trials 1-2": [Scenario.trial(1), Scenario.trial(2)], "load step": [step]}
 
 
-def table(controllers: Sequence[tuple[str, Any]], preset: str = "paper", progress: bool = False) -> str:
-    """The robustness table (Markdown) for ``(label, controller)`` pairs (each built once)."""
+def table(
+    controllers: Sequence[tuple[str, Any]],
+    preset: str = "paper",
+    progress: bool = False,
+    known: dict[str, dict[str, float]] | None = None,
+) -> str:
+    """The robustness table (Markdown) for ``(label, controller)`` pairs (each built once). ``known``:
+    case -> label -> mean objective already measured (the noise sweep's runs), not evaluated again."""
     base = get_preset(preset)
+    known = known or {}
     rows = []
     nominal: dict[str, float] = {}
     for case, raw in [*CASES.items(), ("load step", {})]:
@@ -54,10 +61,12 @@ def table(controllers: Sequence[tuple[str, Any]], preset: str = "paper", progres
             name=f"{base.name}:{case}", motor=base.motor.scaled(**factors), speed_noise_std_rpm=noise
         )
         scs = scenarios()["load step" if case == "load step" else "trials 1-2"]
-        runs = evaluate(list(controllers), scs, plant, progress=progress)
+        have = known.get(case, {})
+        todo = [c for c in controllers if c[0] not in have]
+        runs = evaluate(todo, scs, plant, progress=progress) if todo else []
         cells = []
         for label, _ in controllers:
-            j = float(np.mean(objectives(runs, label)))
+            j = have[label] if label in have else float(np.mean(objectives(runs, label)))
             if case == "nominal":
                 nominal[label] = j
             ref = nominal.get(label) if case not in ("nominal", "load step") else None
@@ -128,14 +137,27 @@ def noise_sweep(
     return "\n".join([*head, *rows]), figs
 
 
+def tables(
+    controllers: Sequence[tuple[str, Any]], preset: str = "paper", progress: bool = False
+) -> tuple[str, str]:
+    """The robustness table and the noise sweep (Markdown). The table's nominal and 10 rpm cases are the
+    sweep's 0 and 10 rpm runs (the same plant and seeds), so they are evaluated once."""
+    sweep, figs = noise_sweep(controllers, preset, progress)
+    known = {
+        case: {label: f[sigma]["objective"] for label, f in figs.items()}
+        for case, sigma in (("nominal", 0.0), ("sensor noise 10 rpm", 10.0))
+        if CASES[case] == ({"noise_rpm": sigma} if sigma else {})
+    }
+    return table(controllers, preset, progress, known), sweep
+
+
 def run(
     controllers: Sequence[str], preset: str = "paper", out: str | Path | None = None, progress: bool = False
 ) -> str:
     specs = parse_specs(controllers)
     plant = get_preset(preset)
     built = [(s.label, s.build(plant)) for s in specs]
-    t = table(built, preset, progress)
-    sweep, _ = noise_sweep(built, preset, progress)
+    t, sweep = tables(built, preset, progress)
     t = t + "\n\n## Sensor noise\n\n" + sweep
     print(t)
     if out is not None:

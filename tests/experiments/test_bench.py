@@ -190,6 +190,11 @@ def test_robustness_table(tmp_path: Path) -> None:
 
     table = robustness.main(["--controllers", "fixed", "--out", str(tmp_path)])
     assert "J +20%" in table and "load step" in table and (tmp_path / "robustness.md").exists()
+    # the table reuses the noise sweep's nominal and 10 rpm runs: the same figures as evaluating them
+    from agents.fixed import FixedController
+
+    pairs = [("fixed", FixedController())]
+    assert robustness.tables(pairs)[0] == robustness.table(pairs)
 
 
 def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
