@@ -99,6 +99,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             minutes=a.closed_loop_minutes,
             profile_share=a.closed_loop_profiles,
             cvar=a.closed_loop_cvar,
+            start=a.closed_loop_start,
         ),
         kind=a.model,
         recipe=a.recipe,
@@ -288,6 +289,12 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=0.25,
         help="share of set-point/load profiles per minibatch",
+    )
+    tr.add_argument(
+        "--closed-loop-start",
+        default="best",
+        choices=["best", "imitation", "fixed", "median-label"],
+        help="where CMA-ES starts (best: the start head that scores best on validation)",
     )
     tr.add_argument(
         "--closed-loop-cvar",

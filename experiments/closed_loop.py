@@ -50,6 +50,10 @@ class ClosedLoopConfig:
     n_profiles: int = 400
     #: fitness = mean log-ratio + ``cvar`` x the mean of the worst 10 % (weights the failures)
     cvar: float = 0.0
+    #: where CMA-ES starts: ``"best"`` (the start head that scores best on validation), ``"imitation"``,
+    #: or the name of another start (``"fixed"``, ``"median-label"`` in training); the kept head is the
+    #: best on validation among every start and every generation's mean either way
+    start: str = "best"
 
     def __post_init__(self) -> None:
         o = "ClosedLoopConfig"
@@ -65,6 +69,8 @@ class ClosedLoopConfig:
                 raise ValueError(
                     f"{o}.{name} = {val!r}: must be in [0, {1 if name == 'profile_share' else 10}]"
                 )
+        if not isinstance(self.start, str) or not self.start:
+            raise ValueError(f"{o}.start = {self.start!r}: must be 'best', 'imitation' or a start's name")
         if isinstance(self.n_profiles, bool) or not isinstance(self.n_profiles, int) or self.n_profiles < 0:
             raise ValueError(f"{o}.n_profiles = {self.n_profiles!r}: must be an int >= 0")
         for name in ("minutes", "sigma", "clip_log_ratio"):
@@ -195,15 +201,23 @@ def finetune_head(
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
     best_theta, best_val = theta0.copy(), val_score(theta0)
     start_name, start_scores = "imitation", {"imitation": best_val}
+    heads = {"imitation": theta0.copy()}
     for name, head in (starts or {}).items():
         theta = np.concatenate([np.asarray(head[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
         if theta.shape != theta0.shape:
             raise ValueError(f"start {name!r}: head of {theta.size} numbers, the model's has {theta0.size}")
+        heads[name] = theta
         start_scores[name] = v = val_score(theta)
         if v < best_val:
             best_theta, best_val, start_name = theta, v, name
-    theta0 = best_theta.copy()
-    start_val = best_val
+    if cfg.start != "best":
+        if cfg.start not in heads:
+            raise ValueError(
+                f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}"
+            )
+        start_name = cfg.start
+    theta0 = heads[start_name].copy()
+    start_val = start_scores[start_name]
     es = cma.CMAEvolutionStrategy(
         theta0, cfg.sigma, {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
     )

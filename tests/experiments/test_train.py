@@ -197,6 +197,18 @@ def test_closed_loop_weights_do_not_depend_on_the_workers(data: Path, tmp_path: 
     assert h1 == json.loads((tmp_path / "two" / "closed_loop.json").read_text())["history"]
     with pytest.raises(ValueError, match="workers = 0"):
         train(data, tmp_path / "bad", cfg, progress=False, workers=0)
+    # a forced start: CMA-ES starts from the fixed-PID head; the kept head is still the best on validation
+    from dataclasses import replace
+
+    train(data, tmp_path / "f", replace(cfg, closed_loop=replace(cl, start="fixed")), progress=False)
+    summ = json.loads((tmp_path / "f" / "closed_loop.json").read_text())
+    assert summ["start"] == "fixed"
+    assert summ["val_geomean_ratio_before"] == summ["start_val_geomean_ratio"]["fixed"]
+    assert summ["val_geomean_ratio_after"] == min(
+        min(v for _, v in summ["history"]), *summ["start_val_geomean_ratio"].values()
+    )
+    with pytest.raises(ValueError, match="start"):
+        train(data, tmp_path / "g", replace(cfg, closed_loop=replace(cl, start="nowhere")), progress=False)
 
 
 def test_gain_bounds_hold_every_gain_the_scheduler_applies(data: Path, tmp_path: Path) -> None:
