@@ -31,6 +31,9 @@ class ModelConfig:
     n_out: int = 3
     #: "softplus": positive gains (the paper's head); "action": tanh, the env's action coordinates in [-1, 1]
     head: str = "softplus"
+    #: the output layer also sees tanh of the standardised inputs (a skip connection past the hidden
+    #: layers, squashed to the hidden layers' range (-1, 1): a derivative spike of 90 std stays bounded)
+    skip: bool = False
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -43,6 +46,13 @@ class ModelConfig:
             raise ValueError("ModelConfig.n_features and n_out must be >= 1")
         if self.head not in HEADS:
             raise ValueError(f"ModelConfig.head = {self.head!r}: must be one of {HEADS}")
+        if not isinstance(self.skip, bool):
+            raise ValueError(f"ModelConfig.skip = {self.skip!r}: must be true or false")
+
+    @property
+    def head_inputs(self) -> int:
+        """Inputs of the output layer: the last hidden layer, plus the features with ``skip``."""
+        return self.hidden[-1] + (self.n_features if self.skip else 0)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -51,11 +61,16 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        unknown = set(d) - {"kind", "n_features", "hidden", "n_out", "head"}
+        unknown = set(d) - {"kind", "n_features", "hidden", "n_out", "head", "skip"}
         if unknown:
             raise ValueError(f"ModelConfig: unknown key(s) {sorted(unknown)}")
         return cls(
-            d["kind"], int(d["n_features"]), tuple(d["hidden"]), int(d["n_out"]), d.get("head", "softplus")
+            d["kind"],
+            int(d["n_features"]),
+            tuple(d["hidden"]),
+            int(d["n_out"]),
+            d.get("head", "softplus"),
+            d.get("skip", False),
         )
 
 
@@ -71,12 +86,13 @@ def build_torch(cfg: ModelConfig) -> Any:
             super().__init__()
             sizes = (cfg.n_features, *cfg.hidden)
             self.lstm = nn.ModuleList(nn.LSTM(a, b, batch_first=True) for a, b in itertools.pairwise(sizes))
-            self.head = nn.Linear(cfg.hidden[-1], cfg.n_out)
+            self.head = nn.Linear(cfg.head_inputs, cfg.n_out)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
+            h = x
             for layer in self.lstm:
-                x, _ = layer(x)
-            return out(self.head(x))
+                h, _ = layer(h)
+            return out(self.head(torch.cat([h, torch.tanh(x)], dim=-1) if cfg.skip else h))
 
     class MLPGainNet(nn.Module):
         def __init__(self) -> None:
@@ -86,10 +102,11 @@ def build_torch(cfg: ModelConfig) -> Any:
             for a, b in itertools.pairwise(sizes):
                 layers += [nn.Linear(a, b), nn.ReLU()]
             self.body = nn.Sequential(*layers)
-            self.head = nn.Linear(cfg.hidden[-1], cfg.n_out)
+            self.head = nn.Linear(cfg.head_inputs, cfg.n_out)
 
         def forward(self, x: torch.Tensor) -> torch.Tensor:
-            return out(self.head(self.body(x)))
+            h = self.body(x)
+            return out(self.head(torch.cat([h, torch.tanh(x)], dim=-1) if cfg.skip else h))
 
     return LSTMGainNet() if cfg.kind == "lstm" else MLPGainNet()
 
@@ -146,6 +163,8 @@ class NumpyLSTM:
             new.append((h, c))
             h_in = h
         self.state = new
+        if self.cfg.skip:
+            h_in = np.concatenate([h_in, np.tanh(np.asarray(x, dtype=np.float32))], axis=1)
         return _head(self.cfg, h_in @ self.w_out + self.b_out)
 
 
@@ -168,9 +187,12 @@ class NumpyMLP:
         return None
 
     def step(self, x: np.ndarray) -> np.ndarray:
-        h = np.asarray(x, dtype=np.float32)
+        x = np.asarray(x, dtype=np.float32)
+        h = x
         for w, b in self.layers:
             h = np.maximum(h @ w + b, 0.0)
+        if self.cfg.skip:
+            h = np.concatenate([h, np.tanh(x)], axis=1)
         return _head(self.cfg, h @ self.w_out + self.b_out)
 
 

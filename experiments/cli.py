@@ -94,6 +94,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     cfg = TrainConfig(
         hidden=hidden,
         gain_bounds=GainBounds(box["--gain-low"], box["--gain-high"]),
+        head_skip=a.head_skip,
         closed_loop=ClosedLoopConfig(
             generations=a.closed_loop_generations,
             minutes=a.closed_loop_minutes,
@@ -311,6 +312,11 @@ def parser() -> argparse.ArgumentParser:
         "--gain-high",
         default="10,10,10",
         help="upper bounds Kp,Ki,Kd of the action head's gains (not --recipe paper)",
+    )
+    tr.add_argument(
+        "--head-skip",
+        action="store_true",
+        help="the output layer also sees the standardised inputs (a skip connection)",
     )
     tr.add_argument(
         "--workers",

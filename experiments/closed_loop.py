@@ -3,12 +3,13 @@
 After imitation of the GA labels, the network's output layer (``head.weight``, ``head.bias``: a few
 hundred numbers) is optimised by CMA-ES (``cma``) on the closed loop itself: a candidate's fitness is the
 mean over a minibatch of training conditions of ``log(J / J_label)``, the log-ratio of its eq.-21
-objective to the label's (the constant GA gains of that condition; clipped at ``log(1000)`` so that one
-diverging condition does not drown the rest). Every candidate of a generation sees the same minibatch
-(common random numbers), drawn afresh each generation from the training conditions. All rollouts go
-through the evaluation harness (one vector-env block per candidate). Every ``val_every`` generations the
-current mean is scored on fixed validation conditions (geometric mean of J / J_label); the best head on
-validation, the imitation head included, is kept. Test conditions are never seen.
+objective to the label's (the constant GA gains of that condition; clipped to ``±log(1000)`` so that one
+diverging condition, or one where J reaches 0, does not drown the rest). Every candidate of a generation
+sees the same minibatch (common random numbers), drawn afresh each generation from the training
+conditions. All rollouts go through the evaluation harness (one vector-env block per candidate). Every
+``val_every`` generations the current mean is scored on fixed validation conditions (geometric mean of
+J / J_label); the best head on validation, the imitation head included, is kept.
+Test conditions are never seen.
 
 The candidates of a generation are scored in ``workers`` processes; a candidate's fitness is the same
 number whichever process scores it (the harness's fixed block size), so the result does not depend on
@@ -112,7 +113,10 @@ def fitness_of(lr: np.ndarray, cvar: float) -> float:
 
 
 def log_ratios(j: np.ndarray, j_ref: np.ndarray, clip: float) -> np.ndarray:
-    return np.minimum(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), clip)
+    """``log(J / J_ref)`` clipped to ``[-clip, clip]``: one diverging condition cannot drown the rest, and
+    one condition where J reaches 0 (a tiny step met within a substep, J = 0 exactly) cannot either,
+    which unclipped it did: log(1e-300) on one of 108 validation conditions made a geometric mean 0.0008."""
+    return np.clip(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), -clip, clip)
 
 
 def with_head(weights: dict[str, np.ndarray], theta: np.ndarray) -> dict[str, np.ndarray]:

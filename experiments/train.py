@@ -71,6 +71,9 @@ class TrainConfig:
     #: are clipped onto it). The default is the env's (0, 10)^3; a box of gains that are each stable,
     #: such as Kd in [1e-3, 0.05] (docs/model.md, "A box of stable gains"), keeps a scheduler from diverging
     gain_bounds: GainBounds = field(default_factory=GainBounds)
+    #: the output layer also sees the standardised inputs (``ModelConfig.skip``): the closed-loop phase,
+    #: which tunes that layer alone, can then act on the raw error, integral and current directly
+    head_skip: bool = False
 
     def __post_init__(self) -> None:
         for name in ("epochs", "batch_size", "patience", "eval_every"):
@@ -82,6 +85,8 @@ class TrainConfig:
             raise ValueError(f"TrainConfig.recipe = {self.recipe!r}: must be one of {RECIPES}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"TrainConfig.val_fraction = {self.val_fraction!r}: must be in (0, 1)")
+        if not isinstance(self.head_skip, bool):
+            raise ValueError(f"TrainConfig.head_skip = {self.head_skip!r}: must be true or false")
         if not isinstance(self.gain_bounds, GainBounds):
             raise ValueError(f"TrainConfig.gain_bounds = {self.gain_bounds!r}: must be a GainBounds")
         if self.recipe == "paper" and self.gain_bounds != GainBounds():
@@ -382,7 +387,9 @@ def _train_locked(
             },
         }
     head = "softplus" if cfg.recipe == "paper" else "action"
-    mcfg = ModelConfig(kind=cfg.kind, n_features=raw.shape[-1], hidden=cfg.hidden, head=head)
+    mcfg = ModelConfig(
+        kind=cfg.kind, n_features=raw.shape[-1], hidden=cfg.hidden, head=head, skip=cfg.head_skip
+    )
     model = build_torch(mcfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     gen = torch.Generator().manual_seed(cfg.seed)

@@ -12,9 +12,10 @@ def weights_of(model) -> dict[str, np.ndarray]:
     return {k: v.detach().numpy().copy() for k, v in model.state_dict().items()}
 
 
-def test_numpy_lstm_matches_torch_step_by_step() -> None:
+@pytest.mark.parametrize("skip", [False, True])
+def test_numpy_lstm_matches_torch_step_by_step(skip: bool) -> None:
     torch.manual_seed(0)
-    cfg = ModelConfig("lstm", hidden=(16, 8))
+    cfg = ModelConfig("lstm", hidden=(16, 8), skip=skip)
     model = build_torch(cfg).eval()
     x = torch.randn(4, 30, 3)
     with torch.no_grad():
@@ -28,9 +29,10 @@ def test_numpy_lstm_matches_torch_step_by_step() -> None:
     np.testing.assert_allclose(net.step(x[:, 0, :].numpy()), ref[:, 0], rtol=1e-5, atol=1e-6)
 
 
-def test_numpy_mlp_matches_torch() -> None:
+@pytest.mark.parametrize("skip", [False, True])
+def test_numpy_mlp_matches_torch(skip: bool) -> None:
     torch.manual_seed(1)
-    cfg = ModelConfig("ann", hidden=(32, 16))
+    cfg = ModelConfig("ann", hidden=(32, 16), skip=skip)
     model = build_torch(cfg).eval()
     x = torch.randn(50, 3)
     with torch.no_grad():
@@ -46,3 +48,9 @@ def test_model_config_validation() -> None:
         ModelConfig("lstm", hidden=())
     with pytest.raises(ValueError, match="unknown"):
         ModelConfig.from_dict({"kind": "lstm", "n_features": 3, "hidden": [4], "n_out": 3, "x": 1})
+    with pytest.raises(ValueError, match="skip"):
+        ModelConfig("lstm", skip="yes")  # type: ignore[arg-type]
+    # the skip connection: the output layer sees the last hidden layer and the inputs
+    cfg = ModelConfig("lstm", n_features=6, hidden=(16, 8), skip=True)
+    assert build_torch(cfg).head.in_features == cfg.head_inputs == 14
+    assert ModelConfig.from_dict(cfg.to_dict()) == cfg

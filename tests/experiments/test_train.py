@@ -166,7 +166,7 @@ def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> N
     val = np.sort(tr[: max(1, round(0.1 * tr.size))])[:2]
     runs = evaluate([("a", ctrl)], ds.scenarios(val))
     j = np.array([r.objective for r in runs]) / ds.arrays["objective"][val]
-    got = float(np.exp(np.mean(np.minimum(np.log(j), cl.clip_log_ratio))))
+    got = float(np.exp(np.mean(np.clip(np.log(j), -cl.clip_log_ratio, cl.clip_log_ratio))))
     assert got == pytest.approx(summ["val_geomean_ratio_after"], rel=1e-9)
 
 
@@ -227,6 +227,25 @@ def test_gain_bounds_hold_every_gain_the_scheduler_applies(data: Path, tmp_path:
         TrainConfig(recipe="paper", gain_bounds=box)
 
 
+def test_a_skip_head_sees_the_inputs_and_trains_in_closed_loop(data: Path, tmp_path: Path) -> None:
+    from experiments.closed_loop import ClosedLoopConfig
+
+    cl = ClosedLoopConfig(generations=2, batch=4, popsize=4, val_every=1, n_val=2, profile_share=0.0)
+    cfg = TrainConfig(recipe="adaptive", head_skip=True, closed_loop=cl, **SMALL)
+    train(data, tmp_path / "s", cfg, progress=False)
+    ctrl = LSTMController.load(tmp_path / "s")
+    w, _ = ck.load(tmp_path / "s")
+    assert ctrl.model_config.skip and w["head.weight"].shape == (3, 4 + 6)
+    # the inputs reach the gains directly: zero the hidden part of the head and the gains still move
+    w["head.weight"][:, :4] = 0.0
+    c = LSTMController(w, ctrl.meta)
+    f = np.array([[10.0, 0.1, 5.0, 100.0, 90.0, 3.0], [-10.0, 0.5, -5.0, 50.0, 60.0, 10.0]])
+    g = c.gains(f)
+    assert not np.allclose(g[0], g[1])
+    with pytest.raises(ValueError, match="head_skip"):
+        TrainConfig(head_skip=1)  # type: ignore[arg-type]
+
+
 def test_train_refuses_to_overwrite_a_finished_checkpoint(data: Path, tmp_path: Path) -> None:
     from experiments.cli import main
 
@@ -282,3 +301,15 @@ def test_rollout_inputs_are_what_the_controller_saw() -> None:
     # the speed input is the encoder's reading, not the true speed
     true = evaluate([("x", ctrl)], scs, "realistic", trace_keys=("omega_rpm",))[0].trace["omega_rpm"]
     assert not np.array_equal(feats[0][:, 4], np.asarray(true) * np.pi / 30)
+
+
+def test_log_ratios_are_clipped_both_ways() -> None:
+    """A condition where J reaches 0 (a tiny step met within a substep) gave log(1e-300 / J_label), about
+    -690, and one such validation condition made a geometric mean of 108 ratios 0.0008: the kept head
+    was that exploit, not the best controller."""
+    import math
+
+    from experiments.closed_loop import log_ratios
+
+    lr = log_ratios(np.array([0.0, 2.0, 1e9]), np.array([6e-4, 1.0, 1.0]), math.log(1000.0))
+    np.testing.assert_allclose(lr, [-math.log(1000.0), math.log(2.0), math.log(1000.0)])
