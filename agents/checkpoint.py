@@ -106,7 +106,7 @@ def load(
     return weights, meta
 
 
-def _read(d: Path, fmt: int, note: str = "") -> tuple[dict[str, Any], bytes]:
+def _read(d: Path, fmt: str, note: str = "") -> tuple[dict[str, Any], bytes]:
     """The folder's metadata (a JSON object of format ``fmt``) and its weights file's bytes."""
     meta_path, w_path = d / META, d / WEIGHTS
     for p in (meta_path, w_path):

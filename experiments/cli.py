@@ -10,6 +10,7 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
+from typing import Any
 
 from agents.registry import SB3_NAMES
 
@@ -85,7 +86,7 @@ def cmd_train(a: argparse.Namespace) -> int:
         hidden = tuple(int(h) for h in a.hidden.split(","))
     except ValueError:
         raise ValueError(f"--hidden {a.hidden!r}: must be comma-separated integers, e.g. 128,64") from None
-    box = {}
+    box: dict[str, Any] = {}  # GainBounds checks that each has 3 numbers
     for flag, val in (("--gain-low", a.gain_low), ("--gain-high", a.gain_high)):
         try:
             box[flag] = tuple(float(x) for x in val.split(","))

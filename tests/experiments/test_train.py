@@ -313,3 +313,18 @@ def test_log_ratios_are_clipped_both_ways() -> None:
 
     lr = log_ratios(np.array([0.0, 2.0, 1e9]), np.array([6e-4, 1.0, 1.0]), math.log(1000.0))
     np.testing.assert_allclose(lr, [-math.log(1000.0), math.log(2.0), math.log(1000.0)])
+
+
+def test_gain_box_flags_bad_input_is_one_line_and_exit_2(data: Path, tmp_path: Path, capsys) -> None:
+    from experiments.cli import main
+
+    base = ["train", "--model", "ann", "--data", str(data), "--out", str(tmp_path / "x"), "--no-progress"]
+    for extra, msg in (
+        (["--recipe", "adaptive", "--gain-high", "10,10,a"], "--gain-high '10,10,a'"),
+        (["--recipe", "adaptive", "--gain-high", "10,10,-1"], "GainBounds.high[kd] = -1.0"),
+        (["--recipe", "paper", "--gain-high", "10,10,0.05"], "gain_bounds"),
+    ):
+        assert main([*base, *extra]) == 2
+        err = capsys.readouterr().err.strip()
+        assert msg in err and len(err.splitlines()) == 1, err
+    assert not (tmp_path / "x" / "model.safetensors").exists()
