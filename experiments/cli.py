@@ -317,7 +317,7 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--head-skip",
         action="store_true",
-        help="the output layer also sees the standardised inputs (a skip connection)",
+        help="the output layer also sees tanh of the standardised inputs (a skip connection)",
     )
     tr.add_argument(
         "--workers",

@@ -119,8 +119,13 @@ def log_ratios(j: np.ndarray, j_ref: np.ndarray, clip: float) -> np.ndarray:
     return np.clip(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), -clip, clip)
 
 
+def head_vector(weights: dict[str, np.ndarray]) -> np.ndarray:
+    """The output layer of ``weights`` as one flat float64 vector (``HEAD_KEYS`` order)."""
+    return np.concatenate([np.asarray(weights[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
+
+
 def with_head(weights: dict[str, np.ndarray], theta: np.ndarray) -> dict[str, np.ndarray]:
-    """``weights`` with the output layer replaced by the flat vector ``theta`` (``HEAD_KEYS`` order)."""
+    """Inverse of :func:`head_vector`: ``weights`` with the output layer replaced by ``theta``."""
     out = dict(weights)
     o = 0
     for k in HEAD_KEYS:
@@ -179,7 +184,17 @@ def finetune_head(
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: must be an int >= 1")
-    theta0 = np.concatenate([weights[k].ravel() for k in HEAD_KEYS]).astype(np.float64)
+    # the heads CMA-ES may start from, as flat vectors (checked before any rollout)
+    heads = {"imitation": head_vector(weights)}
+    for name, head in (starts or {}).items():
+        heads[name] = head_vector(head)
+        if heads[name].shape != heads["imitation"].shape:
+            raise ValueError(
+                f"start {name!r}: head of {heads[name].size} numbers, the model's has"
+                f" {heads['imitation'].size}"
+            )
+    if cfg.start != "best" and cfg.start not in heads:
+        raise ValueError(f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}")
 
     def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
         return head_objectives(make_controller, weights, [theta], scs, preset)[0]
@@ -203,23 +218,10 @@ def finetune_head(
     val_all = list(val_scs) + profiles[:n_prof_val]
     val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val]])
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
-    best_theta, best_val = theta0.copy(), val_score(theta0)
-    start_name, start_scores = "imitation", {"imitation": best_val}
-    heads = {"imitation": theta0.copy()}
-    for name, head in (starts or {}).items():
-        theta = np.concatenate([np.asarray(head[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
-        if theta.shape != theta0.shape:
-            raise ValueError(f"start {name!r}: head of {theta.size} numbers, the model's has {theta0.size}")
-        heads[name] = theta
-        start_scores[name] = v = val_score(theta)
-        if v < best_val:
-            best_theta, best_val, start_name = theta, v, name
-    if cfg.start != "best":
-        if cfg.start not in heads:
-            raise ValueError(
-                f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}"
-            )
-        start_name = cfg.start
+    start_scores = {name: val_score(theta) for name, theta in heads.items()}
+    best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
+    best_theta, best_val = heads[best_name].copy(), start_scores[best_name]
+    start_name = best_name if cfg.start == "best" else cfg.start
     theta0 = heads[start_name].copy()
     start_val = start_scores[start_name]
     es = cma.CMAEvolutionStrategy(

@@ -71,8 +71,8 @@ class TrainConfig:
     #: are clipped onto it). The default is the env's (0, 10)^3; a box of gains that are each stable,
     #: such as Kd in [1e-3, 0.05] (docs/model.md, "A box of stable gains"), keeps a scheduler from diverging
     gain_bounds: GainBounds = field(default_factory=GainBounds)
-    #: the output layer also sees the standardised inputs (``ModelConfig.skip``): the closed-loop phase,
-    #: which tunes that layer alone, can then act on the raw error, integral and current directly
+    #: the output layer also sees tanh of the standardised inputs (``ModelConfig.skip``): the closed-loop
+    #: phase, which tunes that layer alone, can then act on the error, integral and current directly
     head_skip: bool = False
 
     def __post_init__(self) -> None:
