@@ -44,7 +44,20 @@ def parallel(n_jobs: int, **kwargs: Any) -> Any:
 
     if n_jobs <= 1:
         return Parallel(n_jobs=1, backend="sequential", **kwargs)
+    quiet_resource_tracker()
     return Parallel(n_jobs=n_jobs, backend="loky", initializer=die_with_parent, **kwargs)
+
+
+# loky's resource tracker is a separate interpreter that writes to our stderr after we exit. When an
+# interrupt kills the workers mid-task it unlinks their semaphores (its job) and warns about each "leak",
+# which would print after the CLI's one-line message. It starts with our interpreter's -W flags.
+_TRACKER_QUIET = "ignore::UserWarning:joblib.externals.loky.backend.resource_tracker"
+
+
+def quiet_resource_tracker() -> None:
+    """Silence the cleanup warnings of loky's resource tracker (call before the first pool starts)."""
+    if _TRACKER_QUIET not in sys.warnoptions:
+        sys.warnoptions.append(_TRACKER_QUIET)
 
 
 @contextmanager

@@ -59,7 +59,7 @@ def test_a_killed_label_run_leaves_no_worker_alive(tmp_path: Path, sig: int) -> 
         assert proc.returncode == 143
         lines = err.strip().splitlines()
         assert lines[-1].startswith("dcmotor label: terminated; finished shards are kept in"), err
-        assert "Traceback" not in err
+        assert "Traceback" not in err and "resource_tracker" not in err, err
 
 
 def test_ctrl_c_prints_one_line_and_keeps_the_finished_shards(tmp_path: Path) -> None:
@@ -67,7 +67,7 @@ def test_ctrl_c_prints_one_line_and_keeps_the_finished_shards(tmp_path: Path) ->
     proc, _ = _start_label(out)
     os.kill(proc.pid, signal.SIGINT)
     _, err = proc.communicate(timeout=30)
-    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert proc.returncode == 130 and "Traceback" not in err and "resource_tracker" not in err, err
     assert err.strip().splitlines()[-1] == (
         f"dcmotor label: interrupted; finished shards are kept in {out}; rerun the same command to resume"
     )
@@ -109,3 +109,15 @@ def test_a_second_writer_is_refused_before_it_touches_the_folder(tmp_path: Path)
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_the_resource_tracker_cleans_up_without_printing_after_the_cli() -> None:
+    """loky's tracker outlives the parent and warned about every semaphore an interrupt left behind,
+    after the CLI's one-line message (seen in CI). `parallel` starts it with those warnings off."""
+    code = (
+        "from experiments.procs import parallel; parallel(2)\n"
+        "from joblib.externals.loky.backend import resource_tracker as rt\n"
+        "rt.ensure_running(); rt.register('/dcmotor-test-leak', 'semlock')\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0 and done.stderr == "", done.stderr
