@@ -100,6 +100,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             generations=a.closed_loop_generations,
             minutes=a.closed_loop_minutes,
             profile_share=a.closed_loop_profiles,
+            profile_change_rpm=a.closed_loop_profile_change,
             cvar=a.closed_loop_cvar,
             start=a.closed_loop_start,
         ),
@@ -291,6 +292,12 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=0.25,
         help="share of set-point/load profiles per minibatch",
+    )
+    tr.add_argument(
+        "--closed-loop-profile-change",
+        type=float,
+        default=0.0,
+        help="rpm by which a profile's set-point moves at each change (0: drawn over the whole range)",
     )
     tr.add_argument(
         "--closed-loop-start",

@@ -49,6 +49,10 @@ class ClosedLoopConfig:
     #: (``training_profiles``), so that the scheduler also learns set-point changes during operation
     profile_share: float = 0.25
     n_profiles: int = 400
+    #: 0: each profile's set-points drawn independently over the paper's range (mostly large jumps);
+    #: > 0: after the first, each set-point moves from the last by up to this many rpm (the moderate
+    #: changes of a drive in operation, with the integrator charged by the load)
+    profile_change_rpm: float = 0.0
     #: fitness = mean log-ratio + ``cvar`` x the mean of the worst 10 % (weights the failures)
     cvar: float = 0.0
     #: where CMA-ES starts: ``"best"`` (the start head that scores best on validation), ``"imitation"``,
@@ -74,6 +78,15 @@ class ClosedLoopConfig:
             raise ValueError(f"{o}.start = {self.start!r}: must be 'best', 'imitation' or a start's name")
         if isinstance(self.n_profiles, bool) or not isinstance(self.n_profiles, int) or self.n_profiles < 0:
             raise ValueError(f"{o}.n_profiles = {self.n_profiles!r}: must be an int >= 0")
+        if not (
+            isinstance(self.profile_change_rpm, (int, float))
+            and not isinstance(self.profile_change_rpm, bool)
+            and 0.0 <= self.profile_change_rpm <= SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]
+        ):
+            raise ValueError(
+                f"{o}.profile_change_rpm = {self.profile_change_rpm!r}: must be a number in"
+                f" [0, {SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]:g}]"
+            )
         for name in ("minutes", "sigma", "clip_log_ratio"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
@@ -83,20 +96,32 @@ class ClosedLoopConfig:
         return asdict(self)
 
 
-def training_profiles(n: int, seed: int, segments: int = 3, segment_s: float = 0.5) -> list[Scenario]:
+def training_profiles(
+    n: int, seed: int, segments: int = 3, segment_s: float = 0.5, change_rpm: float = 0.0
+) -> list[Scenario]:
     """``n`` random profiles over the paper's ranges: omega0, then ``segments`` set-points held
-    ``segment_s`` each, the load redrawn at every change (as in Trial 3)."""
+    ``segment_s`` each, the load redrawn at every change (as in Trial 3). ``change_rpm = 0``: every
+    set-point drawn over the whole range; ``> 0``: the first so, each next one the last plus a uniform
+    change in ``±change_rpm``, reflected back into the range."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    lo, hi = SETPOINT_RANGE_RPM
     out = []
     for _ in range(n):
         w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
-        sp = rng.uniform(*SETPOINT_RANGE_RPM, segments)
+        if change_rpm > 0:
+            sp = [float(rng.uniform(lo, hi))]
+            for d in rng.uniform(-change_rpm, change_rpm, segments - 1):
+                v = sp[-1] + float(d)
+                v = 2 * lo - v if v < lo else 2 * hi - v if v > hi else v
+                sp.append(min(max(v, lo), hi))
+        else:
+            sp = [float(v) for v in rng.uniform(lo, hi, segments)]
         tl = rng.uniform(*LOAD_RANGE_NM, segments)
         t = [round(k * segment_s, 6) for k in range(segments)]
         out.append(
             Scenario(
                 w0,
-                [[tk, float(v)] for tk, v in zip(t, sp, strict=True)],
+                [[tk, v] for tk, v in zip(t, sp, strict=True)],
                 [[tk, float(v)] for tk, v in zip(t, tl, strict=True)],
                 segments * segment_s,
             )
@@ -212,7 +237,7 @@ def finetune_head(
         # space a per-scenario constant, so it moves no optimum; it only scales the reported ratio)
         from agents.fixed import FixedController
 
-        profiles = training_profiles(cfg.n_profiles, seed)
+        profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
         prof_ref = np.array([r.objective for r in evaluate([("fixed", FixedController())], profiles, preset)])
         n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
     val_all = list(val_scs) + profiles[:n_prof_val]

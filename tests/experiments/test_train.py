@@ -182,6 +182,20 @@ def test_closed_loop_trains_on_profiles_too(data: Path, tmp_path: Path) -> None:
     assert p == training_profiles(3, 0) and p != training_profiles(3, 1)
 
 
+def test_operating_profiles_move_the_set_point_by_at_most_the_change() -> None:
+    from experiments.closed_loop import ClosedLoopConfig, training_profiles
+
+    for p in training_profiles(200, 4, segments=5, change_rpm=600.0):
+        sp = np.array([v for _, v in p.setpoint_profile])
+        assert np.all((sp >= 0.0) & (sp <= 3000.0))
+        # a reflection at the range's edge only shortens a move
+        assert np.all(np.abs(np.diff(sp)) <= 600.0 + 1e-9)
+    moves = np.concatenate([np.diff([v for _, v in p.setpoint_profile]) for p in training_profiles(200, 4)])
+    assert np.abs(moves).max() > 2000.0  # the default draws each set-point over the whole range
+    with pytest.raises(ValueError, match=r"profile_change_rpm = -1.0: must be a number in \[0, 3000\]"):
+        ClosedLoopConfig(profile_change_rpm=-1.0)
+
+
 def test_closed_loop_weights_do_not_depend_on_the_workers(data: Path, tmp_path: Path) -> None:
     from experiments.closed_loop import ClosedLoopConfig
 
