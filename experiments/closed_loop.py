@@ -66,27 +66,15 @@ class ClosedLoopConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
-        for name in ("profile_share", "cvar"):
+        width = SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]
+        for name, hi in (("profile_share", 1.0), ("cvar", 10.0), ("profile_change_rpm", width)):
             val = getattr(self, name)
-            if not (
-                isinstance(val, (int, float)) and 0.0 <= val <= (1.0 if name == "profile_share" else 10.0)
-            ):
-                raise ValueError(
-                    f"{o}.{name} = {val!r}: must be in [0, {1 if name == 'profile_share' else 10}]"
-                )
+            if isinstance(val, bool) or not (isinstance(val, (int, float)) and 0.0 <= val <= hi):
+                raise ValueError(f"{o}.{name} = {val!r}: must be a number in [0, {hi:g}]")
         if not isinstance(self.start, str) or not self.start:
             raise ValueError(f"{o}.start = {self.start!r}: must be 'best', 'imitation' or a start's name")
         if isinstance(self.n_profiles, bool) or not isinstance(self.n_profiles, int) or self.n_profiles < 0:
             raise ValueError(f"{o}.n_profiles = {self.n_profiles!r}: must be an int >= 0")
-        if not (
-            isinstance(self.profile_change_rpm, (int, float))
-            and not isinstance(self.profile_change_rpm, bool)
-            and 0.0 <= self.profile_change_rpm <= SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]
-        ):
-            raise ValueError(
-                f"{o}.profile_change_rpm = {self.profile_change_rpm!r}: must be a number in"
-                f" [0, {SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]:g}]"
-            )
         for name in ("minutes", "sigma", "clip_log_ratio"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
