@@ -147,7 +147,8 @@ class LearnedGainController:
         if preset is not None:
             expect["preset"] = preset
         weights, meta = ck.load(d, expect=expect)
-        stale = plant_mismatch(meta.get("plant"), preset) if preset is not None else None
+        # checked against the preset the checkpoint records, whether or not the caller named one
+        stale = plant_mismatch(meta.get("plant"), str(meta.get("preset", "paper")))
         if stale:
             raise ck.CheckpointError(f"{d}: {stale}")
         return cls(weights, meta, d)

@@ -24,7 +24,7 @@ import numpy as np
 
 from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import plant_mismatch
+from dcmotor_env.params import PRESETS, plant_mismatch
 
 ALGOS = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 #: the policy each algorithm trains here (RecurrentPPO: an LSTM policy, from sb3-contrib)
@@ -166,6 +166,11 @@ class SB3Controller:
                 raise SB3LoadError(f"{meta_p}: {key} = {meta.get(key)!r}: must be a JSON {typ.__name__}")
         if meta["algo"] not in ALGOS:
             raise SB3LoadError(f"{meta_p}: algo = {meta['algo']!r}: must be one of {ALGOS}")
+        recorded = meta["env_kwargs"].get("preset", "paper")
+        if recorded not in PRESETS:
+            raise SB3LoadError(
+                f"{meta_p}: env_kwargs preset = {recorded!r}: must be one of {sorted(PRESETS)}"
+            )
         digest = sha256_file(p)
         if meta.get("sha256") != digest:
             raise SB3LoadError(
@@ -178,11 +183,10 @@ class SB3Controller:
                 f"{p}: {meta_p.name} records algorithm {meta.get('algo')!r}, but it was loaded as {algo!r};"
                 f" use {meta.get('algo')}={path if path is not None else p}"
             )
-        if preset is not None and meta.get("env_kwargs", {}).get("preset") != preset:
-            raise SB3LoadError(
-                f"{p}: trained for preset {meta.get('env_kwargs', {}).get('preset')!r}, not {preset!r}"
-            )
-        stale = plant_mismatch(meta.get("plant"), preset) if preset is not None else None
+        if preset is not None and recorded != preset:
+            raise SB3LoadError(f"{p}: trained for preset {recorded!r}, not {preset!r}")
+        # checked against the preset the model records, whether or not the caller named one (as every loader)
+        stale = plant_mismatch(meta.get("plant"), recorded)
         if stale:
             raise SB3LoadError(f"{p}: {stale}")
         policy, action_map = _policy_from_zip(p, meta)

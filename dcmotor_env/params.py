@@ -173,18 +173,6 @@ class PlantConfig:
         return math.inf if self.current_limit_a is None else self.current_limit_a
 
     @property
-    def drive_features(self) -> bool:
-        """Whether any feature beyond the paper's law, a voltage clip and a filter is on (the kernel runs
-        a variant with them only then, so the paper's loop stays as fast as it was)."""
-        return (
-            self.speed_noise_std_rpm > 0.0
-            or self.current_limit_a is not None
-            or self.derivative_on != "error"
-            or self.bumpless_start
-            or self.encoder_counts_per_rev > 0
-        )
-
-    @property
     def derivative_alpha(self) -> float:
         """Weight of the previous filtered derivative (0 = unfiltered)."""
         tau = self.derivative_filter_tau_s

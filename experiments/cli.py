@@ -263,6 +263,8 @@ def parser() -> argparse.ArgumentParser:
     lb.add_argument("--shard-size", type=int, default=25, help="conditions per shard file")
     _progress(lb)
 
+    from experiments.train import CONSTANT_STARTS
+
     tr = add("train", "train the LSTM (or ANN) gain predictor on a label dataset", cmd_train)
     tr.add_argument("--model", required=True, choices=["lstm", "ann"], help="network kind")
     tr.add_argument("--data", required=True, help="a `dcmotor label` folder")
@@ -302,7 +304,7 @@ def parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--closed-loop-start",
         default="best",
-        choices=["best", "imitation", "fixed", "median-label"],
+        choices=["best", "imitation", *CONSTANT_STARTS],
         help="where CMA-ES starts (best: the start head that scores best on validation)",
     )
     tr.add_argument(

@@ -37,6 +37,9 @@ from experiments.label import settings_diff
 RECIPES = ("paper", "extended", "adaptive")
 #: hidden sizes of the shipped adaptive LSTM (small: the closed-loop phase runs thousands of rollouts)
 ADAPTIVE_HIDDEN = (64, 32)
+#: the constant-gain heads the closed-loop phase may start from (``ClosedLoopConfig.start``), besides
+#: ``"best"`` and ``"imitation"``: the documented fixed PID and the labels' median
+CONSTANT_STARTS = ("fixed", "median-label")
 
 
 @dataclass(frozen=True)
@@ -278,8 +281,8 @@ def _closed_loop_phase(
     ctrl = _controller(cfg.kind, weights, meta)
     median = ctrl.target_map.to_gains(np.median(ctrl.target_map.to_action(ds.gains[fit_idx]), axis=0))
     starts = {
-        "fixed": constant_head(ctrl, weights, NOMINAL_GAINS),
-        "median-label": constant_head(ctrl, weights, median),
+        name: constant_head(ctrl, weights, gains)
+        for name, gains in zip(CONSTANT_STARTS, (NOMINAL_GAINS, median), strict=True)
     }
     best, summary = finetune_head(
         lambda w: _controller(cfg.kind, w, meta),

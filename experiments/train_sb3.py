@@ -22,6 +22,7 @@ import math
 import shutil
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -331,7 +332,7 @@ def _train_sb3_locked(
     atomic_write_text(out / "model.json", json.dumps(meta, indent=1) + "\n")
     venv.close()  # flushes and closes the Monitor files
     eval_env.close()
-    write_training_curve(out)
+    write_training_curve(out, meta, held)
     return meta
 
 
@@ -343,21 +344,17 @@ def _curve_points(meta: dict[str, Any]) -> list[tuple[float, float]]:
     return pts
 
 
-def write_training_curve(folder: str | Path) -> Path:
-    """OUT/training_curve.png from OUT/model.json: the evaluation objective against steps, the selected
-    model, and the documented fixed PID's median on the same evaluation conditions."""
+def write_training_curve(folder: str | Path, meta: dict[str, Any], held: Sequence[Scenario]) -> Path:
+    """OUT/training_curve.png from a run's ``model.json`` contents ``meta``: the evaluation objective
+    against steps, the selected model, and the documented fixed PID's median on the same evaluation
+    conditions ``held``."""
     from agents.fixed import FixedController
     from experiments.figures import training_curve_figure
     from experiments.harness import evaluate
 
-    d = Path(folder)
-    meta = json.loads((d / "model.json").read_text())
-    n_eval, seed = (
-        int(x) for x in meta["eval"]["scenarios"].removeprefix("Scenario.heldout(").rstrip(")").split(",")
-    )
-    held = Scenario.heldout(n_eval, seed)
-    fixed = _median_objective(evaluate([("fixed", FixedController())], held, meta["env_kwargs"]["preset"]))
-    path = d / "training_curve.png"
+    fixed_pid = FixedController()
+    fixed = _median_objective(evaluate([("fixed", fixed_pid)], held, meta["env_kwargs"]["preset"]))
+    path = Path(folder) / "training_curve.png"
     training_curve_figure(
         path,
         _curve_points(meta),
@@ -365,6 +362,6 @@ def write_training_curve(folder: str | Path) -> Path:
         f" evaluation: {meta['eval']['scenarios']}\n"
         + ", ".join(f"{k}={v}" for k, v in meta["env_kwargs"].items()),
         selected=meta["eval"]["selected_at_timesteps"],
-        references={"fixed PID (2.05, 10, 0.009)": fixed},
+        references={f"fixed PID ({', '.join(f'{g:g}' for g in fixed_pid.gains)})": fixed},
     )
     return path

@@ -72,3 +72,29 @@ def test_loaders_pick_the_presets_own_artifact_without_a_path() -> None:
         == SHIPPED_ROOT / "realistic" / "ppo" / "model.zip"
     )
     assert GainTableController.load(preset="realistic").table.preset == "realistic"
+
+
+@pytest.mark.parametrize("kind", ["lstm", "ppo", "gain-table"])
+def test_every_loader_refuses_a_stale_artifact_even_when_no_preset_is_named(kind, monkeypatch) -> None:
+    # the LSTM and SB3 loaders checked the recorded plant only when the caller named a preset; the
+    # gain table always did. Now all three check it against the preset the artifact records.
+    import dcmotor_env.params as params
+    from agents.gain_table import GainTableError, load_table
+    from agents.lstm import LSTMController
+    from agents.registry import SHIPPED_ROOT
+    from agents.sb3 import SB3Controller
+
+    real = params.get_preset
+    monkeypatch.setattr(
+        params,
+        "get_preset",
+        lambda name: real(name).replace(current_limit_a=50.0) if name == "realistic" else real(name),
+    )
+    path = SHIPPED_ROOT / "realistic" / kind
+    load = {"lstm": LSTMController.load, "ppo": SB3Controller.load, "gain-table": load_table}[kind]
+    with pytest.raises(
+        (GainTableError, ValueError, RuntimeError), match=r"earlier definition of preset 'realistic'"
+    ):
+        load(path)
+    monkeypatch.setattr(params, "get_preset", real)
+    load(path)  # the current definition loads

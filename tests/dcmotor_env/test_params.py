@@ -63,8 +63,13 @@ def test_plant_validation() -> None:
 
 def test_paper_preset_has_every_drive_feature_off_and_realistic_has_them_on() -> None:
     p, r = PRESETS["paper"], PRESETS["realistic"]
-    assert not p.drive_features and p.ess_window_s == 0.0 and p.voltage_limit_v is None
-    assert r.drive_features
+    assert (p.voltage_limit_v, p.current_limit_a, p.derivative_on, p.bumpless_start) == (
+        None,
+        None,
+        "error",
+        False,
+    )
+    assert p.encoder_counts_per_rev == 0 and p.speed_noise_std_rpm == 0.0 and p.ess_window_s == 0.0
     assert (r.voltage_limit_v, r.current_limit_a, r.derivative_on, r.bumpless_start) == (
         24.0,
         80.0,
