@@ -25,6 +25,7 @@ the global states in case a pygad version does not).
 
 from __future__ import annotations
 
+import math
 import random
 import threading
 from collections.abc import Iterator, Sequence
@@ -66,6 +67,9 @@ class GAConfig:
     polish_separation: float = 0.25
     #: independent GA + polish runs per condition (each from its own seed); the best result is kept
     restarts: int = 1
+    #: gain sets (Kp, Ki, Kd) placed in every initial population in place of its last Sobol points: a
+    #: library of the basins where eq. 21's optima lie, so a short GA does not miss one it never sampled
+    seed_points: tuple[tuple[float, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         o = "GAConfig"
@@ -94,13 +98,28 @@ class GAConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
+        try:
+            pts = tuple(tuple(float(g) for g in q) for q in self.seed_points)
+        except (TypeError, ValueError):
+            pts = ((),)
+        if any(len(q) != 3 or not all(math.isfinite(g) and g >= 0.0 for g in q) for q in pts):
+            raise ValueError(
+                f"{o}.seed_points = {self.seed_points!r}: must be gain sets of 3 finite numbers >= 0"
+            )
+        if len(pts) >= self.population:
+            raise ValueError(
+                f"{o}.seed_points: {len(pts)} gain sets: must be fewer than population ({self.population})"
+            )
+        object.__setattr__(self, "seed_points", pts)
         for name in ("polish_step", "polish_separation"):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0.0 < val <= 1.0:
                 raise ValueError(f"{o}.{name} = {val!r}: must be in (0, 1]")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d["seed_points"] = [list(q) for q in self.seed_points]  # as JSON reads it back
+        return d
 
     def step_at(self, generation: int) -> float:
         """Mutation step for ``generation`` (0-based): geometric from mutation_step to mutation_step_final."""
@@ -168,10 +187,32 @@ class Fitness:
         return mb.objective(self.weights)
 
 
-#: The labeller (``dcmotor label``, ``ga-oracle``, ``gain-table``): a short vectorised GA from a Sobol start,
-#: Nelder-Mead from its 6 best distinct points, a compass search with bound moves, twice from independent
-#: seeds. ``python -m experiments.label_quality`` measures it against differential evolution.
-LABELLER = GAConfig(population=32, generations=3, engine="vectorized", polish=6, polish_step=0.05, restarts=2)
+#: The paper preset's basins of eq. 21 (Kp, Ki, Kd): the 6 k-means centres, in action coordinates, of the
+#: optima differential evolution found on 100 conditions of a ``--seed 780`` dataset, a calibration set no
+#: benchmark or dataset of the repo uses. Made by
+#: ``python -m experiments.label_quality --n 100 --seed 780 --library 6``.
+LABELLER_LIBRARY: tuple[tuple[float, float, float], ...] = (
+    (4.206, 10.0, 0.00578),
+    (1.598, 10.0, 0.003068),
+    (10.0, 0.0, 0.008296),
+    (0.1148, 10.0, 0.0003312),
+    (10.0, 9.862, 0.008202),
+    (3.456, 10.0, 0.05243),
+)
+
+#: The labeller (``dcmotor label``, ``ga-oracle``, ``gain-table``): a short vectorised GA from a Sobol start
+#: that includes the library, Nelder-Mead from its 6 best distinct points, a compass search with bound
+#: moves, twice from independent seeds. ``python -m experiments.label_quality`` measures it against
+#: differential evolution.
+LABELLER = GAConfig(
+    population=32,
+    generations=3,
+    engine="vectorized",
+    polish=6,
+    polish_step=0.05,
+    restarts=2,
+    seed_points=LABELLER_LIBRARY,
+)
 
 
 def distinct_best(u: np.ndarray, j: np.ndarray, k: int, separation: float) -> list[int]:
@@ -313,6 +354,17 @@ def initial_population(rng: np.random.Generator, p: int) -> np.ndarray:
         return qmc.Sobol(3, scramble=True, seed=own).random(p) * 2.0 - 1.0
 
 
+def with_seed_points(pop: np.ndarray, cfg: GAConfig, action_map: ActionMap) -> np.ndarray:
+    """``pop`` with its last points replaced by ``cfg.seed_points`` (in ``action_map``'s coordinates,
+    clipped into the box). The Sobol draws come first, so the rest of the run's random stream is the
+    same with or without a library."""
+    k = len(cfg.seed_points)
+    if k:
+        pop = pop.copy()
+        pop[-k:] = np.clip(action_map.to_action(np.array(cfg.seed_points, dtype=np.float64)), -1.0, 1.0)
+    return pop
+
+
 def _seed_sequence(seed: int | np.random.SeedSequence | None) -> np.random.SeedSequence:
     return seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(seed)
 
@@ -357,7 +409,7 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
 
     p = cfg.population
     history: list[float] = []
-    init = initial_population(np.random.default_rng(ss.spawn(1)[0]), p)
+    init = with_seed_points(initial_population(np.random.default_rng(ss.spawn(1)[0]), p), cfg, fit.action_map)
     seen_u: list[np.ndarray] = []
     seen_j: list[np.ndarray] = []
 
@@ -396,7 +448,9 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
 def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.SeedSequence]) -> list[GAResult]:
     c, p = len(seeds), cfg.population
     rngs = [np.random.default_rng(s) for s in seeds]
-    pop = np.stack([initial_population(r, p) for r in rngs])  # (C, P, 3)
+    pop = np.stack(
+        [with_seed_points(initial_population(r, p), cfg, fit.action_map) for r in rngs]
+    )  # (C, P, 3)
     j = fit(pop.reshape(-1, 3)).reshape(c, p)
     hist = [j.min(axis=1)]
     seen_u, seen_j = [pop], [j]

@@ -62,6 +62,7 @@ def cmd_label(a: argparse.Namespace) -> int:
         engine=a.engine,
         polish=a.polish,
         restarts=a.restarts,
+        seed_points=() if a.no_library else LABELLER.seed_points,
     )
     cfg = label.LabelConfig(n=a.n, seed=a.seed, preset=a.preset, shard_size=a.shard_size, ga=ga)
     path = label.run(
@@ -254,6 +255,11 @@ def parser() -> argparse.ArgumentParser:
         "--polish", type=int, default=LABELLER.polish, help="Nelder-Mead starts after the GA (0: none)"
     )
     lb.add_argument("--restarts", type=int, default=LABELLER.restarts, help="independent GA + polish runs")
+    lb.add_argument(
+        "--no-library",
+        action="store_true",
+        help="start the GA from Sobol points only, without the library of eq. 21's basins (agents.ga)",
+    )
     lb.add_argument(
         "--audit",
         type=int,

@@ -17,12 +17,13 @@ import argparse
 import json
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from agents.ga import Fitness, GAConfig, tune_many
+from agents.ga import LABELLER, Fitness, GAConfig, tune_many
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PlantConfig, get_preset
@@ -75,6 +76,38 @@ def _reference_many(
     return list(par(delayed(reference_optimum)(s, plant, i) for i, s in enumerate(scs)))
 
 
+def reference(
+    n: int, seed: int, preset: str = "paper", *, workers: int = 2, cache: str | Path | None = None
+) -> tuple[list[Scenario], np.ndarray, np.ndarray]:
+    """Conditions 0..n-1 of a ``--seed SEED`` dataset, and J_best with its gains (cached in ``cache``)."""
+    scs = [condition(seed, i, LabelConfig(n=n, seed=seed, preset=preset).duration_s)[0] for i in range(n)]
+    cache_file = Path(cache) / f"reference-{preset}-{seed}-{n}.json" if cache is not None else None
+    if cache_file is not None and cache_file.exists():
+        d = json.loads(cache_file.read_text())
+        return scs, np.array(d["objective"]), np.array(d["gains"])
+    t1 = time.perf_counter()
+    ref = _reference_many(scs, get_preset(preset), workers)
+    print(f"reference (differential evolution + Nelder-Mead): {time.perf_counter() - t1:.0f} s")
+    j_best, gains = np.array([r[0] for r in ref]), np.array([r[1] for r in ref])
+    if cache_file is not None:
+        atomic_write_text(
+            cache_file, json.dumps({"objective": j_best.tolist(), "gains": gains.tolist()}) + "\n"
+        )
+    return scs, j_best, gains
+
+
+def library(gains: np.ndarray, k: int) -> tuple[tuple[float, float, float], ...]:
+    """``k`` gain sets that stand for the basins of the optima ``gains`` (N, 3): the k-means centres of
+    the optima in the env's action coordinates (k-means++ start, fixed seed), as gains rounded to 4
+    significant digits. ``agents.ga.LABELLER_LIBRARY`` is this of a calibration set's J_best gains."""
+    from scipy.cluster.vq import kmeans2
+
+    amap = ActionMap()
+    centres, _ = kmeans2(amap.to_action(np.asarray(gains, dtype=np.float64)), k, seed=1, minit="++")
+    out = amap.to_gains(np.clip(centres, -1.0, 1.0))
+    return tuple(tuple(float(f"{g:.4g}") for g in row) for row in out)
+
+
 def ratio_figures(j_label: np.ndarray, j_best: np.ndarray, up: np.ndarray) -> dict[str, Any]:
     r = j_label / j_best
     out: dict[str, Any] = {}
@@ -103,24 +136,11 @@ def run(
     cfg = LabelConfig(n=n, seed=seed, preset=preset) if ga is None else LabelConfig(n, seed, preset, ga=ga)
     plant = get_preset(preset)
     conds = [condition(seed, i, cfg.duration_s) for i in range(n)]
-    scs = [c[0] for c in conds]
     t0 = time.perf_counter()
-    res = tune_many(scs, [c[1] for c in conds], plant, weights=cfg.weights, config=cfg.ga)
+    res = tune_many([c[0] for c in conds], [c[1] for c in conds], plant, weights=cfg.weights, config=cfg.ga)
     t_label = time.perf_counter() - t0
     j_label = np.array([r.objective for r in res])
-    cache_file = Path(cache) / f"reference-{preset}-{seed}-{n}.json" if cache is not None else None
-    if cache_file is not None and cache_file.exists():
-        j_best = np.array(json.loads(cache_file.read_text())["objective"])
-    else:
-        t1 = time.perf_counter()
-        ref = _reference_many(scs, plant, workers)
-        j_best = np.array([r[0] for r in ref])
-        print(f"reference (differential evolution + Nelder-Mead): {time.perf_counter() - t1:.0f} s")
-        if cache_file is not None:
-            atomic_write_text(
-                cache_file,
-                json.dumps({"objective": j_best.tolist(), "gains": [r[1].tolist() for r in ref]}) + "\n",
-            )
+    scs, j_best, _ = reference(n, seed, preset, workers=workers, cache=cache)
     up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
     fig = ratio_figures(j_label, j_best, up)
     fig["label_seconds_per_condition"] = t_label / n
@@ -137,8 +157,24 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--engine", default=None, choices=["pygad", "vectorized"])
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default="runs/label-quality")
+    ap.add_argument(
+        "--library",
+        type=int,
+        default=0,
+        metavar="K",
+        help="print the K-point library of the reference optima of these conditions (and measure nothing)",
+    )
+    ap.add_argument("--no-library", action="store_true", help="measure the labeller without its library")
     args = ap.parse_args(argv)
+    if args.library:
+        _, _, gains = reference(args.n, args.seed, args.preset, workers=args.workers, cache=args.cache)
+        lib = library(gains, args.library)
+        print(f"library of {args.n} reference optima (--seed {args.seed}, {args.preset}):")
+        print("(" + "".join(f"\n    {q}," for q in lib) + "\n)")
+        return {"library": [list(q) for q in lib]}
     ga = GAConfig(engine=args.engine) if args.engine else None
+    if args.no_library:
+        ga = replace(ga or LABELLER, seed_points=())
     fig = run(args.n, args.seed, args.preset, ga, workers=args.workers, cache=args.cache)
     for k in ("all", "up", "down"):
         if k in fig:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -67,6 +68,57 @@ def test_labeller_config_validation() -> None:
     ):
         with pytest.raises(ValueError, match=needle):
             GAConfig(**kwargs)
+
+
+def test_library_points_start_every_population_so_the_result_is_never_worse_than_them() -> None:
+    # condition 59 of a --seed 777 dataset: the labeller without the library ended in the slow basin
+    # (0.14, 10, 0.00056), J = 0.026, while differential evolution's optimum (1.514, 10, 0.00267) has
+    # J = 0.0093; each engine evaluates the library's points, so it can do no worse than the best of them
+    from experiments.label import condition
+
+    sc, ss = condition(777, 59)
+    point = (1.514, 10.0, 0.00267)
+    j_point = simulate(sc, point, record="none").objective
+    plain = replace(LABELLER, seed_points=())
+    for cfg in (plain, GAConfig(population=16, generations=2, engine="pygad")):
+        assert tune(sc, config=cfg, seed=ss).objective > 2 * j_point  # the miss this fixes
+        assert tune(sc, config=replace(cfg, seed_points=(point,)), seed=ss).objective <= j_point
+    assert tune(sc, config=LABELLER, seed=ss).objective <= 1.01 * j_point  # the shipped library
+
+
+def test_seed_points_are_validated_and_survive_a_manifest_round_trip() -> None:
+    from experiments.label import LabelConfig
+
+    for pts, needle in (
+        (((1.0, 2.0),), "seed_points = .*3 finite numbers >= 0"),
+        (((1.0, -2.0, 0.1),), "seed_points = .*3 finite numbers >= 0"),
+        (((1.0, float("nan"), 0.1),), "seed_points = .*3 finite numbers >= 0"),
+        ("abc", "seed_points = 'abc'"),
+        (((1.0, 1.0, 0.01),) * 4, r"seed_points: 4 gain sets: must be fewer than population \(4\)"),
+    ):
+        with pytest.raises(ValueError, match=needle):
+            GAConfig(population=4, seed_points=pts)  # type: ignore[arg-type]
+    cfg = LabelConfig(n=3, seed=1)
+    back = LabelConfig.from_settings(json.loads(json.dumps(cfg.settings())))
+    assert (
+        back == cfg
+        and back.config_hash() == cfg.config_hash()
+        and back.ga.seed_points == LABELLER.seed_points
+    )
+
+
+def test_library_is_the_k_means_centres_of_the_optima_in_action_coordinates() -> None:
+    from experiments.label_quality import library
+
+    amap = ActionMap()
+    centres = np.array([[0.5, 1.0, -0.7], [-0.2, 1.0, -0.9], [0.8, 0.3, -0.1]])
+    rng = np.random.default_rng(0)
+    u = np.repeat(centres, 30, axis=0) + rng.normal(0, 0.01, (90, 3))
+    lib = np.array(library(amap.to_gains(np.clip(u, -1, 1)), 3))
+    got = amap.to_action(lib)
+    for c in centres:  # each true centre has a library point within the noise (order is k-means')
+        assert np.min(np.max(np.abs(got - c), axis=1)) < 0.01
+    assert all(f"{g:.4g}" == repr(g) or float(f"{g:.4g}") == g for g in lib.ravel())
 
 
 def small_table() -> GainTable:
