@@ -105,7 +105,8 @@ def library(gains: np.ndarray, k: int) -> tuple[tuple[float, float, float], ...]
     amap = ActionMap()
     centres, _ = kmeans2(amap.to_action(np.asarray(gains, dtype=np.float64)), k, seed=1, minit="++")
     out = amap.to_gains(np.clip(centres, -1.0, 1.0))
-    return tuple(tuple(float(f"{g:.4g}") for g in row) for row in out)
+    r = [[float(f"{g:.4g}") for g in row] for row in out]
+    return tuple((a, b, c) for a, b, c in r)
 
 
 def ratio_figures(j_label: np.ndarray, j_best: np.ndarray, up: np.ndarray) -> dict[str, Any]:
