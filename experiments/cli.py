@@ -189,7 +189,7 @@ def cmd_robustness(a: argparse.Namespace) -> int:
 def cmd_gain_table(a: argparse.Namespace) -> int:
     from experiments.gain_table import run
 
-    print(f"wrote {run(a.out, a.preset, a.seed)}")
+    print(f"wrote {run(a.out, a.preset, a.seed, library=not a.no_library)}")
     return 0
 
 
@@ -419,6 +419,9 @@ def parser() -> argparse.ArgumentParser:
     gt.add_argument("--out", required=True, help="folder for table.json")
     gt.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
     gt.add_argument("--seed", type=int, default=0, help="labeller seed")
+    gt.add_argument(
+        "--no-library", action="store_true", help="the labeller without its library of eq. 21's basins"
+    )
 
     pf = add("perf", "simulator speed and memory benchmark", cmd_perf)
     pf.add_argument("--quick", action="store_true", help="fewer repetitions")

@@ -75,13 +75,25 @@ def build(
 
 
 def run(
-    out: str | Path, preset: str = "paper", seed: int = 0, *, grid: tuple[int, int, int] | None = None
+    out: str | Path,
+    preset: str = "paper",
+    seed: int = 0,
+    *,
+    grid: tuple[int, int, int] | None = None,
+    library: bool = True,
 ) -> Path:
-    """Build and write the table; ``grid`` (points per axis, over the default ranges) shrinks it (tests)."""
+    """Build and write the table; ``grid`` (points per axis, over the default ranges) shrinks it (tests);
+    ``library=False``: the labeller without its library of basins (``dcmotor gain-table --no-library``)."""
+    from dataclasses import replace
+
     from experiments.procs import output_folder
 
     out = output_folder(out)
-    cmd = f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"
+    cmd = f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}" + (
+        "" if library else " --no-library"
+    )
+    base = LabelConfig(n=1, seed=seed).ga
+    ga = base if library else replace(base, seed_points=())
     axes: dict[str, Any] = {}
     if grid is not None:
         axes = {
@@ -89,7 +101,7 @@ def run(
             "setpoint_rpm": tuple(np.linspace(SETPOINT_RPM[0], SETPOINT_RPM[-1], grid[1]).tolist()),
             "load_torque_nm": tuple(np.linspace(LOAD_NM[0], LOAD_NM[-1], grid[2]).tolist()),
         }
-    table = build(preset, seed=seed, command=cmd, **axes)
+    table = build(preset, seed=seed, command=cmd, ga=ga, **axes)
     path = out / "table.json"
     atomic_write_text(path, json.dumps(table.to_dict(), indent=1, allow_nan=False) + "\n")
     return path

@@ -72,11 +72,12 @@ CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
 #: (``gain_bounds`` = (low, high); otherwise the env's); their commands are in agents/checkpoints/README.md
 SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
-        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35},
+        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35, "cvar": 1.0},
         "ann": {
             "generations": 1200,
             "minutes": 60.0,
             "profile_share": 0.25,
+            "cvar": 1.0,
             "gain_bounds": ((0.0, 0.0, 1e-3), (10.0, 10.0, 0.05)),
         },
     },
@@ -85,6 +86,10 @@ SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
         "ann": {"generations": 300, "minutes": 8.0, "profile_share": 0.25},
     },
 }
+#: whether the shipped learned models' labels used the labeller's library (``dcmotor label --no-library``
+#: when not): the shipped LSTMs and ANNs of both presets were trained on labels made without it (the
+#: gain tables and the ga-oracle use it)
+SHIPPED_LABEL_LIBRARY: dict[str, bool] = {"paper": False, "realistic": False}
 #: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
 SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
     "paper": {"ppo": None, "sac": None},
@@ -267,7 +272,13 @@ def full(
     work = Path(work)
     data = work / "data"
     t0 = time.perf_counter()
-    ga = replace(LABELLER, parents_mating=None, population=sc["population"], generations=sc["generations"])
+    ga = replace(
+        LABELLER,
+        parents_mating=None,
+        population=sc["population"],
+        generations=sc["generations"],
+        seed_points=LABELLER.seed_points if SHIPPED_LABEL_LIBRARY[preset] else (),
+    )
     label.run(data, label.LabelConfig(n=sc["n"], seed=0, preset=preset, ga=ga), progress=True)
     print(f"[full] labels: {time.perf_counter() - t0:.0f} s")
     if not (work / "gain-table" / "table.json").exists():
@@ -279,7 +290,10 @@ def full(
             shipped = SHIPPED_CLOSED_LOOP[preset][kind]
             gens = sc.get("closed_loop", shipped["generations"])
             cl = ClosedLoopConfig(
-                generations=gens, minutes=shipped["minutes"], profile_share=shipped["profile_share"]
+                generations=gens,
+                minutes=shipped["minutes"],
+                profile_share=shipped["profile_share"],
+                cvar=shipped.get("cvar", 0.0),
             )
             box = shipped.get("gain_bounds")
             cfg = TrainConfig(

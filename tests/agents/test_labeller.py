@@ -184,3 +184,12 @@ def test_shipped_gain_table_is_a_bench_controller() -> None:
 
     runs = evaluate(parse_specs("gain-table,fixed"), [Scenario.trial(1)])
     assert runs[0].objective < runs[1].objective  # the table beats the one fixed gain set on Trial 1
+
+
+def test_gain_table_without_the_library_records_it_and_labels_as_before(tmp_path: Path) -> None:
+    from experiments.gain_table import run
+
+    with_lib = json.loads(run(tmp_path / "a", grid=(2, 2, 2)).read_text())
+    without = json.loads(run(tmp_path / "b", grid=(2, 2, 2), library=False).read_text())
+    assert without["meta"]["command"].endswith("--no-library")
+    assert without["meta"]["labeller"]["seed_points"] == [] and with_lib["meta"]["labeller"]["seed_points"]
