@@ -86,9 +86,9 @@ SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
         "ann": {"generations": 300, "minutes": 8.0, "profile_share": 0.25},
     },
 }
-#: whether the shipped learned models' labels used the labeller's library (``dcmotor label --no-library``
-#: when not): the shipped LSTMs and ANNs of both presets were trained on labels made without it (the
-#: gain tables and the ga-oracle use it)
+#: whether the shipped learned models' labels and gain tables used the labeller's library (``--no-library``
+#: when not): the shipped LSTMs, ANNs and gain tables of both presets were made without it (the ga-oracle
+#: uses it)
 SHIPPED_LABEL_LIBRARY: dict[str, bool] = {"paper": False, "realistic": False}
 #: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
 SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
@@ -283,7 +283,7 @@ def full(
     print(f"[full] labels: {time.perf_counter() - t0:.0f} s")
     if not (work / "gain-table" / "table.json").exists():
         grid = (sc["table"],) * 3 if "table" in sc else None
-        gain_table(work / "gain-table", preset, grid=grid)
+        gain_table(work / "gain-table", preset, grid=grid, library=SHIPPED_LABEL_LIBRARY[preset])
     print(f"[full] gain table: {time.perf_counter() - t0:.0f} s")
     for kind in ("lstm", "ann"):
         if not (work / kind / "results.json").exists():
