@@ -355,13 +355,13 @@ def initial_population(rng: np.random.Generator, p: int) -> np.ndarray:
 
 
 def with_seed_points(pop: np.ndarray, cfg: GAConfig, action_map: ActionMap) -> np.ndarray:
-    """``pop`` with its last points replaced by ``cfg.seed_points`` (in ``action_map``'s coordinates,
-    clipped into the box). The Sobol draws come first, so the rest of the run's random stream is the
-    same with or without a library."""
+    """``pop`` (..., P, 3): one population or a stack of them, with the last points of each replaced by
+    ``cfg.seed_points`` (in ``action_map``'s coordinates, clipped into the box). The Sobol draws come
+    first, so the rest of the run's random stream is the same with or without a library."""
     k = len(cfg.seed_points)
     if k:
         pop = pop.copy()
-        pop[-k:] = np.clip(action_map.to_action(np.array(cfg.seed_points, dtype=np.float64)), -1.0, 1.0)
+        pop[..., -k:, :] = np.clip(action_map.to_action(np.array(cfg.seed_points, dtype=np.float64)), -1, 1)
     return pop
 
 
@@ -448,8 +448,8 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
 def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.SeedSequence]) -> list[GAResult]:
     c, p = len(seeds), cfg.population
     rngs = [np.random.default_rng(s) for s in seeds]
-    pop = np.stack(
-        [with_seed_points(initial_population(r, p), cfg, fit.action_map) for r in rngs]
+    pop = with_seed_points(
+        np.stack([initial_population(r, p) for r in rngs]), cfg, fit.action_map
     )  # (C, P, 3)
     j = fit(pop.reshape(-1, 3)).reshape(c, p)
     hist = [j.min(axis=1)]

@@ -92,8 +92,7 @@ def run(
     cmd = f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}" + (
         "" if library else " --no-library"
     )
-    base = LabelConfig(n=1, seed=seed).ga
-    ga = base if library else replace(base, seed_points=())
+    ga = None if library else replace(LabelConfig(n=1, seed=seed).ga, seed_points=())  # None: build's default
     axes: dict[str, Any] = {}
     if grid is not None:
         axes = {

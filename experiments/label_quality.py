@@ -80,7 +80,8 @@ def reference(
     n: int, seed: int, preset: str = "paper", *, workers: int = 2, cache: str | Path | None = None
 ) -> tuple[list[Scenario], np.ndarray, np.ndarray]:
     """Conditions 0..n-1 of a ``--seed SEED`` dataset, and J_best with its gains (cached in ``cache``)."""
-    scs = [condition(seed, i, LabelConfig(n=n, seed=seed, preset=preset).duration_s)[0] for i in range(n)]
+    duration_s = LabelConfig(n=n, seed=seed, preset=preset).duration_s
+    scs = [condition(seed, i, duration_s)[0] for i in range(n)]
     cache_file = Path(cache) / f"reference-{preset}-{seed}-{n}.json" if cache is not None else None
     if cache_file is not None and cache_file.exists():
         d = json.loads(cache_file.read_text())
