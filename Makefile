@@ -35,6 +35,7 @@ bench: $(BIN)/dcmotor
 	$(BIN)/python -m experiments.perf
 	$(BIN)/python -m experiments.perf_ga
 	$(BIN)/python -m experiments.perf_lstm
+	$(BIN)/python -m experiments.perf_sb3
 	$(BIN)/python -m experiments.accuracy
 
 clean:

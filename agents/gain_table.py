@@ -169,6 +169,7 @@ class GainTableController:
         self._kt, self._b = plant.motor.kt, plant.motor.b
         self._sp: np.ndarray | None = None
         self._action: np.ndarray | None = None
+        self._fresh: np.ndarray | None = None  # envs whose next condition is a step from rest
 
     @classmethod
     def load(
@@ -181,24 +182,31 @@ class GainTableController:
         if task is not None:
             self.action_map = task.action_map
             self._kt, self._b = task.plant.motor.kt, task.plant.motor.b
-        self._sp, self._action = None, None
+        self._sp, self._action, self._fresh = None, None, None
+
+    def restart(self, mask: np.ndarray) -> None:
+        """Envs ``mask`` (of a batch under way) began a new episode: their next ``act`` reads their
+        condition as a step from rest (a VecEnv's auto-reset, where the other envs carry on)."""
+        if self._fresh is not None:
+            self._fresh |= np.asarray(mask, dtype=bool)
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64))
         w = np.atleast_1d(np.asarray(measured_speed_rpm(info), dtype=np.float64))
         i_a = np.atleast_1d(np.asarray(info["current_a"], dtype=np.float64))
-        start = self._sp is None or self._action is None or self._sp.shape != sp.shape
-        if start:
-            new = np.ones(sp.shape, dtype=bool)
+        if self._sp is None or self._action is None or self._fresh is None or self._sp.shape != sp.shape:
+            self._fresh = np.ones(sp.shape, dtype=bool)
             self._action = np.zeros((sp.size, 3), dtype=np.float32)
-        else:
-            new = sp != self._sp
-        assert self._action is not None
+            self._sp = sp
+        new = self._fresh | (sp != self._sp)
         if new.any():
-            load = self._kt * i_a[new] - self._b * w[new] * RAD_S_PER_RPM
-            cond = np.column_stack([w[new], sp[new], load])
-            g = self.table.interpolate(self.action_map, cond, change=not start)
-            self._action[new] = self.action_map.to_action(g)
+            load = self._kt * i_a - self._b * w * RAD_S_PER_RPM
+            cond = np.column_stack([w, sp, load])
+            for change, rows in ((False, new & self._fresh), (True, new & ~self._fresh)):
+                if rows.any():
+                    g = self.table.interpolate(self.action_map, cond[rows], change=change)
+                    self._action[rows] = self.action_map.to_action(g)
         self._sp = sp.copy()
+        self._fresh[:] = False
         a = self._action.copy()
         return a if np.asarray(obs).ndim == 2 else a[0]

@@ -25,6 +25,9 @@ from typing import Any
 
 NAMES = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac", "td3", "a2c", "recurrentppo")
 SB3_NAMES = ("ppo", "sac", "td3", "a2c", "recurrentppo")
+#: controllers an SB3 policy can learn a residual around (``train-sb3 --residual-base``): the action 0 is
+#: their gains, and each action coordinate moves its gain by the env's ``action_decades`` either way
+RESIDUAL_BASES = ("gain-table",)
 _LABEL = re.compile(r"^[^\s=|`]+$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 

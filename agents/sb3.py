@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.registry import SHIPPED_ROOT, shipped_artifact
+from agents.registry import RESIDUAL_BASES, SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PRESETS, plant_mismatch
 
@@ -91,6 +91,31 @@ def _policy_from_zip(p: Path, meta: dict[str, Any]) -> tuple[Any, ActionMap]:
     return policy, action_map
 
 
+def load_base(name: str, preset: str, sha256: str | None = None) -> Any:
+    """The shipped base controller ``name`` of ``preset`` for a residual policy; ``sha256``: refuse any
+    other file than the one the policy was trained around."""
+    if name not in RESIDUAL_BASES:
+        raise ValueError(f"residual_base = {name!r}: must be one of {RESIDUAL_BASES}")
+    from agents.gain_table import GainTableController
+
+    base = GainTableController.load(preset=preset)
+    if sha256 is not None and base.meta.get("sha256") != sha256:
+        raise SB3LoadError(
+            f"residual base {name!r} ({base.path}): sha256 {str(base.meta.get('sha256'))[:12]}... is not"
+            f" the {sha256[:12]}... the policy was trained around; retrain it (train-sb3 --residual-base)"
+        )
+    return base
+
+
+def residual_gains(
+    base: Any, own_map: ActionMap, env_map: ActionMap, action: Any, obs: Any, info: Any
+) -> Any:
+    """Gains of a residual policy's ``action`` (in ``own_map``, a residual map): ``own_map`` centred on the
+    gains the ``base`` controller chooses for this observation and info (its action in ``env_map``). The
+    one definition, used while training (``agents.sb3_vec``) and while acting (``SB3Controller``)."""
+    return own_map.to_gains(action, center=env_map.to_gains(base.act(obs, info)))
+
+
 def sha256_file(path: str | os.PathLike[str]) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -126,13 +151,19 @@ class SB3Controller:
     batched = True
 
     def __init__(
-        self, model: Any, meta: dict[str, Any], path: Path | None = None, action_map: ActionMap | None = None
+        self,
+        model: Any,
+        meta: dict[str, Any],
+        path: Path | None = None,
+        action_map: ActionMap | None = None,
+        base: Any = None,
     ) -> None:
         self.model = model
         self.meta = meta
         self.path = path
         self.own_map = action_map or ActionMap()
         self.env_map = ActionMap()
+        self.base = base  # a residual policy's base controller (``RESIDUAL_BASES``), else None
         self._state: Any = None  # a recurrent policy's LSTM state (None: an episode starts)
 
     @classmethod
@@ -190,11 +221,28 @@ class SB3Controller:
         if stale:
             raise SB3LoadError(f"{p}: {stale}")
         policy, action_map = _policy_from_zip(p, meta)
-        return cls(policy, meta, p, action_map)
+        rb = meta.get("residual_base")
+        base = None
+        if rb is not None:
+            if not isinstance(rb, dict) or not isinstance(rb.get("controller"), str):
+                raise SB3LoadError(
+                    f"{meta_p}: residual_base = {rb!r}: must be {{'controller': name, 'sha256': ...}}"
+                )
+            try:
+                base = load_base(rb["controller"], recorded, rb.get("sha256"))
+            except ValueError as e:
+                raise SB3LoadError(f"{meta_p}: {e}") from None
+            if action_map.kind != "residual":
+                raise SB3LoadError(
+                    f"{meta_p}: a residual_base needs the residual action map, not {action_map.kind!r}"
+                )
+        return cls(policy, meta, p, action_map, base)
 
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         if task is not None:
             self.env_map = task.action_map
+        if self.base is not None:
+            self.base.reset(seed, task)
         self._state = None
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -204,6 +252,8 @@ class SB3Controller:
             o, state=self._state, episode_start=start, deterministic=True
         )
         a = np.asarray(action, dtype=np.float32)
+        if self.base is not None:
+            return self.env_map.to_action(residual_gains(self.base, self.own_map, self.env_map, a, obs, info))
         if self.own_map == self.env_map:  # (no round trip: SAC moves 100x on a 1e-7 change of its action)
             return a
         return self.env_map.to_action(self.own_map.to_gains(a))

@@ -12,6 +12,11 @@ Python env copies. It follows SB3's ``VecEnv`` contract exactly as ``DummyVecEnv
 - ``infos[i]`` holds the single env's info keys (``time_s``, ``omega_rpm``, ..., ``features``) and, when
   an episode ends, ``metrics`` and ``objective`` plus the ``INFO_METRICS`` as top-level numbers, so that
   ``VecMonitor(info_keywords=...)`` can record them. ``VecNormalize`` wraps it like any VecEnv.
+
+``residual_base="gain-table"`` (with ``action_map="residual"``): residual learning around a classical
+controller. The action 0 is the gains the shipped gain table chooses for each env's set-point segment,
+and each coordinate moves its gain by ``action_decades`` either way (``agents.sb3.residual_gains``, the
+same map ``SB3Controller`` acts through); the motors themselves run on the default action map.
 """
 
 from __future__ import annotations
@@ -41,10 +46,28 @@ _STEP_KEYS = (
 class DCMotorSB3VecEnv(VecEnv):
     """``num_envs`` motors for SB3; ``env_kwargs`` are those of ``DCMotorPID-v0`` (preset, weights, ...)."""
 
-    def __init__(self, num_envs: int, **env_kwargs: Any) -> None:
-        self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
+    def __init__(self, num_envs: int, residual_base: str | None = None, **env_kwargs: Any) -> None:
+        self.base: Any = None
+        if residual_base is not None:
+            from agents.base import Task
+            from agents.sb3 import load_base
+
+            if env_kwargs.get("action_map") != "residual":
+                raise ValueError(
+                    f"residual_base = {residual_base!r}: needs action_map='residual' (the policy's map),"
+                    f" got {env_kwargs.get('action_map')!r}"
+                )
+            self.policy_map = DCMotorPIDVectorEnv(num_envs=1, **env_kwargs).config.action_map
+            env_kwargs = {k: x for k, x in env_kwargs.items() if k not in ("action_map", "action_decades")}
+            self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
+            self.base = load_base(residual_base, self.venv.config.plant.name)
+            self._task = Task(None, self.venv.config.plant, self.venv.config.action_map)
+        else:
+            self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
+            self.policy_map = self.venv.config.action_map
         super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
         self._actions: np.ndarray | None = None
+        self._last: tuple[np.ndarray, dict[str, Any]] | None = None  # what the base controller reads
         self.render_mode = None
 
     # -- SB3 VecEnv API ------------------------------------------------------------------------------
@@ -56,6 +79,9 @@ class DCMotorSB3VecEnv(VecEnv):
         if any(o is not None for o in opts):
             options["scenarios"] = opts
         obs, info = self.venv.reset(seed=seeds, options=options)
+        if self.base is not None:
+            self.base.reset(None, self._task)
+            self._last = (obs, info)
         self.reset_infos = self._split(info)
         self._reset_seeds()
         self._reset_options()
@@ -63,6 +89,14 @@ class DCMotorSB3VecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         self._actions = np.asarray(actions)
+        if self.base is not None:
+            from agents.sb3 import residual_gains
+
+            if self._last is None:
+                raise RuntimeError("step_async() before reset()")
+            env_map = self.venv.config.action_map
+            gains = residual_gains(self.base, self.policy_map, env_map, self._actions, *self._last)
+            self._actions = env_map.to_action(gains)
 
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:
@@ -77,9 +111,13 @@ class DCMotorSB3VecEnv(VecEnv):
         for i in np.flatnonzero(~dones):
             infos[i]["TimeLimit.truncated"] = False
         if dones.any():
-            obs, fresh = self.venv.reset(options={"reset_mask": dones})
-            for i, d in zip(np.flatnonzero(dones), self._split(fresh)[dones], strict=True):
+            obs, info = self.venv.reset(options={"reset_mask": dones})
+            for i, d in zip(np.flatnonzero(dones), self._split(info)[dones], strict=True):
                 self.reset_infos[i] = d
+            if self.base is not None:
+                self.base.restart(dones)
+        if self.base is not None:
+            self._last = (obs, info)
         return obs, reward.astype(np.float32), dones, infos
 
     def _split(self, info: dict[str, Any]) -> Any:

@@ -43,14 +43,21 @@ class ActionMap:
         object.__setattr__(self, "_c", c)
         object.__setattr__(self, "_scale", span / np.expm1(c))
 
-    def to_gains(self, action: np.ndarray) -> np.ndarray:
-        """Gains for actions of shape (..., 3); actions are clipped to [-1, 1] first."""
+    def to_gains(self, action: np.ndarray, center: np.ndarray | None = None) -> np.ndarray:
+        """Gains for actions of shape (..., 3); actions are clipped to [-1, 1] first. ``center``
+        (``"residual"`` only; broadcast against the actions): the gains the action 0 means, instead of
+        ``NOMINAL_GAINS`` (residual learning around another controller's gains, ``agents.sb3``)."""
         a = np.asarray(action, dtype=np.float64)
         u = (np.minimum(np.maximum(a, -1.0), 1.0) + 1.0) * 0.5
+        if center is not None and self.kind != "residual":
+            raise ValueError(
+                f"ActionMap.to_gains(center=...): only the residual map has a center, not {self.kind!r}"
+            )
         if self.kind == "linear":
             return self._lo + self._span * u  # type: ignore[attr-defined]
         if self.kind == "residual":
-            g = np.asarray(NOMINAL_GAINS) * np.exp(self._c * (2.0 * u - 1.0))  # type: ignore[attr-defined]
+            g0 = np.asarray(NOMINAL_GAINS if center is None else center, dtype=np.float64)
+            g = g0 * np.exp(self._c * (2.0 * u - 1.0))  # type: ignore[attr-defined]
             return np.minimum(np.maximum(g, self._lo), self._lo + self._span)  # type: ignore[attr-defined]
         return self._lo + self._scale * np.expm1(self._c * u)  # type: ignore[attr-defined]
 

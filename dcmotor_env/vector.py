@@ -191,11 +191,10 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             info["_" + key] = on
         if ended.any():
             mets = np.full(n, None, dtype=object)
-            objs = np.zeros(n)
+            # eq. 21 for all motors in one call (what episode_objective gives from the segments' metrics)
+            objs = np.where(ended, mb.objective(self._w), 0.0)
             for i in np.nonzero(ended)[0]:
-                segs = mb.segment_metrics(int(i))
-                mets[i] = mt.aggregate(segs)
-                objs[i] = mt.episode_objective(segs, self.config.weights)
+                mets[i] = mt.aggregate(mb.segment_metrics(int(i)))
             info["metrics"], info["_metrics"] = mets, ended.copy()
             info["objective"], info["_objective"] = objs, ended.copy()
         return info

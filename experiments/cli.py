@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable
 from typing import Any
 
-from agents.registry import SB3_NAMES
+from agents.registry import RESIDUAL_BASES, SB3_NAMES
 
 PRESETS = ["paper", "realistic"]
 
@@ -138,6 +138,7 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
         hyperparams=parse_hyperparams(a.hyperparams),
         env_kwargs=parse_hyperparams(a.env_kwargs, "--env-kwargs"),
         conf_file=a.conf_file,
+        residual_base=a.residual_base,
     )
     print(
         json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
@@ -378,6 +379,12 @@ def parser() -> argparse.ArgumentParser:
         default=[],
         metavar="KEY:VALUE",
         help="env options, e.g. action_map:residual action_decades:[1,1,1]",
+    )
+    rl.add_argument(
+        "--residual-base",
+        default=None,
+        choices=RESIDUAL_BASES,
+        help="learn a residual around this controller's gains (needs --env-kwargs action_map:residual)",
     )
     _progress(rl, default=False)
 

@@ -404,8 +404,10 @@ def training_curve_figure(
     title: str,
     selected: int | None = None,
     references: Mapping[str, float] | None = None,
+    stat: str = "median",
 ) -> None:
-    """Write a PNG of an evaluation objective against environment steps (``history``: (step, J) pairs),
+    """Write a PNG of an evaluation objective against environment steps (``history``: (step, J) pairs,
+    ``stat`` the statistic over the evaluation conditions),
     the selected model's step marked and constant references (e.g. fixed gains on the same conditions)
     as horizontal lines; log objective axis."""
     h = np.asarray(history, dtype=np.float64)
@@ -413,14 +415,14 @@ def training_curve_figure(
         raise ValueError(f"history of shape {h.shape}: must be (n >= 1, 2) pairs of (step, objective)")
     fig = Figure(figsize=(7.5, 4.2), dpi=100)
     ax = fig.add_subplot()
-    ax.plot(h[:, 0], h[:, 1], "o-", ms=3, lw=1.4, color="C0", label="median eq.-21 objective (evaluation)")
+    ax.plot(h[:, 0], h[:, 1], "o-", ms=3, lw=1.4, color="C0", label=f"{stat} eq.-21 objective (evaluation)")
     if selected is not None:
         ax.axvline(selected, color="C3", ls=":", lw=1.2, label=f"selected model (step {selected:,})")
     for k, (name, val) in enumerate((references or {}).items()):
         ax.axhline(val, color=f"C{k + 1}", ls="--", lw=1.0, label=f"{name}: {val:.3g}")
     ax.set_yscale("log")
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("eq. 21 (median over the evaluation conditions)")
+    ax.set_ylabel(f"eq. 21 ({stat} over the evaluation conditions)")
     ax.set_title(title, fontsize=10)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)

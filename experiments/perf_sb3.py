@@ -1,12 +1,15 @@
 """SB3 training throughput: today's 4 Python env copies against the batched VecEnv, side by side.
 
-    python -m experiments.perf_sb3 [--timesteps 38400] [--n-envs 64]
+    python -m experiments.perf_sb3 [--timesteps N] [--n-envs 256]
 
 Prints steps/s of (1) environment stepping alone (a stable constant-gain policy, and random actions,
 which diverge within a step or two and so reset almost every step) and (2) whole PPO training
-(collection + updates), for SB3's ``make_vec_env`` of 4 ``DCMotorPID-v0`` envs with ``Monitor`` (what
-``train-sb3`` used before) and for ``agents.sb3_vec.DCMotorSB3VecEnv`` with ``--n-envs`` motors, in one
-run on the same machine, one torch thread each, and their ratio.
+(collection + updates), for SB3's ``make_vec_env`` of 4 ``DCMotorPID-v0`` envs with ``Monitor`` and
+PPO's settings as ``train-sb3`` ran them before (``BEFORE``), and for ``agents.sb3_vec.DCMotorSB3VecEnv``
+with the shipped recipe (``agents/hyperparams/ppo.yml``: its ``n_envs`` motors and hyperparameters), in
+one run on the same machine, one torch thread each, and their ratio. PPO is timed on the default env
+(where an untrained policy diverges and resets almost every step) and on the env options the shipped RL
+models learn with (``train_sb3.RL_ENV_KWARGS``), each side with the same env.
 """
 
 from __future__ import annotations
@@ -21,19 +24,19 @@ import numpy as np
 BEFORE = {"n_steps": 600, "batch_size": 300, "learning_rate": 3e-4, "gamma": 0.99, "n_epochs": 10}
 
 
-def _python_envs(n: int, seed: int) -> Any:
+def _python_envs(n: int, seed: int, **env_kwargs: Any) -> Any:
     import gymnasium as gym
     from stable_baselines3.common.env_util import make_vec_env
 
     import dcmotor_env  # noqa: F401
 
-    return make_vec_env(lambda: gym.make("DCMotorPID-v0"), n_envs=n, seed=seed)
+    return make_vec_env(lambda: gym.make("DCMotorPID-v0", **env_kwargs), n_envs=n, seed=seed)
 
 
-def _batched(n: int, seed: int) -> Any:
+def _batched(n: int, seed: int, **env_kwargs: Any) -> Any:
     from agents.sb3_vec import DCMotorSB3VecEnv
 
-    v = DCMotorSB3VecEnv(n)
+    v = DCMotorSB3VecEnv(n, **env_kwargs)
     v.seed(seed)
     return v
 
@@ -64,33 +67,40 @@ def ppo_steps_per_s(venv: Any, timesteps: int, **hp: Any) -> float:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     import torch
 
+    from experiments.train_sb3 import RL_ENV_KWARGS, load_conf
+
+    conf = load_conf("ppo")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--timesteps", type=int, default=38_400, help="PPO steps per configuration")
-    ap.add_argument("--n-envs", type=int, default=64, help="motors in the batched VecEnv")
+    ap.add_argument("--timesteps", type=int, default=None, help="PPO steps per run (default: 4 rollouts)")
+    ap.add_argument("--n-envs", type=int, default=conf["n_envs"], help="motors in the batched VecEnv")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     n = a.n_envs
     before_hp = dict(BEFORE)
-    # same epochs and learning rate; n_steps x n_envs per rollout and minibatches sized for the batch
-    after_hp = {**before_hp, "n_steps": 150, "batch_size": 150 * n // 4}
+    after_hp = dict(conf["hyperparams"])  # the shipped recipe (agents/hyperparams/ppo.yml)
+    if n != conf["n_envs"]:  # keep the file's number of minibatches per rollout
+        after_hp["batch_size"] = after_hp["batch_size"] * n // conf["n_envs"]
+    steps = a.timesteps or 4 * after_hp["n_steps"] * n
     res = {
         "env_stable_before": env_steps_per_s(_python_envs(4, 0), 600, random=False),
         "env_stable_after": env_steps_per_s(_batched(n, 0), 150, random=False),
         "env_random_before": env_steps_per_s(_python_envs(4, 0), 600, random=True),
         "env_random_after": env_steps_per_s(_batched(n, 0), 60, random=True),
-        "ppo_before": ppo_steps_per_s(_python_envs(4, 0), a.timesteps, **before_hp),
-        "ppo_after": ppo_steps_per_s(_batched(n, 0), a.timesteps, **after_hp),
     }
+    for tag, kw in (("default", {}), ("rl", RL_ENV_KWARGS)):
+        res[f"ppo_{tag}_before"] = ppo_steps_per_s(_python_envs(4, 0, **kw), steps, **before_hp)
+        res[f"ppo_{tag}_after"] = ppo_steps_per_s(_batched(n, 0, **kw), steps, **after_hp)
     print(f"SB3 throughput, steps/s (1 torch thread); before: make_vec_env 4 envs, after: batched {n} envs")
-    print(f"{'':34}{'before':>10}{'after':>10}{'ratio':>8}")
+    print(f"{'':52}{'before':>10}{'after':>10}{'ratio':>8}")
     for key, label in (
         ("env_stable", "env steps, stable gains"),
         ("env_random", "env steps, random actions"),
-        ("ppo", "PPO training (collect + update)"),
+        ("ppo_default", "PPO training (collect + update), default env"),
+        ("ppo_rl", "PPO training, env " + " ".join(f"{k}={v}" for k, v in RL_ENV_KWARGS.items())),
     ):
         b, x = res[f"{key}_before"], res[f"{key}_after"]
-        print(f"{label:34}{b:10.0f}{x:10.0f}{x / b:7.1f}x")
-    print(f"PPO before: {before_hp}\nPPO after:  {after_hp}")
+        print(f"{label:52}{b:10.0f}{x:10.0f}{x / b:7.1f}x")
+    print(f"PPO before: {before_hp}\nPPO after ({conf['path']}): {after_hp}\n{steps} steps per PPO run")
     return res
 
 

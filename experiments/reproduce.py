@@ -308,7 +308,7 @@ def full(
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
     for algo in ("ppo", "sac"):
         if not (work / algo / "model.json").exists():
-            train_sb3(algo, rl_steps[algo], work / algo, preset=preset, **SHIPPED_RECIPE[algo])
+            train_sb3(algo, rl_steps[algo], work / algo, preset=preset, **SHIPPED_RECIPE[preset][algo])
         print(f"[full] {algo}: {time.perf_counter() - t0:.0f} s")
     ctrls = [
         "fixed",

@@ -4,9 +4,14 @@
   for all, the same trajectories as SB3's ``DummyVecEnv`` of single envs), with ``VecMonitor`` recording
   each episode's eq.-21 objective and key metrics (OUT/monitor/train.monitor.csv);
 - an ``EvalCallback`` on fixed held-out conditions (``Scenario.heldout(n_eval, 10_000 + seed)``, never
-  the training draws' seeds) plus their median eq.-21 objective (``eval/objective_median``, logged at
-  its own step), tensorboard logs in OUT/tb (SB3's standard tags), one line per evaluation on stderr
-  (``progress=True``: SB3's progress bar instead);
+  the training draws' seeds) plus the geometric mean and the median of their eq.-21 objective
+  (``eval/objective_geomean``, ``eval/objective_median``, logged at their own step); the geometric mean
+  picks the model kept, because eq. 21 is bimodal here (upward steps J ~ 0.01, downward ~ 1-2): the
+  median only sees the downward steps, while the geometric mean weighs a 2x change of either alike (it
+  is what the reward with ``reward_j_scale`` optimises). Tensorboard logs in OUT/tb (SB3's standard
+  tags), one line per evaluation on stderr (``progress=True``: SB3's progress bar instead);
+- ``residual_base``: the policy learns a residual around the shipped gain table (``agents.sb3_vec``);
+  SB3's ``EvalCallback`` is left out then (it steps a plain env), the objective evaluation stays;
 - OUT/model.zip with OUT/model.json beside it (env spec, preset, seed, timesteps requested and run,
   the exact hyperparameters, versions, sha256 of the zip).
 
@@ -30,6 +35,7 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
+from agents.registry import RESIDUAL_BASES
 from agents.sb3 import ALGOS, POLICY, algo_class, sha256_file
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
@@ -82,11 +88,28 @@ RL_ENV_KWARGS: dict[str, Any] = {
     "action_decades": [1, 1, 1],
     "reward_j_scale": 1e-3,
 }
-#: the options (beyond the hyperparameter files) the shipped models were trained with
-#: (agents/checkpoints/README.md); ``reproduce --full`` uses them
-SHIPPED_RECIPE: dict[str, dict[str, Any]] = {
-    "ppo": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 500_000},
-    "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
+#: the options (beyond the hyperparameter files) the shipped models of each preset were trained with
+#: (agents/checkpoints/README.md); ``reproduce --full`` uses them. The paper PPO learns a residual around
+#: the gain table; the realistic PPO predates ppo.yml's present settings and records its own.
+SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {
+        "ppo": {
+            "env_kwargs": RL_ENV_KWARGS,
+            "residual_base": "gain-table",
+            "eval_freq": 500_000,
+            "n_eval": 50,
+        },
+        "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
+    },
+    "realistic": {
+        "ppo": {
+            "env_kwargs": RL_ENV_KWARGS,
+            "eval_freq": 500_000,
+            "n_envs": 64,
+            "hyperparams": {"batch_size": 2400, "n_epochs": 10, "policy_kwargs": {"log_std_init": -2}},
+        },
+        "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
+    },
 }
 
 
@@ -108,6 +131,10 @@ def _median_objective(runs: Any) -> float:
     return float(np.median([r.objective for r in runs]))
 
 
+def _geomean_objective(runs: Any) -> float:
+    return float(np.exp(np.mean(np.log([r.objective for r in runs]))))
+
+
 def train_sb3(
     algo: str,
     timesteps: int | None,
@@ -122,9 +149,12 @@ def train_sb3(
     hyperparams: dict[str, Any] | None = None,
     env_kwargs: dict[str, Any] | None = None,
     conf_file: str | Path | None = None,
+    residual_base: str | None = None,
 ) -> dict[str, Any]:
     """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
-    ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it."""
+    ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it.
+    ``residual_base``: learn a residual around that controller (``agents.sb3.RESIDUAL_BASES``; needs
+    ``env_kwargs["action_map"] == "residual"``)."""
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
     conf = load_conf(algo, conf_file)
@@ -138,11 +168,32 @@ def train_sb3(
             raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
     hp = {**conf["hyperparams"], **check_hyperparams(algo, hyperparams or {})}
     ekw = {"preset": preset, **check_env_kwargs(env_kwargs or {})}
+    if residual_base is not None:
+        if residual_base not in RESIDUAL_BASES:
+            raise ValueError(f"--residual-base {residual_base!r}: must be one of {RESIDUAL_BASES}")
+        if ekw.get("action_map") != "residual":
+            raise ValueError(
+                f"--residual-base {residual_base}: needs --env-kwargs action_map:residual (the policy's map),"
+                f" got action_map = {ekw.get('action_map', 'log')!r}"
+            )
+        if algo == "recurrentppo":
+            raise ValueError("--residual-base: not available for recurrentppo")
     from experiments.procs import folder_lock
 
     with folder_lock(out):
         return _train_sb3_locked(
-            algo, timesteps, Path(out), ekw, seed, n_eval, eval_freq, progress, n_envs, hp, conf["path"]
+            algo,
+            timesteps,
+            Path(out),
+            ekw,
+            seed,
+            n_eval,
+            eval_freq,
+            progress,
+            n_envs,
+            hp,
+            conf["path"],
+            residual_base,
         )
 
 
@@ -204,21 +255,30 @@ def _train_sb3_locked(
     n_envs: int,
     hp: dict[str, Any],
     conf_path: str,
+    residual_base: str | None = None,
 ) -> dict[str, Any]:
     import stable_baselines3
     import torch
     from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
-    from agents.sb3 import SB3Controller
+    from agents.sb3 import SB3Controller, load_base
     from agents.sb3_vec import DCMotorSB3VecEnv
     from experiments.harness import evaluate
 
     torch.set_num_threads(1)
     preset = env_kwargs["preset"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    train_env = DCMotorSB3VecEnv(n_envs, **env_kwargs)
-    own_map = train_env.venv.config.action_map  # what the policy's actions mean
+    train_env = DCMotorSB3VecEnv(n_envs, residual_base, **env_kwargs)
+    own_map = train_env.policy_map  # what the policy's actions mean
+    base_meta = None
+    if residual_base is not None:
+        base_meta = {"controller": residual_base, "sha256": train_env.base.meta["sha256"]}
+
+    def controller(model: Any) -> SB3Controller:
+        base = None if base_meta is None else load_base(residual_base or "", preset, base_meta["sha256"])
+        return SB3Controller(model, {}, action_map=own_map, base=base)
+
     venv = VecMonitor(train_env, filename=str(out / "monitor" / "train"), info_keywords=INFO_KEYWORDS)
     venv.seed(seed)
     rollout = hp.get("n_steps", 1) * n_envs if algo in ("ppo", "a2c", "recurrentppo") else 1
@@ -247,28 +307,31 @@ def _train_sb3_locked(
     best_path = out / ".best.zip"
 
     class ObjectiveEval(BaseCallback):
-        """Median eq.-21 objective on the held-out conditions; keeps the best model seen."""
+        """Geometric mean and median eq.-21 objective on the held-out conditions; keeps the model with the
+        best geometric mean."""
 
         def __init__(self) -> None:
             super().__init__()
-            self.history: list[tuple[int, float]] = []
+            self.history: list[tuple[int, float]] = []  # (step, geometric mean): the criterion
+            self.medians: list[tuple[int, float]] = []
             self.best = (math.inf, -1)
 
         def _on_step(self) -> bool:
             if self.n_calls % max(1, eval_freq // n_envs) == 0:
-                j = _median_objective(
-                    evaluate([("policy", SB3Controller(self.model, {}, action_map=own_map))], held, preset)
-                )
-                self.logger.record("eval/objective_median", j)
+                runs = evaluate([("policy", controller(self.model))], held, preset)
+                j, med = _geomean_objective(runs), _median_objective(runs)
+                self.logger.record("eval/objective_geomean", j)
+                self.logger.record("eval/objective_median", med)
                 self.logger.dump(self.num_timesteps)  # at the step it belongs to, not at the next dump
                 self.history.append((self.num_timesteps, j))
+                self.medians.append((self.num_timesteps, med))
                 if j < self.best[0]:
                     self.best = (j, self.num_timesteps)
                     self.model.save(str(best_path))
                 if not progress:
                     print(
-                        f"train-sb3 {algo}: step {self.num_timesteps}/{planned}  eval objective median"
-                        f" {j:.4g} (best {self.best[0]:.4g} at {self.best[1]})"
+                        f"train-sb3 {algo}: step {self.num_timesteps}/{planned}  eval objective geomean"
+                        f" {j:.4g} median {med:.4g} (best geomean {self.best[0]:.4g} at {self.best[1]})"
                         f"  {time.perf_counter() - t0:.0f} s",
                         file=sys.stderr,
                         flush=True,
@@ -276,16 +339,21 @@ def _train_sb3_locked(
             return True
 
     obj_cb = ObjectiveEval()
-    eval_cb = EvalCallback(
-        eval_env,
-        n_eval_episodes=n_eval,
-        eval_freq=max(1, eval_freq // n_envs),
-        deterministic=True,
-        best_model_save_path=None,
-        verbose=0,
-    )
+    callbacks: list[BaseCallback] = [obj_cb]
+    if residual_base is None:  # SB3's EvalCallback steps a plain env, which has no residual base
+        callbacks.insert(
+            0,
+            EvalCallback(
+                eval_env,
+                n_eval_episodes=n_eval,
+                eval_freq=max(1, eval_freq // n_envs),
+                deterministic=True,
+                best_model_save_path=None,
+                verbose=0,
+            ),
+        )
     t0 = time.perf_counter()
-    model.learn(total_timesteps=timesteps, callback=[eval_cb, obj_cb], progress_bar=progress)
+    model.learn(total_timesteps=timesteps, callback=callbacks, progress_bar=progress)
     seconds = time.perf_counter() - t0
     # model.zip is the best model on the evaluation conditions (SB3's EvalCallback convention);
     # last_model.zip is where training ended
@@ -293,16 +361,16 @@ def _train_sb3_locked(
     tmp = out / ".last.tmp.zip"
     model.save(str(tmp))
     tmp.replace(last_path)
-    final = _median_objective(
-        evaluate([("policy", SB3Controller(model, {}, action_map=own_map))], held, preset)
-    )
+    final_runs = evaluate([("policy", controller(model))], held, preset)
+    final, final_med = _geomean_objective(final_runs), _median_objective(final_runs)
     if best_path.exists() and obj_cb.best[0] < final:
         best_path.replace(zip_path)
         chosen, chosen_j = obj_cb.best[1], obj_cb.best[0]
+        chosen_med = dict(obj_cb.medians)[chosen]
     else:
         best_path.unlink(missing_ok=True)
         shutil.copyfile(last_path, zip_path)
-        chosen, chosen_j = int(model.num_timesteps), final
+        chosen, chosen_j, chosen_med = int(model.num_timesteps), final, final_med
     meta = {
         "algo": algo,
         "env_id": dcmotor_env.ENV_ID,
@@ -313,6 +381,7 @@ def _train_sb3_locked(
         "timesteps_requested": timesteps,
         "n_envs": n_envs,
         "vec_env": "agents.sb3_vec.DCMotorSB3VecEnv",
+        **({"residual_base": base_meta} if base_meta is not None else {}),
         "hyperparameters": hp,
         "conf_file": conf_path,
         # the architecture, as JSON: agents.sb3 rebuilds the policy from it without unpickling
@@ -322,10 +391,14 @@ def _train_sb3_locked(
         "train_seconds": seconds,
         "eval": {
             "scenarios": f"Scenario.heldout({n_eval}, {10_000 + seed})",
-            "objective_median": chosen_j,
+            "criterion": "objective_geomean",
+            "objective_geomean": chosen_j,
+            "objective_median": chosen_med,
             "selected_at_timesteps": chosen,
-            "final_objective_median": final,
+            "final_objective_geomean": final,
+            "final_objective_median": final_med,
             "history": obj_cb.history,
+            "history_median": obj_cb.medians,
         },
         "sha256": sha256_file(zip_path),
     }
@@ -340,20 +413,20 @@ def _curve_points(meta: dict[str, Any]) -> list[tuple[float, float]]:
     """The evaluations during training and the final one (at the last step)."""
     pts = [(float(a), float(b)) for a, b in meta["eval"]["history"]]
     if not pts or pts[-1][0] < meta["timesteps"]:
-        pts.append((float(meta["timesteps"]), float(meta["eval"]["final_objective_median"])))
+        pts.append((float(meta["timesteps"]), float(meta["eval"]["final_objective_geomean"])))
     return pts
 
 
 def write_training_curve(folder: str | Path, meta: dict[str, Any], held: Sequence[Scenario]) -> Path:
-    """OUT/training_curve.png from a run's ``model.json`` contents ``meta``: the evaluation objective
-    against steps, the selected model, and the documented fixed PID's median on the same evaluation
+    """OUT/training_curve.png from a run's ``model.json`` contents ``meta``: the geometric-mean evaluation
+    objective against steps, the selected model, and the documented fixed PID's on the same evaluation
     conditions ``held``."""
     from agents.fixed import FixedController
     from experiments.figures import training_curve_figure
     from experiments.harness import evaluate
 
     fixed_pid = FixedController()
-    fixed = _median_objective(evaluate([("fixed", fixed_pid)], held, meta["env_kwargs"]["preset"]))
+    fixed = _geomean_objective(evaluate([("fixed", fixed_pid)], held, meta["env_kwargs"]["preset"]))
     path = Path(folder) / "training_curve.png"
     training_curve_figure(
         path,
@@ -363,5 +436,6 @@ def write_training_curve(folder: str | Path, meta: dict[str, Any], held: Sequenc
         + ", ".join(f"{k}={v}" for k, v in meta["env_kwargs"].items()),
         selected=meta["eval"]["selected_at_timesteps"],
         references={f"fixed PID ({', '.join(f'{g:g}' for g in fixed_pid.gains)})": fixed},
+        stat="geometric mean",
     )
     return path

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents.sb3 import SB3Controller, SB3LoadError
+from dcmotor_env.scenario import Scenario
 from experiments.harness import evaluate
 from experiments.train_sb3 import train_sb3
 
@@ -159,11 +160,17 @@ def test_eval_is_logged_at_its_step_and_rounding_is_stated(tmp_path: Path, capsy
     err = capsys.readouterr().err
     assert "whole rollouts of n_steps x n_envs = 300 steps: --timesteps 1000 runs 1200" in err
     assert meta["timesteps_requested"] == 1000 and meta["timesteps"] == 1200
-    assert meta["hyperparameters"]["n_steps"] == 150 and "eval objective median" in err
+    assert meta["hyperparameters"]["n_steps"] == 150 and "eval objective geomean" in err
     ea = EventAccumulator(str(next((tmp_path / "tb").iterdir())))
     ea.Reload()
-    steps = [e.step for e in ea.Scalars("eval/objective_median")]
-    assert steps == [s for s, _ in meta["eval"]["history"]]  # not one evaluation late
+    for tag, key in (("eval/objective_geomean", "history"), ("eval/objective_median", "history_median")):
+        steps = [e.step for e in ea.Scalars(tag)]
+        assert steps == [s for s, _ in meta["eval"][key]]  # not one evaluation late
+    # the model kept is the one with the best geometric mean (the selection criterion)
+    assert meta["eval"]["criterion"] == "objective_geomean"
+    assert meta["eval"]["objective_geomean"] == min(
+        j for _, j in meta["eval"]["history"] + [(0, meta["eval"]["final_objective_geomean"])]
+    )
 
 
 def test_hyperparams_are_checked_and_parsed() -> None:
@@ -224,3 +231,70 @@ def test_recurrent_ppo_trains_loads_and_keeps_its_lstm_state(tmp_path: Path) -> 
     from agents.registry import ControllerSpec
 
     assert ControllerSpec.parse(f"recurrentppo={tmp_path}").name == "recurrentppo"
+
+
+class _Zero:
+    """A policy whose action is always 0: around a residual base, that base's own gains."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        o = np.asarray(obs)
+        return np.zeros((*o.shape[:-1], 3), dtype=np.float32), None
+
+
+RESIDUAL = {"action_map": "residual", "action_decades": [1, 1, 1], "reward_j_scale": 1e-3}
+
+
+def test_a_residual_policy_at_zero_is_its_base_in_training_and_in_the_benchmark() -> None:
+    """Residual learning around the gain table: the action 0 means the table's gains, both where the
+    policy trains (the batched VecEnv, across auto-resets that restart single envs) and where it is
+    benched (SB3Controller in the harness); both give the gain table's own objective."""
+    from agents.gain_table import GainTableController
+    from agents.sb3 import load_base
+    from agents.sb3_vec import DCMotorSB3VecEnv
+
+    scen = Scenario.heldout(5, 31)
+    # a mid-run set-point change exercises the table of set-point changes too
+    scen.append(Scenario(600.0, ((0.0, 1800.0), (0.6, 900.0)), 0.3, 1.5))
+    table = [r.objective for r in evaluate([("t", GainTableController.load())], scen)]
+    venv = DCMotorSB3VecEnv(len(scen), residual_base="gain-table", **RESIDUAL)
+    ctrl = SB3Controller(_Zero(), {}, action_map=venv.policy_map, base=load_base("gain-table", "paper"))
+    benched = [r.objective for r in evaluate([("r", ctrl)], scen)]
+    np.testing.assert_allclose(benched, table, rtol=1e-6)
+
+    venv.set_options([s.to_dict() for s in scen])
+    venv.reset()
+    zero = np.zeros((len(scen), 3), dtype=np.float32)
+    for _ in range(150):
+        _, _, dones, infos = venv.step(zero)
+    assert dones.all()
+    np.testing.assert_allclose([i["objective"] for i in infos], table, rtol=1e-6)
+    # second episodes: fresh draws after the auto-reset, each env restarted on its own
+    second = venv.venv.scenarios
+    want = [r.objective for r in evaluate([("t", GainTableController.load())], second)]  # type: ignore[arg-type]
+    for _ in range(150):
+        _, _, dones, infos = venv.step(zero)
+    np.testing.assert_allclose([i["objective"] for i in infos], want, rtol=1e-6)
+
+
+def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_path: Path) -> None:
+    from experiments.cli import main
+
+    meta = train_sb3("ppo", 300, tmp_path, seed=0, n_eval=2, eval_freq=300, n_envs=2,
+                     hyperparams={"n_steps": 150, "batch_size": 60}, env_kwargs=RESIDUAL,
+                     residual_base="gain-table")  # fmt: skip
+    assert meta["residual_base"]["controller"] == "gain-table"
+    ctrl = SB3Controller.load(tmp_path)
+    assert ctrl.base is not None
+    j = [r.objective for r in evaluate([("p", ctrl)], [Scenario.trial(1)])]
+    assert j[0] < 1.0  # a stable controller on Trial 1
+    m = json.loads((tmp_path / "model.json").read_text())
+    m["residual_base"]["sha256"] = "0" * 64  # a policy trained around another table
+    (tmp_path / "model.json").write_text(json.dumps(m))
+    with pytest.raises(SB3LoadError, match="trained around"):
+        SB3Controller.load(tmp_path)
+    with pytest.raises(ValueError, match="action_map:residual"):
+        train_sb3("ppo", 300, tmp_path / "x", residual_base="gain-table")
+    assert (
+        main(["train-sb3", "--algo", "ppo", "--out", str(tmp_path / "y"), "--residual-base", "gain-table"])
+        == 2
+    )

@@ -74,3 +74,26 @@ def test_step_before_reset_and_empty_reset_mask_are_clear() -> None:
     again, info = v.reset(options={"reset_mask": np.zeros(3, dtype=bool)})  # nothing to reset
     np.testing.assert_array_equal(obs, again)
     assert info["time_s"].shape == (3,)
+
+
+def test_vector_episode_objective_is_eq21_of_the_segments_on_a_multi_segment_profile() -> None:
+    """The vector env scores ended episodes from the kernel's accumulators in one call; on Trial 3 (five
+    set-point segments) that is the mean of eq. 21 over the segments' metrics, as the single env gives."""
+    from dcmotor_env import metrics as mt
+    from dcmotor_env.actions import ActionMap
+    from dcmotor_env.params import NOMINAL_GAINS
+
+    n = 3
+    venv = gym.make_vec("DCMotorPID-v0", num_envs=n, vectorization_mode="vector_entry_point")
+    single = gym.make("DCMotorPID-v0")
+    a = np.tile(ActionMap().to_action(np.asarray(NOMINAL_GAINS) * [1.0, 1.0, 0.5]), (n, 1))
+    venv.reset(seed=0, options={"scenario": "trial3", "seed": 4})
+    single.reset(seed=0, options={"scenario": "trial3", "seed": 4})
+    for _ in range(500):
+        *_, info = venv.step(a)
+        *_, ref = single.step(a[0])
+    assert info["_objective"].all()
+    segs = info["metrics"][0]["segments"]
+    assert len(segs) == 5
+    np.testing.assert_allclose(info["objective"], ref["objective"], rtol=1e-12)
+    np.testing.assert_allclose(info["objective"][0], mt.episode_objective(segs), rtol=1e-12)

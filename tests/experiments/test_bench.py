@@ -236,3 +236,39 @@ def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
             box = meta["train_config"].get("gain_bounds", {"low": [0.0] * 3, "high": [10.0] * 3})
             low, high = want.get("gain_bounds", ((0.0,) * 3, (10.0,) * 3))
             assert (list(box["low"]), list(box["high"])) == (list(low), list(high)), (preset, kind)
+
+
+def test_reproduce_full_trains_the_rl_models_with_their_shipped_recipes() -> None:
+    """`reproduce --full` remakes the shipped PPO and SAC of each preset: hyperparameter file plus
+    SHIPPED_RECIPE give exactly what each shipped model.json records (env options, residual base, number
+    of envs, hyperparameters, steps, evaluation)."""
+    import json
+
+    from experiments.reproduce import SHIPPED_RL_STEPS
+    from experiments.train_sb3 import SHIPPED_RECIPE, load_conf
+
+    root = Path(__file__).resolve().parents[2] / "agents" / "checkpoints"
+    for preset, algos in SHIPPED_RECIPE.items():
+        for algo, recipe in algos.items():
+            meta = json.loads(
+                (root / algo if preset == "paper" else root / preset / algo)
+                .joinpath("model.json")
+                .read_text()
+            )
+            conf = load_conf(algo)
+            assert meta["env_kwargs"] == {"preset": preset, **recipe["env_kwargs"]}, (preset, algo)
+            assert meta.get("residual_base", {}).get("controller") == recipe.get("residual_base"), (
+                preset,
+                algo,
+            )
+            assert meta["n_envs"] == recipe.get("n_envs", conf["n_envs"]), (preset, algo)
+            assert meta["hyperparameters"] == {**conf["hyperparams"], **recipe.get("hyperparams", {})}, (
+                preset,
+                algo,
+            )
+            steps = SHIPPED_RL_STEPS[preset][algo] or conf["n_timesteps"]
+            assert meta["timesteps_requested"] == steps, (preset, algo)
+            assert meta["eval"]["scenarios"] == f"Scenario.heldout({recipe.get('n_eval', 10)}, 10000)", (
+                preset,
+                algo,
+            )
