@@ -16,15 +16,21 @@ import hashlib
 import io
 import json
 import os
+import re
 import zipfile
+from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agents.registry import RESIDUAL_BASES, SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PRESETS, plant_mismatch
+
+if TYPE_CHECKING:
+    from agents.base import Task
+    from agents.gain_table import GainTableController
 
 ALGOS = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 #: the policy each algorithm trains here (RecurrentPPO: an LSTM policy, from sb3-contrib)
@@ -91,14 +97,21 @@ def _policy_from_zip(p: Path, meta: dict[str, Any]) -> tuple[Any, ActionMap]:
     return policy, action_map
 
 
-def load_base(name: str, preset: str, sha256: str | None = None) -> Any:
-    """The shipped base controller ``name`` of ``preset`` for a residual policy; ``sha256``: refuse any
-    other file than the one the policy was trained around."""
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+
+
+def load_base(
+    name: str, preset: str, sha256: str | None = None, path: str | None = None
+) -> GainTableController:
+    """The base controller ``name`` of a residual policy: the gain table at ``path`` (None: the shipped one
+    of ``preset``), its action map the default one whatever the env's (so that training and benchmark
+    envs with other maps see the same base gains). ``sha256``: refuse any other file than the one the
+    policy was trained around."""
     if name not in RESIDUAL_BASES:
         raise ValueError(f"residual_base = {name!r}: must be one of {RESIDUAL_BASES}")
     from agents.gain_table import GainTableController
 
-    base = GainTableController.load(preset=preset)
+    base = GainTableController.load(path, preset=preset)
     if sha256 is not None and base.meta.get("sha256") != sha256:
         raise SB3LoadError(
             f"residual base {name!r} ({base.path}): sha256 {str(base.meta.get('sha256'))[:12]}... is not"
@@ -107,13 +120,19 @@ def load_base(name: str, preset: str, sha256: str | None = None) -> Any:
     return base
 
 
+def base_task(task: Task | None) -> Task | None:
+    """The task a residual policy's base controller is reset with: the env's, on the default action map."""
+    return None if task is None else replace(task, action_map=ActionMap())
+
+
 def residual_gains(
-    base: Any, own_map: ActionMap, env_map: ActionMap, action: Any, obs: Any, info: Any
-) -> Any:
+    base: GainTableController, own_map: ActionMap, action: np.ndarray, obs: np.ndarray, info: dict[str, Any]
+) -> np.ndarray:
     """Gains of a residual policy's ``action`` (in ``own_map``, a residual map): ``own_map`` centred on the
-    gains the ``base`` controller chooses for this observation and info (its action in ``env_map``). The
-    one definition, used while training (``agents.sb3_vec``) and while acting (``SB3Controller``)."""
-    return own_map.to_gains(action, center=env_map.to_gains(base.act(obs, info)))
+    gains the ``base`` controller chooses for this observation and info (in the base's own action map,
+    ``base_task``). The one definition, used while training (``agents.sb3_vec``) and while acting
+    (``SB3Controller``)."""
+    return own_map.to_gains(action, center=base.action_map.to_gains(base.act(obs, info)))
 
 
 def sha256_file(path: str | os.PathLike[str]) -> str:
@@ -156,7 +175,7 @@ class SB3Controller:
         meta: dict[str, Any],
         path: Path | None = None,
         action_map: ActionMap | None = None,
-        base: Any = None,
+        base: GainTableController | None = None,
     ) -> None:
         self.model = model
         self.meta = meta
@@ -224,25 +243,29 @@ class SB3Controller:
         rb = meta.get("residual_base")
         base = None
         if rb is not None:
-            if not isinstance(rb, dict) or not isinstance(rb.get("controller"), str):
+            ok = isinstance(rb, dict) and isinstance(rb.get("controller"), str)
+            if not ok or not isinstance(rb.get("sha256"), str) or not _SHA256.match(rb["sha256"]):
                 raise SB3LoadError(
-                    f"{meta_p}: residual_base = {rb!r}: must be {{'controller': name, 'sha256': ...}}"
+                    f"{meta_p}: residual_base = {rb!r}:"
+                    " must be {'controller': name, 'sha256': 64 hex digits}"
                 )
-            try:
-                base = load_base(rb["controller"], recorded, rb.get("sha256"))
-            except ValueError as e:
-                raise SB3LoadError(f"{meta_p}: {e}") from None
+            if not isinstance(rb.get("path"), (str, type(None))):
+                raise SB3LoadError(f"{meta_p}: residual_base path = {rb.get('path')!r}: must be a string")
             if action_map.kind != "residual":
                 raise SB3LoadError(
                     f"{meta_p}: a residual_base needs the residual action map, not {action_map.kind!r}"
                 )
+            try:
+                base = load_base(rb["controller"], recorded, rb["sha256"], rb.get("path"))
+            except (ValueError, SB3LoadError) as e:
+                raise SB3LoadError(f"{meta_p}: {e}") from None
         return cls(policy, meta, p, action_map, base)
 
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         if task is not None:
             self.env_map = task.action_map
         if self.base is not None:
-            self.base.reset(seed, task)
+            self.base.reset(seed, base_task(task))
         self._state = None
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -253,7 +276,7 @@ class SB3Controller:
         )
         a = np.asarray(action, dtype=np.float32)
         if self.base is not None:
-            return self.env_map.to_action(residual_gains(self.base, self.own_map, self.env_map, a, obs, info))
+            return self.env_map.to_action(residual_gains(self.base, self.own_map, a, obs, info))
         if self.own_map == self.env_map:  # (no round trip: SAC moves 100x on a 1e-7 change of its action)
             return a
         return self.env_map.to_action(self.own_map.to_gains(a))

@@ -14,7 +14,8 @@ Python env copies. It follows SB3's ``VecEnv`` contract exactly as ``DummyVecEnv
   ``VecMonitor(info_keywords=...)`` can record them. ``VecNormalize`` wraps it like any VecEnv.
 
 ``residual_base="gain-table"`` (with ``action_map="residual"``): residual learning around a classical
-controller. The action 0 is the gains the shipped gain table chooses for each env's set-point segment,
+controller. The action 0 is the gains the shipped gain table (or the one at ``residual_base_path``)
+chooses for each env's set-point segment,
 and each coordinate moves its gain by ``action_decades`` either way (``agents.sb3.residual_gains``, the
 same map ``SB3Controller`` acts through); the motors themselves run on the default action map.
 """
@@ -46,22 +47,37 @@ _STEP_KEYS = (
 class DCMotorSB3VecEnv(VecEnv):
     """``num_envs`` motors for SB3; ``env_kwargs`` are those of ``DCMotorPID-v0`` (preset, weights, ...)."""
 
-    def __init__(self, num_envs: int, residual_base: str | None = None, **env_kwargs: Any) -> None:
+    def __init__(
+        self,
+        num_envs: int,
+        residual_base: str | None = None,
+        residual_base_path: str | None = None,
+        **env_kwargs: Any,
+    ) -> None:
         self.base: Any = None
         if residual_base is not None:
             from agents.base import Task
-            from agents.sb3 import load_base
+            from agents.sb3 import base_task, load_base
+            from dcmotor_env.env import EnvConfig
 
             if env_kwargs.get("action_map") != "residual":
                 raise ValueError(
                     f"residual_base = {residual_base!r}: needs action_map='residual' (the policy's map),"
                     f" got {env_kwargs.get('action_map')!r}"
                 )
-            self.policy_map = DCMotorPIDVectorEnv(num_envs=1, **env_kwargs).config.action_map
-            env_kwargs = {k: x for k, x in env_kwargs.items() if k not in ("action_map", "action_decades")}
-            self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
-            self.base = load_base(residual_base, self.venv.config.plant.name)
-            self._task = Task(None, self.venv.config.plant, self.venv.config.action_map)
+            inner = {k: x for k, x in env_kwargs.items() if k not in ("action_map", "action_decades")}
+            self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **inner)
+            cfg = self.venv.config
+            self.policy_map = EnvConfig.build(
+                cfg.plant,
+                cfg.action_map.bounds,
+                "residual",
+                env_kwargs.get("action_decades", (3.0, 3.0, 4.0)),
+                cfg.weights,
+                None,
+            ).action_map
+            self.base = load_base(residual_base, cfg.plant.name, path=residual_base_path)
+            self._task = base_task(Task(None, cfg.plant, cfg.action_map))
         else:
             self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **env_kwargs)
             self.policy_map = self.venv.config.action_map
@@ -94,9 +110,8 @@ class DCMotorSB3VecEnv(VecEnv):
 
             if self._last is None:
                 raise RuntimeError("step_async() before reset()")
-            env_map = self.venv.config.action_map
-            gains = residual_gains(self.base, self.policy_map, env_map, self._actions, *self._last)
-            self._actions = env_map.to_action(gains)
+            gains = residual_gains(self.base, self.policy_map, self._actions, *self._last)
+            self._actions = self.venv.config.action_map.to_action(gains)
 
     def step_wait(self) -> VecEnvStepReturn:
         if self._actions is None:

@@ -139,6 +139,7 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
         env_kwargs=parse_hyperparams(a.env_kwargs, "--env-kwargs"),
         conf_file=a.conf_file,
         residual_base=a.residual_base,
+        residual_base_path=a.residual_base_table,
     )
     print(
         json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
@@ -385,6 +386,12 @@ def parser() -> argparse.ArgumentParser:
         default=None,
         choices=RESIDUAL_BASES,
         help="learn a residual around this controller's gains (needs --env-kwargs action_map:residual)",
+    )
+    rl.add_argument(
+        "--residual-base-table",
+        default=None,
+        metavar="PATH",
+        help="the gain table for --residual-base (default: the shipped one of --preset)",
     )
     _progress(rl, default=False)
 

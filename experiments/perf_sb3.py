@@ -9,7 +9,8 @@ PPO's settings as ``train-sb3`` ran them before (``BEFORE``), and for ``agents.s
 with the shipped recipe (``agents/hyperparams/ppo.yml``: its ``n_envs`` motors and hyperparameters), in
 one run on the same machine, one torch thread each, and their ratio. PPO is timed on the default env
 (where an untrained policy diverges and resets almost every step) and on the env options the shipped RL
-models learn with (``train_sb3.RL_ENV_KWARGS``), each side with the same env.
+models learn with (``train_sb3.RL_ENV_KWARGS``), each side with the same env; the batched side of the
+latter also runs the shipped PPO's residual base (the gain table), which plain envs do not have.
 """
 
 from __future__ import annotations
@@ -67,7 +68,7 @@ def ppo_steps_per_s(venv: Any, timesteps: int, **hp: Any) -> float:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     import torch
 
-    from experiments.train_sb3 import RL_ENV_KWARGS, load_conf
+    from experiments.train_sb3 import RL_ENV_KWARGS, SHIPPED_RECIPE, load_conf
 
     conf = load_conf("ppo")
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -87,20 +88,23 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "env_random_before": env_steps_per_s(_python_envs(4, 0), 600, random=True),
         "env_random_after": env_steps_per_s(_batched(n, 0), 60, random=True),
     }
-    for tag, kw in (("default", {}), ("rl", RL_ENV_KWARGS)):
+    # the shipped PPO's env: the residual map, and (batched only: plain envs have none) its base
+    rl_after = {**RL_ENV_KWARGS, "residual_base": SHIPPED_RECIPE["paper"]["ppo"]["residual_base"]}
+    for tag, kw, kw_after in (("default", {}, {}), ("rl", RL_ENV_KWARGS, rl_after)):
         res[f"ppo_{tag}_before"] = ppo_steps_per_s(_python_envs(4, 0, **kw), steps, **before_hp)
-        res[f"ppo_{tag}_after"] = ppo_steps_per_s(_batched(n, 0, **kw), steps, **after_hp)
+        res[f"ppo_{tag}_after"] = ppo_steps_per_s(_batched(n, 0, **kw_after), steps, **after_hp)
     print(f"SB3 throughput, steps/s (1 torch thread); before: make_vec_env 4 envs, after: batched {n} envs")
     print(f"{'':52}{'before':>10}{'after':>10}{'ratio':>8}")
     for key, label in (
         ("env_stable", "env steps, stable gains"),
         ("env_random", "env steps, random actions"),
         ("ppo_default", "PPO training (collect + update), default env"),
-        ("ppo_rl", "PPO training, env " + " ".join(f"{k}={v}" for k, v in RL_ENV_KWARGS.items())),
+        ("ppo_rl", "PPO training, the shipped PPO's env (residual map)"),
     ):
         b, x = res[f"{key}_before"], res[f"{key}_after"]
         print(f"{label:52}{b:10.0f}{x:10.0f}{x / b:7.1f}x")
     print(f"PPO before: {before_hp}\nPPO after ({conf['path']}): {after_hp}\n{steps} steps per PPO run")
+    print(f"shipped PPO's env: {RL_ENV_KWARGS}; after: also {rl_after['residual_base']} as the residual base")
     return res
 
 

@@ -308,7 +308,10 @@ def full(
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
     for algo in ("ppo", "sac"):
         if not (work / algo / "model.json").exists():
-            train_sb3(algo, rl_steps[algo], work / algo, preset=preset, **SHIPPED_RECIPE[preset][algo])
+            recipe = dict(SHIPPED_RECIPE[preset][algo])
+            if recipe.get("residual_base") == "gain-table":  # around the table remade above
+                recipe["residual_base_path"] = work / "gain-table"
+            train_sb3(algo, rl_steps[algo], work / algo, preset=preset, **recipe)
         print(f"[full] {algo}: {time.perf_counter() - t0:.0f} s")
     ctrls = [
         "fixed",

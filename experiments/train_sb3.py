@@ -150,11 +150,13 @@ def train_sb3(
     env_kwargs: dict[str, Any] | None = None,
     conf_file: str | Path | None = None,
     residual_base: str | None = None,
+    residual_base_path: str | Path | None = None,
 ) -> dict[str, Any]:
     """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
     ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it.
-    ``residual_base``: learn a residual around that controller (``agents.sb3.RESIDUAL_BASES``; needs
-    ``env_kwargs["action_map"] == "residual"``)."""
+    ``residual_base``: learn a residual around that controller (``agents.registry.RESIDUAL_BASES``; needs
+    ``env_kwargs["action_map"] == "residual"``), the table at ``residual_base_path`` (None: the shipped
+    one of the preset)."""
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
     conf = load_conf(algo, conf_file)
@@ -178,6 +180,8 @@ def train_sb3(
             )
         if algo == "recurrentppo":
             raise ValueError("--residual-base: not available for recurrentppo")
+    elif residual_base_path is not None:
+        raise ValueError("--residual-base-table: needs --residual-base")
     from experiments.procs import folder_lock
 
     with folder_lock(out):
@@ -194,6 +198,7 @@ def train_sb3(
             hp,
             conf["path"],
             residual_base,
+            None if residual_base_path is None else str(Path(residual_base_path).resolve()),
         )
 
 
@@ -256,6 +261,7 @@ def _train_sb3_locked(
     hp: dict[str, Any],
     conf_path: str,
     residual_base: str | None = None,
+    residual_base_path: str | None = None,
 ) -> dict[str, Any]:
     import stable_baselines3
     import torch
@@ -269,14 +275,18 @@ def _train_sb3_locked(
     torch.set_num_threads(1)
     preset = env_kwargs["preset"]
     (out / "monitor").mkdir(parents=True, exist_ok=True)
-    train_env = DCMotorSB3VecEnv(n_envs, residual_base, **env_kwargs)
+    train_env = DCMotorSB3VecEnv(n_envs, residual_base, residual_base_path, **env_kwargs)
     own_map = train_env.policy_map  # what the policy's actions mean
-    base_meta = None
+    base_meta: dict[str, Any] | None = None
     if residual_base is not None:
         base_meta = {"controller": residual_base, "sha256": train_env.base.meta["sha256"]}
+        if residual_base_path is not None:  # else the shipped table of the preset
+            base_meta["path"] = residual_base_path
 
     def controller(model: Any) -> SB3Controller:
-        base = None if base_meta is None else load_base(residual_base or "", preset, base_meta["sha256"])
+        if base_meta is None:
+            return SB3Controller(model, {}, action_map=own_map)
+        base = load_base(base_meta["controller"], preset, base_meta["sha256"], base_meta.get("path"))
         return SB3Controller(model, {}, action_map=own_map, base=base)
 
     venv = VecMonitor(train_env, filename=str(out / "monitor" / "train"), info_keywords=INFO_KEYWORDS)

@@ -11,7 +11,8 @@
 # Exploration noise is small (std 0.018 in action units: gains within about 4 % of the policy's mean)
 # because the action is the PID's gains every 0.01 s: a noisy integral gain scales the whole integral
 # term, so the speed ripples and eq. 21's last-sample error grows; with std 0.14 (log_std_init -2) the
-# training episodes of the untrained policy scored 20x worse than its deterministic actions.
+# early training episodes scored 25x worse (geometric mean J 5.4) than the same policy's deterministic
+# actions (0.214, the gain table).
 DCMotorPID-v0:
   n_envs: 256
   n_timesteps: !!float 8e6

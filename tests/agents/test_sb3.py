@@ -244,36 +244,44 @@ class _Zero:
 RESIDUAL = {"action_map": "residual", "action_decades": [1, 1, 1], "reward_j_scale": 1e-3}
 
 
-def test_a_residual_policy_at_zero_is_its_base_in_training_and_in_the_benchmark() -> None:
+@pytest.mark.parametrize("bounds", [None, [[0.0, 0.0, 1e-3], [10.0, 10.0, 0.05]]])
+def test_a_residual_policy_at_zero_is_its_base_in_training_and_in_the_benchmark(bounds) -> None:
     """Residual learning around the gain table: the action 0 means the table's gains, both where the
-    policy trains (the batched VecEnv, across auto-resets that restart single envs) and where it is
-    benched (SB3Controller in the harness); both give the gain table's own objective."""
+    policy trains (the batched VecEnv, across staggered auto-resets that restart single envs) and where
+    it is benched (SB3Controller in the harness's default env); with the env's default box both give the
+    gain table's own objective, and with another box (the training env's map differs from the
+    benchmark's) training and benchmark still agree."""
     from agents.gain_table import GainTableController
     from agents.sb3 import load_base
     from agents.sb3_vec import DCMotorSB3VecEnv
 
-    scen = Scenario.heldout(5, 31)
+    # different durations: the envs end and auto-reset at different steps
+    scen = [Scenario(s.omega0_rpm, s.setpoint_rpm, s.load_torque_nm, d)
+            for s, d in zip(Scenario.heldout(4, 31), (0.3, 0.5, 0.8, 1.5), strict=True)]  # fmt: skip
     # a mid-run set-point change exercises the table of set-point changes too
-    scen.append(Scenario(600.0, ((0.0, 1800.0), (0.6, 900.0)), 0.3, 1.5))
-    table = [r.objective for r in evaluate([("t", GainTableController.load())], scen)]
-    venv = DCMotorSB3VecEnv(len(scen), residual_base="gain-table", **RESIDUAL)
+    scen.append(Scenario(600.0, ((0.0, 1800.0), (0.6, 900.0)), 0.3, 1.2))
+    kw = {**RESIDUAL, **({} if bounds is None else {"gain_bounds": bounds})}
+    venv = DCMotorSB3VecEnv(len(scen), residual_base="gain-table", **kw)
     ctrl = SB3Controller(_Zero(), {}, action_map=venv.policy_map, base=load_base("gain-table", "paper"))
-    benched = [r.objective for r in evaluate([("r", ctrl)], scen)]
-    np.testing.assert_allclose(benched, table, rtol=1e-6)
 
+    def bench(sc):
+        return [r.objective for r in evaluate([("r", ctrl)], sc)]
+
+    if bounds is None:
+        table = [r.objective for r in evaluate([("t", GainTableController.load())], scen)]
+        np.testing.assert_allclose(bench(scen), table, rtol=1e-6)
     venv.set_options([s.to_dict() for s in scen])
     venv.reset()
+    episodes: list[list] = [[s] for s in scen]  # per env: scenario, objective, scenario, objective, ...
     zero = np.zeros((len(scen), 3), dtype=np.float32)
-    for _ in range(150):
+    for _ in range(400):
         _, _, dones, infos = venv.step(zero)
-    assert dones.all()
-    np.testing.assert_allclose([i["objective"] for i in infos], table, rtol=1e-6)
-    # second episodes: fresh draws after the auto-reset, each env restarted on its own
-    second = venv.venv.scenarios
-    want = [r.objective for r in evaluate([("t", GainTableController.load())], second)]  # type: ignore[arg-type]
-    for _ in range(150):
-        _, _, dones, infos = venv.step(zero)
-    np.testing.assert_allclose([i["objective"] for i in infos], want, rtol=1e-6)
+        for i in np.flatnonzero(dones):
+            episodes[i] += [infos[i]["objective"], venv.venv.scenarios[i]]
+    got = [j for e in episodes for j in e[1::2]]
+    ran = [s for e in episodes for s in e[0:-1:2]]
+    assert len(ran) >= 2 * len(scen) and len({round(s.duration_s, 2) for s in ran}) > 2
+    np.testing.assert_allclose(got, bench(ran), rtol=1e-6)
 
 
 def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_path: Path) -> None:
@@ -287,11 +295,26 @@ def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_
     assert ctrl.base is not None
     j = [r.objective for r in evaluate([("p", ctrl)], [Scenario.trial(1)])]
     assert j[0] < 1.0  # a stable controller on Trial 1
-    m = json.loads((tmp_path / "model.json").read_text())
-    m["residual_base"]["sha256"] = "0" * 64  # a policy trained around another table
-    (tmp_path / "model.json").write_text(json.dumps(m))
-    with pytest.raises(SB3LoadError, match="trained around"):
-        SB3Controller.load(tmp_path)
+    good = (tmp_path / "model.json").read_text()
+    for bad, match in (
+        ("0" * 64, "trained around"),  # a policy trained around another table
+        (5, "64 hex digits"),
+        (None, "64 hex digits"),
+    ):
+        m = json.loads(good)
+        m["residual_base"]["sha256"] = bad
+        (tmp_path / "model.json").write_text(json.dumps(m))
+        with pytest.raises(SB3LoadError, match=match):
+            SB3Controller.load(tmp_path)
+    (tmp_path / "model.json").write_text(good)
+    # the table at --residual-base-table is recorded by path, and the model loads beside it
+    other = tmp_path / "table"
+    shutil.copytree(Path(__file__).resolve().parents[2] / "agents" / "checkpoints" / "gain-table", other)
+    meta = train_sb3("ppo", 300, tmp_path / "p", seed=0, n_eval=1, eval_freq=300, n_envs=2,
+                     hyperparams={"n_steps": 150, "batch_size": 60}, env_kwargs=RESIDUAL,
+                     residual_base="gain-table", residual_base_path=other)  # fmt: skip
+    assert meta["residual_base"]["path"] == str(other.resolve())
+    assert SB3Controller.load(tmp_path / "p").base.path == other / "table.json"  # type: ignore[union-attr]
     with pytest.raises(ValueError, match="action_map:residual"):
         train_sb3("ppo", 300, tmp_path / "x", residual_base="gain-table")
     assert (
