@@ -72,7 +72,7 @@ CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
 #: (``gain_bounds`` = (low, high); otherwise the env's); their commands are in agents/checkpoints/README.md
 SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
-        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35, "cvar": 1.0},
+        "lstm": {"generations": 1800, "minutes": 60.0, "profile_share": 0.35, "cvar": 2.0},
         "ann": {
             "generations": 1200,
             "minutes": 60.0,
@@ -93,7 +93,7 @@ SHIPPED_LABEL_LIBRARY: dict[str, bool] = {"paper": False, "realistic": False}
 #: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
 SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
     "paper": {"ppo": None, "sac": None},
-    "realistic": {"ppo": 6_000_000, "sac": 20_000},
+    "realistic": {"ppo": None, "sac": 20_000},
 }
 
 

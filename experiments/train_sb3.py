@@ -90,7 +90,7 @@ RL_ENV_KWARGS: dict[str, Any] = {
 }
 #: the options (beyond the hyperparameter files) the shipped models of each preset were trained with
 #: (agents/checkpoints/README.md); ``reproduce --full`` uses them. The paper PPO learns a residual around
-#: the gain table; the realistic PPO predates ppo.yml's present settings and records its own.
+#: the gain table; the realistic PPO predates ppo.yml's present settings and has its own file.
 SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {
     "paper": {
         "ppo": {
@@ -105,8 +105,7 @@ SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {
         "ppo": {
             "env_kwargs": RL_ENV_KWARGS,
             "eval_freq": 500_000,
-            "n_envs": 64,
-            "hyperparams": {"batch_size": 2400, "n_epochs": 10, "policy_kwargs": {"log_std_init": -2}},
+            "conf_file": HYPERPARAMS / "ppo-realistic.yml",
         },
         "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
     },

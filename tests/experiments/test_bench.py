@@ -255,7 +255,7 @@ def test_reproduce_full_trains_the_rl_models_with_their_shipped_recipes() -> Non
                 .joinpath("model.json")
                 .read_text()
             )
-            conf = load_conf(algo)
+            conf = load_conf(algo, recipe.get("conf_file"))
             assert meta["env_kwargs"] == {"preset": preset, **recipe["env_kwargs"]}, (preset, algo)
             assert meta.get("residual_base", {}).get("controller") == recipe.get("residual_base"), (
                 preset,
