@@ -15,21 +15,25 @@ Python env copies. It follows SB3's ``VecEnv`` contract exactly as ``DummyVecEnv
 
 ``residual_base="gain-table"`` (with ``action_map="residual"``): residual learning around a classical
 controller. The action 0 is the gains the shipped gain table (or the one at ``residual_base_path``)
-chooses for each env's set-point segment,
-and each coordinate moves its gain by ``action_decades`` either way (``agents.sb3.residual_gains``, the
-same map ``SB3Controller`` acts through); the motors themselves run on the default action map.
+chooses for each env's set-point segment, and each coordinate moves its gain by ``action_decades`` either
+way (``agents.sb3.residual_gains``, the same map ``SB3Controller`` acts through); the motors themselves
+run on the default action map.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 from dcmotor_env.vector import DCMotorPIDVectorEnv
+
+if TYPE_CHECKING:
+    from agents.gain_table import GainTableController
 
 #: metrics copied to top-level info keys when an episode ends (VecMonitor's ``info_keywords``)
 INFO_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "steady_state_error_rpm")
@@ -54,11 +58,10 @@ class DCMotorSB3VecEnv(VecEnv):
         residual_base_path: str | None = None,
         **env_kwargs: Any,
     ) -> None:
-        self.base: Any = None
+        self.base: GainTableController | None = None
         if residual_base is not None:
             from agents.base import Task
             from agents.sb3 import base_task, load_base
-            from dcmotor_env.env import EnvConfig
 
             if env_kwargs.get("action_map") != "residual":
                 raise ValueError(
@@ -68,14 +71,9 @@ class DCMotorSB3VecEnv(VecEnv):
             inner = {k: x for k, x in env_kwargs.items() if k not in ("action_map", "action_decades")}
             self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **inner)
             cfg = self.venv.config
-            self.policy_map = EnvConfig.build(
-                cfg.plant,
-                cfg.action_map.bounds,
-                "residual",
-                env_kwargs.get("action_decades", (3.0, 3.0, 4.0)),
-                cfg.weights,
-                None,
-            ).action_map
+            # the policy's map: the inner env's box and (unless given) its decades, residual
+            decades = env_kwargs.get("action_decades", cfg.action_map.decades)
+            self.policy_map = replace(cfg.action_map, kind="residual", decades=tuple(decades))
             self.base = load_base(residual_base, cfg.plant.name, path=residual_base_path)
             self._task = base_task(Task(None, cfg.plant, cfg.action_map))
         else:

@@ -277,16 +277,15 @@ def _train_sb3_locked(
     train_env = DCMotorSB3VecEnv(n_envs, residual_base, residual_base_path, **env_kwargs)
     own_map = train_env.policy_map  # what the policy's actions mean
     base_meta: dict[str, Any] | None = None
-    if residual_base is not None:
+    eval_base = None  # the evaluations' own copy: the training env's base carries its envs' state
+    if train_env.base is not None:
         base_meta = {"controller": residual_base, "sha256": train_env.base.meta["sha256"]}
         if residual_base_path is not None:  # else the shipped table of the preset
             base_meta["path"] = residual_base_path
+        eval_base = load_base(base_meta["controller"], preset, base_meta["sha256"], residual_base_path)
 
     def controller(model: Any) -> SB3Controller:
-        if base_meta is None:
-            return SB3Controller(model, {}, action_map=own_map)
-        base = load_base(base_meta["controller"], preset, base_meta["sha256"], base_meta.get("path"))
-        return SB3Controller(model, {}, action_map=own_map, base=base)
+        return SB3Controller(model, {}, action_map=own_map, base=eval_base)
 
     venv = VecMonitor(train_env, filename=str(out / "monitor" / "train"), info_keywords=INFO_KEYWORDS)
     venv.seed(seed)
