@@ -9,6 +9,7 @@ its hidden state across decisions and ``reset`` clears it. Inference is numpy (n
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -16,7 +17,7 @@ import numpy as np
 
 from agents import checkpoint as ck
 from agents.base import Task
-from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, numpy_model
+from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, StackedNets, numpy_model
 from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
@@ -177,3 +178,53 @@ class LearnedGainController:
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         a = self.action_map.to_action(self.gains(feature_rows(info, self.spec)))
         return a if np.asarray(info["features"]).ndim == 2 else a[0]
+
+    @classmethod
+    def stacked(cls, ctrls: Sequence[LearnedGainController]) -> StackedGainControllers | None:
+        """One batched controller for ``ctrls`` side by side (controller ``j`` on the ``j``-th of k equal
+        shares of the rows), whose actions are bit for bit theirs; None unless they differ in their
+        weights and normalisation only. Build it after the controllers' ``reset``."""
+        c0 = ctrls[0]
+        same = all(
+            type(c) is type(c0)
+            and (c.model_config, c.spec, c.target_map, c.action_map)
+            == (c0.model_config, c0.spec, c0.target_map, c0.action_map)
+            for c in ctrls
+        )
+        return StackedGainControllers(ctrls) if same and len(ctrls) > 1 else None
+
+
+class StackedGainControllers:
+    """``k`` learned controllers of one model config acting together (``LearnedGainController.stacked``):
+    the feature rows, normalisation, networks (``StackedNets``) and action maps run once for all k
+    shares, so the per-decision Python work is about that of one controller."""
+
+    batched: ClassVar[bool] = True
+
+    def __init__(self, ctrls: Sequence[LearnedGainController]) -> None:
+        c0 = ctrls[0]
+        self.k = len(ctrls)
+        self.spec, self.model_config = c0.spec, c0.model_config
+        self.target_map, self.action_map = c0.target_map, c0.action_map
+        self.net = StackedNets([c.net for c in ctrls])
+        self.mean = np.stack([c.mean for c in ctrls])[:, None, :]
+        self.std = np.stack([c.std for c in ctrls])[:, None, :]
+        self._batch = 0
+
+    def reset(self, seed: int | None = None) -> None:
+        self._batch = 0
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        f = np.asarray(feature_rows(info, self.spec), dtype=np.float32)
+        n = self.model_config.n_features
+        if f.shape[1] != n or f.shape[0] % self.k or not np.all(np.isfinite(f)):
+            raise ValueError(f"features of shape {f.shape}: must be finite ({self.k} x B, {n})")
+        b = f.shape[0] // self.k
+        if b != self._batch:
+            self.net.reset(b)
+            self._batch = b
+        # as LearnedGainController.gains and act, per share
+        out = self.net.step((f.reshape(self.k, b, n) - self.mean) / self.std).astype(np.float64)
+        out = out.reshape(self.k * b, -1)
+        g = out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
+        return self.action_map.to_action(g)

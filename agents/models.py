@@ -14,6 +14,7 @@ controller), in float32; they match torch to rounding (tests).
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -194,6 +195,62 @@ class NumpyMLP:
         if self.cfg.skip:
             h = np.concatenate([h, np.tanh(x)], axis=1)
         return _head(self.cfg, h @ self.w_out + self.b_out)
+
+
+class StackedNets:
+    """``k`` networks of one config stepped together, network ``j`` on rows ``x[j]`` of a (k, B, n)
+    input. numpy multiplies a stack of matrices slice by slice with the 2-D product each network computes
+    alone, and the rest is elementwise, so network ``j``'s outputs are bit for bit those of its own
+    ``step`` on ``x[j]``, at a fraction of k separate calls' Python work (the closed-loop phase's
+    candidates, ``experiments.closed_loop``)."""
+
+    def __init__(self, nets: Sequence[NumpyLSTM | NumpyMLP]) -> None:
+        cfg = nets[0].cfg
+        if any(n.cfg != cfg or type(n) is not type(nets[0]) for n in nets):
+            raise ValueError("StackedNets: the networks must share one model config")
+        self.cfg = cfg
+        self.lstm = isinstance(nets[0], NumpyLSTM)
+        self.layers: list[tuple[np.ndarray, ...]] = [
+            tuple(np.stack([layer[i] for layer in layers]) for i in range(len(layers[0])))
+            for layers in zip(*(n.layers for n in nets), strict=True)
+        ]
+        self.w_out = np.stack([n.w_out for n in nets])
+        self.b_out = np.stack([n.b_out for n in nets])[:, None, :]
+        self.state: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def reset(self, batch: int) -> None:
+        k = self.w_out.shape[0]
+        self.state = [
+            (np.zeros((k, batch, h), np.float32), np.zeros((k, batch, h), np.float32))
+            for h in self.cfg.hidden
+        ]
+
+    def step(self, x: np.ndarray) -> np.ndarray:
+        """(k, B, n_features) standardised features -> (k, B, 3); advances the hidden states."""
+        x = np.asarray(x, dtype=np.float32)
+        h_in = x
+        if self.lstm:
+            new = []
+            for (w_ih, w_hh, b), (h, c) in zip(self.layers, self.state, strict=True):
+                z = h_in @ w_ih + h @ w_hh + b[:, None, :]  # as NumpyLSTM.step, per network
+                n = h.shape[2]
+                i, f, g, o = (
+                    _sigmoid(z[..., :n]),
+                    _sigmoid(z[..., n : 2 * n]),
+                    np.tanh(z[..., 2 * n : 3 * n]),
+                    _sigmoid(z[..., 3 * n :]),
+                )
+                c = f * c + i * g
+                h = o * np.tanh(c)
+                new.append((h, c))
+                h_in = h
+            self.state = new
+        else:
+            for w, b in self.layers:
+                h_in = np.maximum(h_in @ w + b[:, None, :], 0.0)
+        if self.cfg.skip:
+            h_in = np.concatenate([h_in, np.tanh(x)], axis=2)
+        return _head(self.cfg, h_in @ self.w_out + self.b_out)
 
 
 def numpy_model(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> NumpyLSTM | NumpyMLP:

@@ -6,14 +6,14 @@ mean over a minibatch of training conditions of ``log(J / J_label)``, the log-ra
 objective to the label's (the constant GA gains of that condition; clipped to ``±log(1000)`` so that one
 diverging condition, or one where J reaches 0, does not drown the rest). Every candidate of a generation
 sees the same minibatch (common random numbers), drawn afresh each generation from the training
-conditions. All rollouts go through the evaluation harness (one vector-env block per candidate). Every
-``val_every`` generations the current mean is scored on fixed validation conditions (geometric mean of
-J / J_label); the best head on validation, the imitation head included, is kept.
-Test conditions are never seen.
+conditions. All rollouts go through the evaluation harness (the candidates one process scores share its
+vector env, each in blocks of the harness's size). Every ``val_every`` generations the current mean is
+scored on fixed validation conditions (geometric mean of J / J_label); the best head on validation, the
+imitation head included, is kept. Test conditions are never seen.
 
 The candidates of a generation are scored in ``workers`` processes; a candidate's fitness is the same
-number whichever process scores it (the harness's fixed block size), so the result does not depend on
-``workers``.
+number whichever process scores it and whichever candidates share its vector env (the harness's fixed
+block size), so the result does not depend on ``workers``.
 """
 
 from __future__ import annotations
@@ -157,15 +157,13 @@ def head_objectives(
     scs: Sequence[Scenario],
     preset: str,
 ) -> list[np.ndarray]:
-    """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call per head)."""
+    """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call: the heads share
+    its vector envs, each still in blocks of the harness's size, so a head's objectives do not depend
+    on the company)."""
+    entries = [(f"candidate-{i}", make_controller(with_head(weights, t))) for i, t in enumerate(thetas)]
+    runs = evaluate(entries, scs, preset)
     return [
-        np.array(
-            [
-                r.objective
-                for r in evaluate([("candidate", make_controller(with_head(weights, t)))], scs, preset)
-            ]
-        )
-        for t in thetas
+        np.array([r.objective for r in runs[i * len(scs) : (i + 1) * len(scs)]]) for i in range(len(thetas))
     ]
 
 

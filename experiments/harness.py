@@ -10,10 +10,12 @@ the same record wherever and in whatever company it runs, on any number of worke
 Execution: a controller whose class sets ``batched = True`` (fixed gains, LSTM, ANN, SB3 policies) runs
 all its scenarios through the vector env, in blocks of ``BLOCK`` envs (the last block padded with copies
 of its last scenario): float32 inference gives bit-identical rows only for a fixed batch shape, so every
-scenario is evaluated in a block of the same size. Any other controller (the GA oracle, a user's class)
-runs one episode at a time in ``gym.make("DCMotorPID-v0")``. Controllers are built once per worker.
-Each run keeps the gains it applied every 0.01 s, so figures re-simulate it without running the
-controller (or the GA) again.
+scenario is evaluated in a block of the same size. Batched controllers run side by side in one vector
+env (``BLOCK`` envs each; the motors are independent), at a fraction of the per-step Python work of one
+vector env each: the instances given share one, the specs form one group per worker. Any other
+controller (the GA oracle, a user's class) runs one episode at a time in ``gym.make("DCMotorPID-v0")``.
+Controllers are built once per worker. Each run keeps the gains it applied every 0.01 s, so figures
+re-simulate it without running the controller (or the GA) again.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import numpy as np
 import dcmotor_env  # noqa: F401  (registers the env)
 from agents.base import Controller, Task, reset_controller
 from agents.registry import ControllerSpec
+from dcmotor_env.env import check_action
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 
@@ -96,10 +99,51 @@ def _task(plant: PlantConfig, env: Any, scenario: Scenario | None, scs: Sequence
     return Task(scenario, plant, cfg.action_map, cfg.weights, tuple(scs))
 
 
+@dataclass
+class _Member:
+    """One controller of a task: its label, spec string, instance, and whether its errors are a user's."""
+
+    label: str
+    spec: str
+    ctrl: Controller
+    user: bool
+
+    def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        if not self.user:
+            return fn(*args)
+        try:  # a user's own class: its errors are the user's, reported with its label
+            return fn(*args)
+        except ControllerError:
+            raise
+        except Exception as e:
+            raise ControllerError(
+                f"controller {self.label!r} ({self.spec}) raised {type(e).__name__}: {e}"
+            ) from e
+
+    def reset(self, seed: int, task: Task) -> None:
+        self._call(reset_controller, self.ctrl, seed, task)
+
+    def act(self, obs: np.ndarray, info: dict[str, Any], n: int | None = None) -> np.ndarray:
+        """The controller's action, checked: (3,) for one env, (n, 3) for ``n`` envs."""
+        return np.asarray(self._call(self._act, obs, info, n))
+
+    def _act(self, obs: np.ndarray, info: dict[str, Any], n: int | None) -> np.ndarray:
+        a = np.asarray(self.ctrl.act(obs, info))
+        if n is not None and a.shape != (n, 3):
+            raise ValueError(
+                f"controller {self.label!r} is batched but returned an action of shape {a.shape}"
+                f" for {n} envs: must be ({n}, 3)"
+            )
+        return check_action(a, n)
+
+
+def _rows(info: dict[str, Any], rows: slice, n: int) -> dict[str, Any]:
+    """The entries of a vector env's ``info`` for envs ``rows`` (per-env arrays have ``n`` rows)."""
+    return {k: v[rows] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) else v for k, v in info.items()}
+
+
 def _episodes(
-    label: str,
-    spec: str,
-    ctrl: Controller,
+    m: _Member,
     scs: Sequence[Scenario],
     plant: PlantConfig,
     seed: int,
@@ -110,20 +154,20 @@ def _episodes(
     runs = []
     for sc in scs:
         obs, info = env.reset(seed=seed, options=sc.to_dict())
-        reset_controller(ctrl, seed, _task(plant, env, sc))
+        m.reset(seed, _task(plant, env, sc))
         gains: list[np.ndarray] = []
         trace: dict[str, list[Any]] = {k: [] for k in trace_keys}
         while True:
             for k in trace_keys:
                 trace[k].append(np.asarray(info[k]))
-            obs, _, te, tr, info = env.step(ctrl.act(obs, info))
+            obs, _, te, tr, info = env.step(m.act(obs, info))
             gains.append(np.asarray(info["gains"], dtype=np.float64))
             if te or tr:
                 break
         runs.append(
             Run(
-                label,
-                spec,
+                m.label,
+                m.spec,
                 sc,
                 seed,
                 dict(info["metrics"]),
@@ -136,108 +180,127 @@ def _episodes(
     return runs
 
 
+def _actors(members: Sequence[_Member]) -> list[tuple[_Member, slice]]:
+    """Who acts on which rows of ``_batched``'s vector env (member ``j`` owns ``BLOCK`` rows from
+    ``j * BLOCK``): each member on its own, except runs of neighbours whose class can act as one
+    (``stacked``, e.g. ``LearnedGainController``: the closed-loop phase's candidates), bit for bit alike."""
+    out: list[tuple[_Member, slice]] = []
+    i = 0
+    while i < len(members):
+        m, j = members[i], i + 1
+        make = getattr(type(m.ctrl), "stacked", None)
+        while make is not None and j < len(members) and type(members[j].ctrl) is type(m.ctrl):
+            j += 1
+        run = members[i:j]
+        stack = make([x.ctrl for x in run]) if make is not None and len(run) > 1 else None
+        if stack is None or any(x.user for x in run):
+            out += [(x, slice((i + q) * BLOCK, (i + q + 1) * BLOCK)) for q, x in enumerate(run)]
+        else:
+            label = ",".join(x.label for x in run)
+            out.append((_Member(label, "stacked", stack, False), slice(i * BLOCK, j * BLOCK)))
+        i = j
+    return out
+
+
 def _batched(
-    label: str,
-    spec: str,
-    ctrl: Controller,
+    members: Sequence[_Member],
     scs: Sequence[Scenario],
     plant: PlantConfig,
     seed: int,
     trace_keys: Sequence[str],
-) -> list[Run]:
-    """All scenarios through the vector env, ``BLOCK`` envs at a time."""
+) -> list[list[Run]]:
+    """All scenarios through the vector env, ``BLOCK`` envs per controller at a time.
+
+    Several controllers share one vector env (controller ``j`` drives envs ``j * BLOCK`` to
+    ``(j + 1) * BLOCK``): the motors are simulated independently of each other, and every controller
+    still sees a batch of ``BLOCK`` rows, so its records are those it gets alone, at a fraction of the
+    per-step Python work of one vector env each."""
     from dcmotor_env.vector import DCMotorPIDVectorEnv
 
-    venv = DCMotorPIDVectorEnv(num_envs=BLOCK, preset=plant)
-    runs: list[Run] = []
+    k = len(members)
+    n_env = BLOCK * k
+    venv = DCMotorPIDVectorEnv(num_envs=n_env, preset=plant)
+    runs: list[list[Run]] = [[] for _ in members]
     for b0 in range(0, len(scs), BLOCK):
         block = list(scs[b0 : b0 + BLOCK])
         n = len(block)
         padded = block + [block[-1]] * (BLOCK - n)
-        obs, info = venv.reset(seed=[seed] * BLOCK, options={"scenarios": padded})
-        reset_controller(ctrl, seed, _task(plant, venv, None, padded))
+        obs, info = venv.reset(seed=[seed] * n_env, options={"scenarios": padded * k})
+        for m in members:
+            m.reset(seed, _task(plant, venv, None, padded))
+        actors = _actors(members)
         t_max = max(s.grid(plant)[0] for s in block)
-        gains = np.zeros((BLOCK, t_max, 3))
-        trace = {k: np.zeros((BLOCK, t_max, *np.shape(info[k])[1:])) for k in trace_keys}
-        live = np.zeros(BLOCK, dtype=bool)
-        live[:n] = True
-        length = np.zeros(BLOCK, dtype=int)
-        mets: list[dict[str, Any] | None] = [None] * BLOCK
-        objs = np.zeros(BLOCK)
+        gains = np.zeros((n_env, t_max, 3))
+        trace = {key: np.zeros((n_env, t_max, *np.shape(info[key])[1:])) for key in trace_keys}
+        live = np.zeros(n_env, dtype=bool)
+        for j in range(k):
+            live[j * BLOCK : j * BLOCK + n] = True
+        length = np.zeros(n_env, dtype=int)
+        mets: list[dict[str, Any] | None] = [None] * n_env
+        objs = np.zeros(n_env)
+        action = np.zeros((n_env, 3))  # float64: holds any controller's action exactly
         for t in range(t_max):
-            for k in trace_keys:
-                trace[k][:, t] = info[k]
-            action = np.asarray(ctrl.act(obs, info))
-            if action.shape != (BLOCK, 3):
-                raise ValueError(
-                    f"controller {label!r} is batched but returned an action of shape {action.shape}"
-                    f" for {BLOCK} envs: must be ({BLOCK}, 3)"
-                )
+            for key in trace_keys:
+                trace[key][:, t] = info[key]
+            for m, r in actors:
+                sub = info if r.stop - r.start == n_env else _rows(info, r, n_env)
+                action[r] = m.act(obs[r], sub, r.stop - r.start)
             obs, _, te, tr, info = venv.step(action)
             gains[:, t] = info["gains"]
             length[live] = t + 1
             ended = (te | tr) & live
-            for e in np.nonzero(ended)[0]:
+            for e in np.nonzero(ended)[0].tolist():
                 mets[e] = dict(info["metrics"][e])
                 objs[e] = float(info["objective"][e])
             live &= ~ended
             if not live.any():
                 break
-        for i, sc in enumerate(block):
-            m = mets[i]
-            assert m is not None, "an episode did not end within its scenario's steps"
-            runs.append(
-                Run(
-                    label,
-                    spec,
-                    sc,
-                    seed,
-                    m,
-                    float(objs[i]),
-                    gains[i, : length[i]].copy(),
-                    {k: v[i, : length[i]].copy() for k, v in trace.items()},
+        for q, (m, out) in enumerate(zip(members, runs, strict=True)):
+            for i, sc in enumerate(block):
+                e = q * BLOCK + i
+                met = mets[e]
+                assert met is not None, "an episode did not end within its scenario's steps"
+                out.append(
+                    Run(
+                        m.label,
+                        m.spec,
+                        sc,
+                        seed,
+                        met,
+                        float(objs[e]),
+                        gains[e, : length[e]].copy(),
+                        {key: v[e, : length[e]].copy() for key, v in trace.items()},
+                    )
                 )
-            )
     venv.close()
     return runs
 
 
 def _run_task(
-    entry: Entry,
+    entries: Sequence[Entry],
     scs: Sequence[Scenario],
     plant: PlantConfig,
     seed: int,
     trace_keys: Sequence[str],
-) -> list[Run]:
+) -> list[list[Run]]:
+    """The runs of each of ``entries`` (all batched, sharing one vector env; or one unbatched entry)."""
     from threadpoolctl import threadpool_limits
 
     # a controller's matrices are small: one BLAS thread is 4x faster than a pool, whose spinning
     # threads also starve every other process on the machine
     with threadpool_limits(limits=1, user_api="blas"):
-        return _run_task_here(entry, scs, plant, seed, trace_keys)
-
-
-def _run_task_here(
-    entry: Entry,
-    scs: Sequence[Scenario],
-    plant: PlantConfig,
-    seed: int,
-    trace_keys: Sequence[str],
-) -> list[Run]:
-    if isinstance(entry, ControllerSpec):
-        label, spec, ctrl = entry.label, entry.spec, entry.build(plant)
-    else:
-        label, ctrl = entry
-        spec = getattr(ctrl, "spec", type(ctrl).__name__)
-    run = _batched if getattr(ctrl, "batched", False) else _episodes
-    if not (isinstance(entry, ControllerSpec) and ":" in entry.name):
-        return run(label, spec, ctrl, scs, plant, seed, trace_keys)
-    try:  # a user's own class: its errors are the user's, reported with its label
-        return run(label, spec, ctrl, scs, plant, seed, trace_keys)
-    except ControllerError:
-        raise
-    except Exception as e:
-        raise ControllerError(f"controller {label!r} ({spec}) raised {type(e).__name__}: {e}") from e
+        members = []
+        for entry in entries:
+            if isinstance(entry, ControllerSpec):
+                label, spec, ctrl = entry.label, entry.spec, entry.build(plant)
+                user = ":" in entry.name
+            else:
+                label, ctrl = entry
+                spec, user = getattr(ctrl, "spec", type(ctrl).__name__), False
+            members.append(_Member(label, spec, ctrl, user))
+        if all(getattr(m.ctrl, "batched", False) for m in members):
+            return _batched(members, scs, plant, seed, trace_keys)
+        return [_episodes(m, scs, plant, seed, trace_keys) for m in members]
 
 
 def _chunks(n: int, k: int) -> list[range]:
@@ -289,31 +352,41 @@ def evaluate(
     w = workers or cpu_count()
     if w < 1:
         raise ValueError(f"workers = {workers!r}: must be >= 1")
-    # tasks: (entry index, scenario range); a batched controller is one task, others one per worker
-    tasks: list[tuple[int, range]] = []
-    for ci, e in enumerate(controllers):
-        if is_batched(e, plant) or not isinstance(e, ControllerSpec):
-            tasks.append((ci, range(len(scs))))
-        else:
-            tasks += [(ci, r) for r in _chunks(len(scs), w)]
+    # tasks: (entry indices, scenario range). Batched controllers share vector envs: those run here
+    # form one task, the specs are split into one task per worker. Any other controller is one task
+    # per worker's share of the scenarios (a spec) or one task (an instance).
+    every = range(len(scs))
+    here = [ci for ci, e in enumerate(controllers) if not isinstance(e, ControllerSpec)]
+    specs = [ci for ci, e in enumerate(controllers) if isinstance(e, ControllerSpec)]
+    here_b = [ci for ci in here if is_batched(controllers[ci], plant)]
+    specs_b = [ci for ci in specs if is_batched(controllers[ci], plant)]
+    local: list[tuple[list[int], range]] = [([ci], every) for ci in here if ci not in here_b]
+    if here_b:
+        local.append((here_b, every))
+    remote = [([specs_b[i] for i in g], every) for g in _chunks(len(specs_b), w)]
+    remote += [([ci], r) for ci in specs if ci not in specs_b for r in _chunks(len(scs), w)]
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=len(controllers) * len(scs), unit="run", desc="evaluate")
-    results: dict[int, list[Run]] = {}
+    results: dict[tuple[int, int], list[Run]] = {}
 
-    def done(k: int, runs: list[Run]) -> None:
-        results[k] = runs
-        if bar is not None:
-            bar.update(len(runs))
-        if on_result is not None:
-            on_result(runs)
+    def done(task: tuple[list[int], range], runs: list[list[Run]]) -> None:
+        for ci, rs in zip(task[0], runs, strict=True):
+            results[ci, task[1].start] = rs
+            if bar is not None:
+                bar.update(len(rs))
+            if on_result is not None:
+                on_result(rs)
 
-    remote = [k for k, (ci, _) in enumerate(tasks) if isinstance(controllers[ci], ControllerSpec)]
-    for k, (ci, r) in enumerate(tasks):  # instances run here
-        if k not in remote:
-            done(k, _run_task(controllers[ci], [scs[i] for i in r], plant, seed, trace_keys))
+    for task in local:
+        done(
+            task,
+            _run_task(
+                [controllers[ci] for ci in task[0]], [scs[i] for i in task[1]], plant, seed, trace_keys
+            ),
+        )
     if remote:
         from joblib import delayed
 
@@ -322,15 +395,15 @@ def evaluate(
         par = parallel(min(w, len(remote)), return_as="generator")
         gen = par(
             delayed(_run_task)(
-                controllers[tasks[k][0]], [scs[i] for i in tasks[k][1]], plant, seed, trace_keys
+                [controllers[ci] for ci in t[0]], [scs[i] for i in t[1]], plant, seed, trace_keys
             )
-            for k in remote
+            for t in remote
         )
-        for k, runs in zip(remote, gen, strict=True):
-            done(k, runs)
+        for task, runs in zip(remote, gen, strict=True):
+            done(task, runs)
     if bar is not None:
         bar.close()
-    return [run for k in range(len(tasks)) for run in results[k]]
+    return [run for key in sorted(results) for run in results[key]]
 
 
 def objectives(runs: Sequence[Run], label: str | None = None) -> np.ndarray:

@@ -4,7 +4,9 @@
 
 Reference: a plain torch ``nn.LSTM`` step (LSTM(128) -> LSTM(64) -> Linear(3), batch 1, one time step,
 state carried) against ``LSTMController.act`` (feature standardisation, the numpy LSTM step, gains ->
-action). Goal: ratio <= 0.75.
+action). Goal: ratio <= 0.75. Then the closed-loop phase: a CMA-ES generation in 1 and 2 processes, and
+one process's 8 candidates sharing the harness's vector env (as the phase scores them) against one
+harness call each (as it did before), side by side, with a check that the objectives are the same.
 """
 
 from __future__ import annotations
@@ -82,7 +84,14 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
     from agents import checkpoint as ck
     from agents.lstm import LSTMController
     from dcmotor_env.scenario import Scenario
-    from experiments.closed_loop import ClosedLoopConfig, finetune_head
+    from experiments.closed_loop import (
+        ClosedLoopConfig,
+        finetune_head,
+        head_objectives,
+        head_vector,
+        training_profiles,
+        with_head,
+    )
     from experiments.harness import evaluate
 
     weights, meta = ck.load(ctrl.path)  # type: ignore[attr-defined]
@@ -106,6 +115,32 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
         f"closed-loop CMA-ES generation (batch {cfg.batch}, population {cfg.popsize}, profiles"
         f" {cfg.profile_share}): 1 process {secs[1]:.3f} s, 2 processes {secs[2]:.3f} s;"
         f" ratio {secs[1] / secs[2]:.2f}x; same head: {same}"
+    )
+    # one process's share of a generation (8 heads on one minibatch): the heads sharing the harness's
+    # vector env (how the phase scores them) against one harness call per head (how it did before)
+    theta = head_vector(weights)
+    rng = np.random.default_rng(0)
+    heads = [theta + cfg.sigma * rng.standard_normal(theta.size) for _ in range(cfg.popsize // 2)]
+    n_prof = round(cfg.profile_share * cfg.batch)
+    scs = train[: cfg.batch - n_prof] + training_profiles(n_prof, 1)
+
+    def make(w: dict[str, np.ndarray]) -> LSTMController:
+        return LSTMController(w, meta)
+
+    def apart() -> list[np.ndarray]:
+        return [
+            np.array([r.objective for r in evaluate([("c", make(with_head(weights, t)))], scs)])
+            for t in heads
+        ]
+
+    shared = head_objectives(make, weights, heads, scs, "paper")
+    one_each = apart()
+    t_shared = per_call(lambda: head_objectives(make, weights, heads, scs, "paper"), 3)
+    t_apart = per_call(apart, 3)
+    same = all(np.array_equal(a, b) for a, b in zip(shared, one_each, strict=True))
+    print(
+        f"{len(heads)} heads x {len(scs)} conditions, one process: one vector env each {t_apart:.3f} s,"
+        f" sharing one {t_shared:.3f} s; ratio {t_apart / t_shared:.2f}x; same objectives: {same}"
     )
 
 

@@ -41,6 +41,33 @@ def test_numpy_mlp_matches_torch(skip: bool) -> None:
     assert np.all(ref > 0)  # softplus head: gains are positive
 
 
+@pytest.mark.parametrize("kind", ["lstm", "ann"])
+@pytest.mark.parametrize("skip", [False, True])
+@pytest.mark.parametrize("head", ["softplus", "action"])
+def test_stacked_nets_are_bit_for_bit_each_net_alone(kind: str, skip: bool, head: str) -> None:
+    """StackedNets steps k networks on k batches at once (the closed-loop phase's candidates); each
+    network's outputs must be exactly those of its own step, over a sequence (the LSTM's state)."""
+    from agents.models import StackedNets
+
+    cfg = ModelConfig(kind, n_features=6, hidden=(16, 8), skip=skip, head=head)
+    nets = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        nets.append(numpy_model(cfg, weights_of(build_torch(cfg))))
+    x = np.random.default_rng(0).normal(size=(12, 3, 64, 6)).astype(np.float32) * 3.0
+    stack = StackedNets(nets)
+    stack.reset(64)
+    for net in nets:
+        net.reset(64)
+    for t in range(x.shape[0]):
+        out = stack.step(x[t])
+        for j, net in enumerate(nets):
+            np.testing.assert_array_equal(out[j], net.step(x[t, j]))
+    with pytest.raises(ValueError, match="one model config"):
+        other = ModelConfig(kind, n_features=6, hidden=(16, 4), skip=skip, head=head)
+        StackedNets([nets[0], numpy_model(other, weights_of(build_torch(other)))])
+
+
 def test_model_config_validation() -> None:
     with pytest.raises(ValueError, match="kind"):
         ModelConfig("gru")

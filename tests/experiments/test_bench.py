@@ -63,6 +63,72 @@ def test_batched_and_single_env_paths_agree_for_fixed_gains() -> None:
         np.testing.assert_allclose(x.gains, np.tile([2.05, 10.0, 0.009], (sc.n_steps, 1)), rtol=1e-6)
 
 
+class Batched:
+    """A user's batched controller: constant gains, or a failure at the 3rd step (``fail``)."""
+
+    batched = True
+
+    def __init__(self, fail: str = "") -> None:
+        self.fail, self.t = fail == "fail", 0
+
+    def reset(self, seed=None):
+        self.t = 0
+
+    def act(self, obs, info):
+        self.t += 1
+        if self.fail and self.t == 3:
+            raise RuntimeError("boom")
+        return np.zeros((len(obs), 3))
+
+
+def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone() -> None:
+    """The harness runs batched controllers side by side in one vector env (the closed-loop phase's
+    candidates, bench's specs): each must get, bit for bit, the records it gets alone, also when its
+    neighbours diverge, end earlier or later, or are a user's class."""
+    from agents import checkpoint as ck
+    from agents.fixed import FixedController
+    from agents.lstm import LSTMController
+    from agents.mlp import ANNController
+    from experiments.closed_loop import head_vector, with_head
+    from experiments.harness import _actors, _Member
+
+    w, meta = ck.load("agents/checkpoints/lstm")
+    th = head_vector(w)
+    rng = np.random.default_rng(3)
+    heads = [th, th + 0.05 * rng.standard_normal(th.size), th + 3.0 * rng.standard_normal(th.size)]
+    entries = [(f"h{i}", LSTMController(with_head(w, t), meta)) for i, t in enumerate(heads)]
+    scs = [Scenario.trial(3), *Scenario.heldout(6, 5), Scenario(2000, 2000, 0.0)]  # lengths differ
+    wa, meta_a = ck.load("agents/checkpoints/ann")
+    ta = head_vector(wa)
+    ann = [ANNController(with_head(wa, ta + s * rng.standard_normal(ta.size)), meta_a) for s in (0.0, 0.3)]
+    entries += [("fixed", FixedController()), ("user", Batched()), ("a0", ann[0]), ("a1", ann[1])]
+    # the neighbouring LSTMs, and the ANNs, act as one stack: the same actions as each alone
+    stacks = [m.ctrl for m, _ in _actors([_Member(lab, "", c, False) for lab, c in entries])]
+    assert [type(c).__name__ for c in stacks].count("StackedGainControllers") == 2
+    together = evaluate(entries, scs, trace_keys=("features",))
+    assert any(r.diverged for r in together) and not all(r.diverged for r in together)
+    for e in entries:
+        alone = evaluate([e], scs, trace_keys=("features",))
+        mine = [r for r in together if r.controller == e[0]]
+        for x, y in zip(alone, mine, strict=True):
+            assert x.record() == y.record()
+            np.testing.assert_array_equal(x.gains, y.gains)
+            np.testing.assert_array_equal(x.trace["features"], y.trace["features"])
+
+
+@pytest.mark.parametrize(
+    "spec", ["tests.experiments.test_bench:Batched=fail", "tests.experiments.test_bench:Constant"]
+)
+def test_a_users_controller_error_names_it_also_beside_others(spec: str) -> None:
+    from experiments.harness import ControllerError
+
+    specs = parse_specs(f"fixed,lstm,mine={spec}")
+    if spec.endswith("Constant"):  # a bad action from a one-env class
+        specs[2] = ControllerSpec("mine", "tests.experiments.test_bench:Constant", "nan;1;1")
+    with pytest.raises(ControllerError, match="controller 'mine'"):
+        evaluate(specs, Scenario.heldout(2, 1))
+
+
 def test_ga_oracle_same_record_in_bench_and_reproduce_seed_policy() -> None:
     # the issue's reproducer: Trial 2's oracle was 0.0103 in reproduce and 0.0266 in bench
     alone = evaluate(parse_specs("ga-oracle"), [Scenario.trial(2)])[0]
