@@ -191,7 +191,11 @@ class LearnedGainController:
             == (c0.model_config, c0.spec, c0.target_map, c0.action_map)
             for c in ctrls
         )
-        return StackedGainControllers(ctrls) if same and len(ctrls) > 1 else None
+        # a subclass that changes how a decision is made is not what the stack computes
+        own = all(
+            getattr(type(c0), f) is getattr(LearnedGainController, f) for f in ("act", "gains", "reset")
+        )
+        return StackedGainControllers(ctrls) if same and own and len(ctrls) > 1 else None
 
 
 class StackedGainControllers:

@@ -188,12 +188,14 @@ def _actors(members: Sequence[_Member]) -> list[tuple[_Member, slice]]:
     i = 0
     while i < len(members):
         m, j = members[i], i + 1
-        make = getattr(type(m.ctrl), "stacked", None)
-        while make is not None and j < len(members) and type(members[j].ctrl) is type(m.ctrl):
+        # only the package's own classes: a user's class keeps its own act (and its own errors)
+        make = None if m.user else getattr(type(m.ctrl), "stacked", None)
+        make = make if callable(make) else None
+        while make and j < len(members) and type(members[j].ctrl) is type(m.ctrl) and not members[j].user:
             j += 1
         run = members[i:j]
         stack = make([x.ctrl for x in run]) if make is not None and len(run) > 1 else None
-        if stack is None or any(x.user for x in run):
+        if stack is None:
             out += [(x, slice((i + q) * BLOCK, (i + q + 1) * BLOCK)) for q, x in enumerate(run)]
         else:
             label = ",".join(x.label for x in run)
@@ -243,6 +245,8 @@ def _batched(
             for key in trace_keys:
                 trace[key][:, t] = info[key]
             for m, r in actors:
+                if not live[r].any():  # its episodes have ended: as alone, it is not asked again
+                    continue
                 sub = info if r.stop - r.start == n_env else _rows(info, r, n_env)
                 action[r] = m.act(obs[r], sub, r.stop - r.start)
             obs, _, te, tr, info = venv.step(action)
@@ -283,7 +287,7 @@ def _run_task(
     seed: int,
     trace_keys: Sequence[str],
 ) -> list[list[Run]]:
-    """The runs of each of ``entries`` (all batched, sharing one vector env; or one unbatched entry)."""
+    """The runs of each of ``entries``, in order (the batched ones sharing vector envs)."""
     from threadpoolctl import threadpool_limits
 
     # a controller's matrices are small: one BLAS thread is 4x faster than a pool, whose spinning
@@ -298,9 +302,24 @@ def _run_task(
                 label, ctrl = entry
                 spec, user = getattr(ctrl, "spec", type(ctrl).__name__), False
             members.append(_Member(label, spec, ctrl, user))
-        if all(getattr(m.ctrl, "batched", False) for m in members):
-            return _batched(members, scs, plant, seed, trace_keys)
-        return [_episodes(m, scs, plant, seed, trace_keys) for m in members]
+        # batched instances share vector envs, each instance once per env (one given under two labels
+        # would otherwise act twice per step); the others run one episode at a time
+        groups: list[list[int]] = []
+        out: list[list[Run]] = [[] for _ in members]
+        for q, m in enumerate(members):
+            if getattr(m.ctrl, "batched", False):
+                g = next((g for g in groups if all(members[x].ctrl is not m.ctrl for x in g)), None)
+                if g is None:
+                    groups.append(g := [])
+                g.append(q)
+            else:
+                out[q] = _episodes(m, scs, plant, seed, trace_keys)
+        for g in groups:
+            for q, runs in zip(
+                g, _batched([members[x] for x in g], scs, plant, seed, trace_keys), strict=True
+            ):
+                out[q] = runs
+        return out
 
 
 def _chunks(n: int, k: int) -> list[range]:

@@ -104,8 +104,9 @@ SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {
     "realistic": {
         "ppo": {
             "env_kwargs": RL_ENV_KWARGS,
+            "residual_base": "gain-table",
             "eval_freq": 500_000,
-            "conf_file": HYPERPARAMS / "ppo-realistic.yml",
+            "n_eval": 50,
         },
         "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
     },

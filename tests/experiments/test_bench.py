@@ -75,10 +75,12 @@ class Batched:
         self.t = 0
 
     def act(self, obs, info):
+        from dcmotor_env.actions import ActionMap
+
         self.t += 1
         if self.fail and self.t == 3:
             raise RuntimeError("boom")
-        return np.zeros((len(obs), 3))
+        return np.tile(ActionMap().to_action(np.array([2.05, 10.0, 0.009])), (len(obs), 1))
 
 
 def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone() -> None:
@@ -114,6 +116,75 @@ def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone
             assert x.record() == y.record()
             np.testing.assert_array_equal(x.gains, y.gains)
             np.testing.assert_array_equal(x.trace["features"], y.trace["features"])
+
+
+class Flagged(Batched):
+    """A user's batched class with an unrelated class attribute named ``stacked``."""
+
+    stacked = True
+
+
+class PerInstance:
+    """Batched or not per instance (``single``: one env at a time), though the class says batched."""
+
+    def __init__(self, arg: str = "") -> None:
+        self._b = arg != "single"
+
+    @property
+    def batched(self) -> bool:
+        return self._b
+
+    def reset(self, seed=None):
+        pass
+
+    def act(self, obs, info):
+        return np.zeros((len(obs), 3)) if np.ndim(obs) == 2 else np.zeros(3)
+
+
+class Schedule:
+    """A stateful batched controller: its gains follow its own step count."""
+
+    batched = True
+
+    def reset(self, seed=None):
+        self.t = 0
+
+    def act(self, obs, info):
+        self.t += 1
+        return np.full((len(obs), 3), -1.0 + min(self.t, 100) / 100.0)
+
+
+def test_company_cannot_change_a_controller_in_the_ways_a_review_found() -> None:
+    """Found in review of the shared vector env: a subclass's own act was replaced by the stack's; a
+    user's attribute named ``stacked`` was called; one instance that says it is not batched sent its
+    batched neighbours one env at a time (float32 rounding changed the LSTM's J); one instance given
+    twice acted twice per step."""
+    from agents.lstm import LSTMController
+
+    class Capped(LSTMController):
+        def act(self, obs, info):  # a user's LSTM that caps Kp at 1
+            g = self.action_map.to_gains(super().act(obs, info))
+            g[..., 0] = np.minimum(g[..., 0], 1.0)
+            return self.action_map.to_action(g)
+
+    scs = [Scenario.trial(1), *Scenario.heldout(2, 4)]
+
+    def same(a: list, b: list) -> bool:
+        return all(
+            x.record() == y.record() and np.array_equal(x.gains, y.gains) for x, y in zip(a, b, strict=True)
+        )
+
+    one, two = Capped.load(), Capped.load()
+    alone = evaluate([("c1", one)], scs)
+    together = evaluate([("c1", one), ("c2", two)], scs)
+    assert same(alone, together[:3]) and max(r.gains[:, 0].max() for r in together) <= 1.0 + 1e-6
+    flagged = "a=tests.experiments.test_bench:Flagged,b=tests.experiments.test_bench:Flagged"
+    assert len(evaluate(parse_specs(flagged), scs)) == 6
+    lstm = evaluate(parse_specs("lstm"), scs)
+    beside = evaluate(parse_specs("lstm,x=tests.experiments.test_bench:PerInstance=single"), scs)
+    assert same(lstm, beside[:3])
+    s = Schedule()
+    assert same(evaluate([("a", s)], scs), evaluate([("a", s), ("b", s)], scs)[:3])
 
 
 @pytest.mark.parametrize(
