@@ -88,29 +88,15 @@ RL_ENV_KWARGS: dict[str, Any] = {
     "action_decades": [1, 1, 1],
     "reward_j_scale": 1e-3,
 }
-#: the options (beyond the hyperparameter files) the shipped models of each preset were trained with
-#: (agents/checkpoints/README.md); ``reproduce --full`` uses them. The paper PPO learns a residual around
-#: the gain table; the realistic PPO predates ppo.yml's present settings and has its own file.
-SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {
-    "paper": {
-        "ppo": {
-            "env_kwargs": RL_ENV_KWARGS,
-            "residual_base": "gain-table",
-            "eval_freq": 500_000,
-            "n_eval": 50,
-        },
-        "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
-    },
-    "realistic": {
-        "ppo": {
-            "env_kwargs": RL_ENV_KWARGS,
-            "residual_base": "gain-table",
-            "eval_freq": 500_000,
-            "n_eval": 50,
-        },
-        "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
-    },
+#: the options (beyond the hyperparameter files) the shipped models were trained with
+#: (agents/checkpoints/README.md), the same for both presets; ``reproduce --full`` uses them. PPO learns
+#: a residual around the preset's gain table.
+_RECIPE: dict[str, dict[str, Any]] = {
+    "ppo": {"env_kwargs": RL_ENV_KWARGS, "residual_base": "gain-table", "eval_freq": 500_000, "n_eval": 50},
+    "sac": {"env_kwargs": RL_ENV_KWARGS, "eval_freq": 5_000},
 }
+#: per preset (the RL steps, which differ, are ``experiments.reproduce.SHIPPED_RL_STEPS``)
+SHIPPED_RECIPE: dict[str, dict[str, dict[str, Any]]] = {"paper": _RECIPE, "realistic": _RECIPE}
 
 
 class CycleScenarios(gym.Wrapper):
