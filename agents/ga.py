@@ -39,6 +39,7 @@ from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
 from dcmotor_env.params import GainBounds, PlantConfig, get_preset
+from dcmotor_env.plant import closed_loop_stable
 from dcmotor_env.scenario import Scenario, as_scenario
 
 ENGINES = ("pygad", "vectorized")
@@ -70,6 +71,13 @@ class GAConfig:
     #: gain sets (Kp, Ki, Kd) placed in every initial population in place of its last Sobol points: a
     #: library of the basins where eq. 21's optima lie, so a short GA does not miss one it never sampled
     seed_points: tuple[tuple[float, float, float], ...] = ()
+    #: only gains whose closed loop is stable, on a plant without supply or current limit
+    #: (``dcmotor_env.plant.closed_loop_stable``, exact there; with a limit the loop chatters at it instead,
+    #: and the objective alone decides): a condition whose search ends on an unstable loop, one growing too
+    #: slowly to reach the speed limit within the horizon, is searched again (same seeds) with unstable
+    #: gains counted as diverging. The second search only where needed, so that every other condition
+    #: keeps exactly the unconstrained search's result
+    stable_only: bool = False
 
     def __post_init__(self) -> None:
         o = "GAConfig"
@@ -111,6 +119,8 @@ class GAConfig:
                 f"{o}.seed_points: {len(pts)} gain sets: must be fewer than population ({self.population})"
             )
         object.__setattr__(self, "seed_points", pts)
+        if not isinstance(self.stable_only, bool):
+            raise ValueError(f"{o}.stable_only = {self.stable_only!r}: must be a bool")
         for name in ("polish_step", "polish_separation"):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0.0 < val <= 1.0:
@@ -119,6 +129,8 @@ class GAConfig:
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["seed_points"] = [list(q) for q in self.seed_points]  # as JSON reads it back
+        if not self.stable_only:  # absent, as before the option: the config hashes of older datasets hold
+            del d["stable_only"]
         return d
 
     def step_at(self, generation: int) -> float:
@@ -150,6 +162,7 @@ class Fitness:
         action_map: ActionMap,
         weights: Sequence[float],
         population: int,
+        stable_only: bool = False,
     ) -> None:
         self.scenarios = list(scenarios)
         self.n_sub = self.scenarios[0].grid(plant)[1]
@@ -159,8 +172,21 @@ class Fitness:
         self.action_map = action_map
         self.weights = np.asarray(mt.check_weights(weights))
         self.plant = plant
+        self.stable_only = stable_only and self.limits_free(plant)
         self._batches: dict[int, tuple[MotorBatch, list[Scenario]]] = {}
         self.evaluations = 0
+
+    @staticmethod
+    def limits_free(plant: PlantConfig) -> bool:
+        """Whether ``plant`` has neither supply nor current limit: its closed loop is then the linear one
+        ``closed_loop_stable`` tests."""
+        return plant.vmax == math.inf and plant.imax == math.inf
+
+    def _score(self, mb: MotorBatch, gains: np.ndarray) -> np.ndarray:
+        j = mb.objective(self.weights)
+        if self.stable_only:
+            j = np.where(closed_loop_stable(self.plant, gains), j, mt.DIVERGENCE_PENALTY)
+        return j
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """``u`` (C * k, 3) action coordinates, k per condition -> objective (C * k,)."""
@@ -173,24 +199,27 @@ class Fitness:
             self._batches[n] = (MotorBatch(self.plant, n, stats="objective"), scs)
         mb, scs = self._batches[n]
         mb.reset(scs)
-        mb.advance(self.action_map.to_gains(u), self.n_sub)
+        gains = self.action_map.to_gains(u)
+        mb.advance(gains, self.n_sub)
         self.evaluations += n
-        return mb.objective(self.weights)
+        return self._score(mb, gains)
 
     def pairs(self, cond: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Objective of point ``u[i]`` on condition ``cond[i]`` (any number of points per condition)."""
         n = u.shape[0]
         mb = MotorBatch(self.plant, n, stats="objective")
         mb.reset([self.scenarios[int(c)] for c in cond])
-        mb.advance(self.action_map.to_gains(np.clip(u, -1.0, 1.0)), self.n_sub)
+        gains = self.action_map.to_gains(np.clip(u, -1.0, 1.0))
+        mb.advance(gains, self.n_sub)
         self.evaluations += n
-        return mb.objective(self.weights)
+        return self._score(mb, gains)
 
 
 #: The paper preset's basins of eq. 21 (Kp, Ki, Kd): the 6 k-means centres, in action coordinates, of the
 #: optima differential evolution found on 100 conditions of a ``--seed 780`` dataset, a calibration set no
-#: benchmark or dataset of the repo uses. Made by
-#: ``python -m experiments.label_quality --n 100 --seed 780 --library 6``.
+#: benchmark or dataset of the repo uses, over any gains of the box (the last one is just past the stability
+#: edge; ``stable_only`` searches drop it). Made by
+#: ``python -m experiments.label_quality --n 100 --seed 780 --library 6 --reference any``.
 LABELLER_LIBRARY: tuple[tuple[float, float, float], ...] = (
     (4.206, 10.0, 0.00578),
     (1.598, 10.0, 0.003068),
@@ -202,8 +231,8 @@ LABELLER_LIBRARY: tuple[tuple[float, float, float], ...] = (
 
 #: The labeller (``dcmotor label``, ``ga-oracle``, ``gain-table``): a short vectorised GA from a Sobol start
 #: that includes the library, Nelder-Mead from its 6 best distinct points, a compass search with bound
-#: moves, twice from independent seeds. ``python -m experiments.label_quality`` measures it against
-#: differential evolution.
+#: moves, twice from independent seeds; only gains with a stable closed loop (``stable_only``).
+#: ``python -m experiments.label_quality`` measures it against differential evolution.
 LABELLER = GAConfig(
     population=32,
     generations=3,
@@ -212,6 +241,7 @@ LABELLER = GAConfig(
     polish_step=0.05,
     restarts=2,
     seed_points=LABELLER_LIBRARY,
+    stable_only=True,
 )
 
 
@@ -530,7 +560,7 @@ def tune(
     sc = as_scenario(scenario)
     ss = _seed_sequence(seed)
     fit = Fitness([sc], get_preset(preset), amap, weights, cfg.population)
-    return _restarted([fit], cfg, [ss])[0]
+    return _search([fit], cfg, [ss])[0]
 
 
 def tune_many(
@@ -553,7 +583,36 @@ def tune_many(
         fits = [Fitness([s], plant, amap, weights, cfg.population) for s in scenarios]
     else:
         fits = [Fitness(scenarios, plant, amap, weights, cfg.population)]
-    return _restarted(fits, cfg, list(seeds))
+    return _search(fits, cfg, list(seeds))
+
+
+def _search(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequence]) -> list[GAResult]:
+    """``_restarted``, then (``cfg.stable_only``) the same search again, unstable gains counted as
+    diverging, for the conditions whose best gains have an unstable closed loop."""
+    best = _restarted(fits, cfg, seeds)
+    plant = fits[0].plant
+    if not (cfg.stable_only and Fitness.limits_free(plant)):
+        return best
+    bad = np.nonzero(~closed_loop_stable(plant, np.array([b.gains for b in best])))[0].tolist()
+    if not bad:
+        return best
+    f0 = fits[0]
+    if cfg.engine == "vectorized":  # one Fitness over all conditions, as tune_many builds it
+        groups = [[f0.scenarios[i] for i in bad]]
+    else:
+        groups = [fits[i].scenarios for i in bad]
+    again = _restarted(
+        [
+            Fitness(g, plant, f0.action_map, f0.weights.tolist(), cfg.population, stable_only=True)
+            for g in groups
+        ],
+        cfg,
+        [seeds[i] for i in bad],
+    )
+    for i, r in zip(bad, again, strict=True):
+        r.evaluations += best[i].evaluations
+        best[i] = r
+    return best
 
 
 def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequence]) -> list[GAResult]:

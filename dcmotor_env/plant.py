@@ -58,3 +58,93 @@ def discrete_matrices(p: MotorParams, dt: float) -> tuple[np.ndarray, np.ndarray
     """(Ad, Bd) of the exact ZOH discretisation."""
     c = _zoh(p, float(dt))
     return np.array([[c[0], c[1]], [c[2], c[3]]]), np.array([[c[4], c[6]], [c[5], c[7]]])
+
+
+# Closed-loop stability of constant gains. The PID law of the kernel, linearised (limits not binding, the
+# encoder unquantised, no noise), is x[k+1] = (M0 + b c(g)^T) x[k] on the state
+# (i, w, y, integral[k-1], din[k-1], D[k-1]) with y the measured speed (= w without an encoder) and
+# c(g) = Kp c_p + Ki c_i + Kd c_d. By the matrix determinant lemma the characteristic polynomial is then
+# affine in the gains, p(z; g) = p0(z) - sum_j g_j q_j(z), so a whole population is tested with one
+# matrix product and the Schur-Cohn recursion; on the paper's plant (no limits) this is exact.
+_NZ = 6
+
+
+def _loop_parts(
+    p: MotorParams, dt: float, alpha: float, encoder: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    c = _zoh(p, float(dt))
+    i_, w_, y_, it_, dp_, d_ = range(_NZ)
+    ys = y_ if encoder else w_
+    m0 = np.zeros((_NZ, _NZ))
+    m0[i_, i_], m0[i_, w_], m0[w_, i_], m0[w_, w_] = c[0], c[1], c[2], c[3]
+    if encoder:  # y[k+1] = (theta[k+1] - theta[k]) / dt
+        m0[y_, i_], m0[y_, w_] = c[8] / dt, c[9] / dt
+    m0[it_, it_], m0[it_, ys] = 1.0, -dt  # integral[k] = integral[k-1] + e[k] dt, e = -y
+    m0[dp_, ys] = -1.0  # din[k] = e[k] (or -y[k]: the same while the set-point holds)
+    m0[d_, d_], m0[d_, ys], m0[d_, dp_] = alpha, -(1.0 - alpha) / dt, -(1.0 - alpha) / dt
+    b = np.zeros(_NZ)
+    b[i_], b[w_] = c[4], c[5]
+    if encoder:
+        b[y_] = c[10] / dt
+    cs = np.zeros((3, _NZ))
+    cs[0, ys] = -1.0  # V = Kp e + Ki integral[k] + Kd D[k]
+    cs[1, ys], cs[1, it_] = -dt, 1.0
+    cs[2] = m0[d_]
+    return m0, b, cs
+
+
+@lru_cache(maxsize=64)
+def _charpoly_parts(p: MotorParams, dt: float, alpha: float, encoder: bool) -> tuple[np.ndarray, np.ndarray]:
+    m0, b, cs = _loop_parts(p, dt, alpha, encoder)
+    p0 = np.poly(m0)
+    q = np.stack([p0 - np.poly(m0 + np.outer(b, cs[j])) for j in range(3)])
+    return p0, q
+
+
+def _plant_key(plant: object) -> tuple[MotorParams, float, float, bool]:
+    return (
+        plant.motor,  # type: ignore[attr-defined]
+        float(plant.dt_s),  # type: ignore[attr-defined]
+        float(plant.derivative_alpha),  # type: ignore[attr-defined]
+        plant.encoder_counts_per_rev > 0,  # type: ignore[attr-defined]
+    )
+
+
+def closed_loop_matrix(plant: object, gains: np.ndarray) -> np.ndarray:
+    """(..., 6, 6) linearised closed-loop matrices of constant ``gains`` (..., 3) on ``plant``
+    (a ``PlantConfig``): the state (i, w, y, integral, previous derivative input, D) over one substep."""
+    m0, b, cs = _loop_parts(*_plant_key(plant))
+    c = np.asarray(gains, dtype=np.float64) @ cs
+    return m0 + b[:, None] * c[..., None, :]
+
+
+def closed_loop_radius(plant: object, gains: np.ndarray) -> np.ndarray:
+    """Spectral radius per substep of the linearised closed loop of constant ``gains`` (..., 3): below 1
+    the loop is stable; above it a mode grows by that factor every ``dt_s`` (eigenvalues, for reports)."""
+    g = np.asarray(gains, dtype=np.float64)
+    m = closed_loop_matrix(plant, g)
+    m[..., 3, 3] = np.where(g[..., 1] == 0.0, 0.0, 1.0)  # Ki = 0: the integral's own pole is not in the loop
+    return np.max(np.abs(np.linalg.eigvals(m)), axis=-1)
+
+
+def closed_loop_stable(plant: object, gains: np.ndarray) -> np.ndarray:
+    """Whether the linearised closed loop of constant ``gains`` (..., 3) is asymptotically stable (every
+    pole strictly inside the unit circle), by the Schur-Cohn test of its characteristic polynomial."""
+    p0, q = _charpoly_parts(*_plant_key(plant))
+    g = np.asarray(gains, dtype=np.float64)
+    poly = p0 - g @ q  # (..., 7), highest power first, monic
+    # Ki = 0: the integral is out of the loop and keeps its pole at z = 1, which the motor never sees;
+    # replace it by a pole at 0 (z p(z) / (z - 1), synthetic division)
+    no_i = g[..., 1] == 0.0
+    if np.any(no_i):
+        r = poly[no_i]
+        quo = np.cumsum(r[..., :-1], axis=-1)  # p(z) / (z - 1) by Horner with root 1
+        poly[no_i] = np.concatenate([quo, np.zeros_like(quo[..., :1])], axis=-1)
+    stable = np.ones(poly.shape[:-1], dtype=bool)
+    with np.errstate(invalid="ignore", divide="ignore"):  # rows already found unstable may turn nan
+        for deg in range(poly.shape[-1] - 1, 0, -1):
+            a_n, a_0 = poly[..., :1], poly[..., deg : deg + 1]
+            stable &= np.abs(a_0[..., 0]) < np.abs(a_n[..., 0])
+            red = a_n * poly[..., : deg + 1] - a_0 * poly[..., deg::-1]
+            poly = red[..., :deg] / red[..., :1]
+    return stable

@@ -48,6 +48,15 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     return 0
 
 
+def _allow_unstable(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-unstable",
+        action="store_true",
+        help="accept gains whose closed loop is unstable but has not diverged within the horizon (the"
+        " labeller before it refused them; the shipped models' labels and gain tables)",
+    )
+
+
 def cmd_label(a: argparse.Namespace) -> int:
     from dataclasses import replace
 
@@ -63,6 +72,7 @@ def cmd_label(a: argparse.Namespace) -> int:
         polish=a.polish,
         restarts=a.restarts,
         seed_points=() if a.no_library else LABELLER.seed_points,
+        stable_only=not a.allow_unstable,
     )
     cfg = label.LabelConfig(n=a.n, seed=a.seed, preset=a.preset, shard_size=a.shard_size, ga=ga)
     path = label.run(
@@ -191,7 +201,7 @@ def cmd_robustness(a: argparse.Namespace) -> int:
 def cmd_gain_table(a: argparse.Namespace) -> int:
     from experiments.gain_table import run
 
-    print(f"wrote {run(a.out, a.preset, a.seed, library=not a.no_library)}")
+    print(f"wrote {run(a.out, a.preset, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
     return 0
 
 
@@ -262,6 +272,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="start the GA from Sobol points only, without the library of eq. 21's basins (agents.ga)",
     )
+    _allow_unstable(lb)
     lb.add_argument(
         "--audit",
         type=int,
@@ -436,6 +447,7 @@ def parser() -> argparse.ArgumentParser:
     gt.add_argument(
         "--no-library", action="store_true", help="the labeller without its library of eq. 21's basins"
     )
+    _allow_unstable(gt)
 
     pf = add("perf", "simulator speed and memory benchmark", cmd_perf)
     pf.add_argument("--quick", action="store_true", help="fewer repetitions")

@@ -81,18 +81,25 @@ def run(
     *,
     grid: tuple[int, int, int] | None = None,
     library: bool = True,
+    stable: bool = True,
 ) -> Path:
     """Build and write the table; ``grid`` (points per axis, over the default ranges) shrinks it (tests);
-    ``library=False``: the labeller without its library of basins (``dcmotor gain-table --no-library``)."""
+    ``library=False``: the labeller without its library of basins (``dcmotor gain-table --no-library``);
+    ``stable=False``: unstable closed loops accepted (``--allow-unstable``)."""
     from dataclasses import replace
 
     from experiments.procs import output_folder
 
     out = output_folder(out)
-    cmd = f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}" + (
-        "" if library else " --no-library"
+    cmd = (
+        f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"
+        + ("" if library else " --no-library")
+        + ("" if stable else " --allow-unstable")
     )
-    ga = None if library else replace(LabelConfig(n=1, seed=seed).ga, seed_points=())  # None: build's default
+    ga = None  # None: build's default, the labeller
+    if not (library and stable):
+        lab = LabelConfig(n=1, seed=seed).ga
+        ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
     axes: dict[str, Any] = {}
     if grid is not None:
         axes = {

@@ -32,11 +32,12 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
-from agents.ga import LABELLER, GAConfig, tune_many
+from agents.ga import LABELLER, Fitness, GAConfig, tune_many
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
+from dcmotor_env.plant import closed_loop_stable
 from dcmotor_env.scenario import Scenario
 from experiments.procs import LOCK_NAME
 
@@ -382,6 +383,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
     from experiments.label_quality import DE_SETTINGS, _reference_many, ratio_figures
 
     path = out / "quality.json"
+    plant = get_preset(cfg.preset)
     h = cfg.config_hash()
     if path.exists():
         try:
@@ -404,14 +406,22 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
             "median_objective_down": float(np.median(obj[~up])) if (~up).any() else None,
             "diverged": int(np.sum(obj >= 1e6)),
             "share_ki_on_upper_bound": float(np.mean(gains[:, 1] >= GainBounds().high[1] * (1 - 1e-9))),
+            # closed loops that grow (on a plant without limits; None where that test does not apply)
+            "unstable": int(np.sum(~closed_loop_stable(plant, gains)))
+            if Fitness.limits_free(plant)
+            else None,
         },
     }
     if idx.size:
         scs = [condition(cfg.seed, int(i), cfg.duration_s)[0] for i in idx]
-        ref = np.array([r[0] for r in _reference_many(scs, get_preset(cfg.preset), workers)])
+        ref = np.array([r[0] for r in _reference_many(scs, plant, workers)])
         body["audit"] = {
             "indices": idx.tolist(),
-            "reference": {"method": "scipy differential_evolution + Nelder-Mead", **DE_SETTINGS},
+            "reference": {
+                "method": "scipy differential_evolution + Nelder-Mead",
+                "gains": "stable closed loops only" if Fitness.limits_free(plant) else "any",
+                **DE_SETTINGS,
+            },
             "objective_label": obj[idx].tolist(),
             "objective_reference": ref.tolist(),
             **ratio_figures(obj[idx], ref, up[idx]),

@@ -27,6 +27,7 @@ from agents.ga import LABELLER, Fitness, GAConfig, tune_many
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PlantConfig, get_preset
+from dcmotor_env.plant import closed_loop_stable
 from dcmotor_env.scenario import Scenario
 from experiments.label import LabelConfig, condition
 
@@ -43,13 +44,18 @@ DE_SETTINGS: dict[str, Any] = {
 
 
 def reference_optimum(
-    scenario: Scenario, plant: PlantConfig, seed: int, weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)
+    scenario: Scenario,
+    plant: PlantConfig,
+    seed: int,
+    weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+    stable_only: bool = True,
 ) -> tuple[float, np.ndarray]:
-    """J_best and its gains: differential evolution over the env's action box, then Nelder-Mead."""
+    """J_best and its gains: differential evolution over the env's action box, then Nelder-Mead; with
+    ``stable_only`` over the gains whose closed loop is stable (``GAConfig.stable_only``)."""
     from scipy.optimize import differential_evolution, minimize
 
     amap = ActionMap()
-    fit = Fitness([scenario], plant, amap, weights, 1)
+    fit = Fitness([scenario], plant, amap, weights, 1, stable_only)
 
     def many(u: np.ndarray) -> np.ndarray:  # scipy passes (3, S)
         return fit(np.ascontiguousarray(np.atleast_2d(np.asarray(u).T)))
@@ -66,28 +72,37 @@ def reference_optimum(
 
 
 def _reference_many(
-    scs: Sequence[Scenario], plant: PlantConfig, workers: int
+    scs: Sequence[Scenario], plant: PlantConfig, workers: int, stable_only: bool = True
 ) -> list[tuple[float, np.ndarray]]:
     from joblib import delayed
 
     from experiments.procs import parallel
 
     par = parallel(workers)
-    return list(par(delayed(reference_optimum)(s, plant, i) for i, s in enumerate(scs)))
+    return list(
+        par(delayed(reference_optimum)(s, plant, i, stable_only=stable_only) for i, s in enumerate(scs))
+    )
 
 
 def reference(
-    n: int, seed: int, preset: str = "paper", *, workers: int = 2, cache: str | Path | None = None
+    n: int,
+    seed: int,
+    preset: str = "paper",
+    *,
+    workers: int = 2,
+    cache: str | Path | None = None,
+    stable_only: bool = True,
 ) -> tuple[list[Scenario], np.ndarray, np.ndarray]:
     """Conditions 0..n-1 of a ``--seed SEED`` dataset, and J_best with its gains (cached in ``cache``)."""
     duration_s = LabelConfig(n=n, seed=seed, preset=preset).duration_s
     scs = [condition(seed, i, duration_s)[0] for i in range(n)]
-    cache_file = Path(cache) / f"reference-{preset}-{seed}-{n}.json" if cache is not None else None
+    kind = "stable-" if stable_only else ""
+    cache_file = Path(cache) / f"reference-{preset}-{kind}{seed}-{n}.json" if cache is not None else None
     if cache_file is not None and cache_file.exists():
         d = json.loads(cache_file.read_text())
         return scs, np.array(d["objective"]), np.array(d["gains"])
     t1 = time.perf_counter()
-    ref = _reference_many(scs, get_preset(preset), workers)
+    ref = _reference_many(scs, get_preset(preset), workers, stable_only)
     print(f"reference (differential evolution + Nelder-Mead): {time.perf_counter() - t1:.0f} s")
     j_best, gains = np.array([r[0] for r in ref]), np.array([r[1] for r in ref])
     if cache_file is not None:
@@ -134,6 +149,7 @@ def run(
     *,
     workers: int = 2,
     cache: str | Path | None = None,
+    stable_only: bool = True,
 ) -> dict[str, Any]:
     cfg = LabelConfig(n=n, seed=seed, preset=preset) if ga is None else LabelConfig(n, seed, preset, ga=ga)
     plant = get_preset(preset)
@@ -142,9 +158,11 @@ def run(
     res = tune_many([c[0] for c in conds], [c[1] for c in conds], plant, weights=cfg.weights, config=cfg.ga)
     t_label = time.perf_counter() - t0
     j_label = np.array([r.objective for r in res])
-    scs, j_best, _ = reference(n, seed, preset, workers=workers, cache=cache)
+    scs, j_best, _ = reference(n, seed, preset, workers=workers, cache=cache, stable_only=stable_only)
     up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
     fig = ratio_figures(j_label, j_best, up)
+    fig["reference"] = "stable gains" if stable_only else "any gains"
+    fig["unstable_labels"] = int(np.sum(~closed_loop_stable(plant, np.array([r.gains for r in res]))))
     fig["label_seconds_per_condition"] = t_label / n
     fig["evaluations_per_condition"] = float(np.mean([r.evaluations for r in res]))
     fig["engine"] = cfg.ga.to_dict()
@@ -160,6 +178,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cache", default="runs/label-quality")
     ap.add_argument(
+        "--reference",
+        default="stable",
+        choices=["stable", "any"],
+        help="J_best over the gains whose closed loop is stable (default) or over any gains of the box",
+    )
+    ap.add_argument(
         "--library",
         type=int,
         default=0,
@@ -167,9 +191,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="print the K-point library of the reference optima of these conditions (and measure nothing)",
     )
     ap.add_argument("--no-library", action="store_true", help="measure the labeller without its library")
+    ap.add_argument(
+        "--allow-unstable",
+        action="store_true",
+        help="measure the labeller as it was before it refused unstable closed loops",
+    )
     args = ap.parse_args(argv)
+    stable = args.reference == "stable"
     if args.library:
-        _, _, gains = reference(args.n, args.seed, args.preset, workers=args.workers, cache=args.cache)
+        _, _, gains = reference(
+            args.n, args.seed, args.preset, workers=args.workers, cache=args.cache, stable_only=stable
+        )
         lib = library(gains, args.library)
         print(f"library of {args.n} reference optima (--seed {args.seed}, {args.preset}):")
         print("(" + "".join(f"\n    {q}," for q in lib) + "\n)")
@@ -177,7 +209,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ga = GAConfig(engine=args.engine) if args.engine else None
     if args.no_library:
         ga = replace(ga or LABELLER, seed_points=())
-    fig = run(args.n, args.seed, args.preset, ga, workers=args.workers, cache=args.cache)
+    if args.allow_unstable:
+        ga = replace(ga or LABELLER, stable_only=False)
+    fig = run(args.n, args.seed, args.preset, ga, workers=args.workers, cache=args.cache, stable_only=stable)
+    print(f"J_best over {fig['reference']} of the box")
     for k in ("all", "up", "down"):
         if k in fig:
             f = fig[k]
@@ -188,7 +223,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             )
     print(
         f"labeller: {1e3 * fig['label_seconds_per_condition']:.1f} ms per condition (this process),"
-        f" {fig['evaluations_per_condition']:.0f} evaluations per condition"
+        f" {fig['evaluations_per_condition']:.0f} evaluations per condition; {fig['unstable_labels']} of"
+        f" {fig['all']['n']} labels have an unstable closed loop"
     )
     return fig
 

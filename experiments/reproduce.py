@@ -90,6 +90,9 @@ SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
 #: when not): the shipped LSTMs, ANNs and gain tables of both presets were made without it (the ga-oracle
 #: uses it)
 SHIPPED_LABEL_LIBRARY: dict[str, bool] = {"paper": False, "realistic": False}
+#: whether they were made by the labeller that refuses unstable closed loops (``--allow-unstable`` when
+#: not): all of them predate it
+SHIPPED_LABEL_STABLE: dict[str, bool] = {"paper": False, "realistic": False}
 #: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
 SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
     "paper": {"ppo": None, "sac": None},
@@ -278,12 +281,19 @@ def full(
         population=sc["population"],
         generations=sc["generations"],
         seed_points=LABELLER.seed_points if SHIPPED_LABEL_LIBRARY[preset] else (),
+        stable_only=SHIPPED_LABEL_STABLE[preset],
     )
     label.run(data, label.LabelConfig(n=sc["n"], seed=0, preset=preset, ga=ga), progress=True)
     print(f"[full] labels: {time.perf_counter() - t0:.0f} s")
     if not (work / "gain-table" / "table.json").exists():
         grid = (sc["table"],) * 3 if "table" in sc else None
-        gain_table(work / "gain-table", preset, grid=grid, library=SHIPPED_LABEL_LIBRARY[preset])
+        gain_table(
+            work / "gain-table",
+            preset,
+            grid=grid,
+            library=SHIPPED_LABEL_LIBRARY[preset],
+            stable=SHIPPED_LABEL_STABLE[preset],
+        )
     print(f"[full] gain table: {time.perf_counter() - t0:.0f} s")
     for kind in ("lstm", "ann"):
         if not (work / kind / "results.json").exists():

@@ -89,8 +89,44 @@ def test_vectorized_results_do_not_depend_on_grouping() -> None:
         ({"mutation_probability": 1.5}, "mutation_probability"),
         ({"population": 10, "parents_mating": 11}, "parents_mating"),
         ({"elitism": 50}, "elitism"),
+        ({"stable_only": 1}, "stable_only"),
     ],
 )
 def test_config_validation(kwargs: dict, needle: str) -> None:
     with pytest.raises(ValueError, match=needle):
         GAConfig(**kwargs)
+
+
+def test_the_labeller_refuses_a_growing_loop_that_has_not_diverged_yet() -> None:
+    """Condition 56 of a ``--seed 779`` dataset (a 36 rpm downward step): the search that does not check
+    stability ends on (3.11, 9.15, 0.0524), a loop growing by 1.00003 per substep that is still finite at
+    1.5 s. The labeller searches that condition again with unstable gains counted as diverging; a
+    condition whose search ends stable (condition 0) keeps the unconstrained result bit for bit, alone or
+    among others, and a plant with a supply limit (where the loop chatters instead) is not checked."""
+    from dataclasses import replace
+
+    from agents.ga import LABELLER
+    from dcmotor_env.metrics import DIVERGENCE_PENALTY
+    from dcmotor_env.plant import closed_loop_stable
+    from experiments.label import condition
+
+    paper = get_preset("paper")
+    loose_cfg = replace(LABELLER, stable_only=False)
+    (sc, ss), (sc0, ss0) = condition(779, 56), condition(779, 0)
+    loose = tune(sc, config=loose_cfg, seed=ss)
+    assert not closed_loop_stable(paper, loose.gains) and loose.objective < 2.0
+    assert not simulate(sc, tuple(loose.gains)).diverged
+    r = tune(sc, config=LABELLER, seed=ss)
+    assert closed_loop_stable(paper, r.gains) and r.objective < 2.0
+    assert r.objective == pytest.approx(simulate(sc, tuple(r.gains)).objective, rel=1e-9)
+    both = tune_many([sc0, sc], [ss0, ss], config=LABELLER)
+    assert np.array_equal(both[1].gains, r.gains) and both[1].objective == r.objective
+    r0 = tune(sc0, config=loose_cfg, seed=ss0)
+    assert np.array_equal(both[0].gains, r0.gains) and both[0].objective == r0.objective
+    # what the check scores as diverging, and where it applies
+    fit = Fitness([sc], paper, ActionMap(), (1, 1, 1, 1), 1, stable_only=True)
+    u = ActionMap().to_action(np.array([loose.gains, r.gains]))
+    assert fit(u)[0] == DIVERGENCE_PENALTY and fit(u)[1] < 2.0
+    drive = Fitness([sc], get_preset("realistic"), ActionMap(), (1, 1, 1, 1), 1, stable_only=True)
+    assert not drive.stable_only
+    assert "stable_only" not in loose_cfg.to_dict() and LABELLER.to_dict()["stable_only"] is True

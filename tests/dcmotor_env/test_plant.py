@@ -301,3 +301,63 @@ def test_the_stable_gain_box_holds_under_any_switching() -> None:
     assert diverged((0, 0, 1e-3), (10, 10, 0.05)) == 0
     assert diverged((0, 0, 1e-4), (10, 10, 0.05)) > 0  # Kp 10 needs some derivative
     assert diverged((0, 0, 1e-3), (10, 10, 0.055)) > 0  # above the derivative's limit (0.0527)
+
+
+@pytest.mark.parametrize(
+    "plant",
+    [
+        PRESETS["paper"],
+        PlantConfig(name="filtered", derivative_filter_tau_s=1e-3, derivative_on="measurement"),
+        # 2^44 counts per revolution: a quantum of 4e-9 rad/s, far below what is checked here
+        PlantConfig(name="encoder", derivative_filter_tau_s=1e-3, encoder_counts_per_rev=2**44),
+    ],
+    ids=["paper", "filtered", "encoder"],
+)
+def test_closed_loop_matrix_is_the_kernels_pid_loop(plant: PlantConfig) -> None:
+    """The linearised closed loop of constant gains against the kernel: by Cayley-Hamilton the kernel's
+    speed satisfies the recurrence of the matrix's characteristic polynomial (times z - 1 for the constant
+    set-point and load), to rounding (and the encoder's quantum), and 1 % more Kd or Kp breaks it. The
+    Schur-Cohn test (``closed_loop_stable``) agrees with the eigenvalues on 20,000 gain sets, with Ki = 0
+    (the integral is then out of the loop: its own pole at z = 1 does not count) and around the
+    derivative's edge."""
+    from dcmotor_env.plant import closed_loop_matrix, closed_loop_radius, closed_loop_stable
+
+    sc = Scenario(1500.0, 1450.0, 0.3, 0.5)
+    tried = 0
+    for g in ([3.456, 10.0, 0.05243], [2.0, 10.0, 0.009], [1.0, 0.0, 0.01], [6.74, 7.57, 0.0446]):
+        r = simulate(sc, tuple(g), plant)
+        if r.diverged:
+            continue
+        w = r.omega_rpm[100:]
+
+        def residual(gains: np.ndarray, w: np.ndarray = w) -> float:
+            p = np.convolve(np.poly(closed_loop_matrix(plant, gains)), [1.0, -1.0])
+            return float(np.abs(np.convolve(w, p, mode="valid")).max() / np.abs(np.diff(w)).max())
+
+        gg = np.array(g)
+        assert residual(gg) < 2e-8, g
+        assert min(residual(gg * [1.0, 1.0, 1.01]), residual(gg * [1.01, 1.0, 1.0])) > 10 * residual(gg)
+        tried += 1
+    assert tried >= 2
+    rng = np.random.default_rng(1)
+    g = np.column_stack([rng.uniform(0, 10, 20000), rng.uniform(0, 10, 20000), rng.uniform(0, 0.5, 20000)])
+    g[::2, 2] /= 8.0
+    g[::7, 1] = 0.0
+    rho = closed_loop_radius(plant, g)
+    assert 0.1 < np.mean(rho < 1.0) < 0.9 and np.sum(np.abs(rho - 1.0) < 1e-4) > 10
+    np.testing.assert_array_equal(closed_loop_stable(plant, g), rho < 1.0)
+
+
+def test_an_unstable_loop_grows_by_its_radius_before_it_diverges() -> None:
+    """The paper motor at (3.456, 10, 0.05243), just past the derivative's edge: radius 1.000235 per
+    substep, so its ripple grows about 10x per second, and 1.5 s is not enough to reach the speed limit."""
+    from dcmotor_env.plant import closed_loop_radius, closed_loop_stable
+
+    g = np.array([3.456, 10.0, 0.05243])
+    rho = float(closed_loop_radius(PRESETS["paper"], g))
+    assert rho == pytest.approx(1.000235, abs=2e-6) and not closed_loop_stable(PRESETS["paper"], g)
+    r = simulate(Scenario(1500.0, 1450.0, 0.3, 3.0), tuple(g))
+    ripple = np.abs(np.diff(r.omega_rpm, 2))  # the growing mode alternates sign every substep
+    assert not r.diverged
+    assert ripple[20000:21000].max() / ripple[10000:11000].max() == pytest.approx(rho**10000, rel=0.05)
+    assert not simulate(Scenario(1500.0, 1450.0, 0.3, 1.5), tuple(g)).diverged
