@@ -72,11 +72,11 @@ class GAConfig:
     #: library of the basins where eq. 21's optima lie, so a short GA does not miss one it never sampled
     seed_points: tuple[tuple[float, float, float], ...] = ()
     #: only gains whose closed loop is stable, on a plant without supply or current limit
-    #: (``dcmotor_env.plant.closed_loop_stable``, exact there; with a limit the loop chatters at it instead,
-    #: and the objective alone decides): a condition whose search ends on an unstable loop, one growing too
-    #: slowly to reach the speed limit within the horizon, is searched again (same seeds) with unstable
-    #: gains counted as diverging. The second search only where needed, so that every other condition
-    #: keeps exactly the unconstrained search's result
+    #: (``dcmotor_env.plant.closed_loop_stable``, exact there but for an encoder's quantum; with a limit
+    #: the loop chatters at it instead, and the objective alone decides): a condition whose search ends
+    #: on an unstable loop, one growing too slowly to reach the speed limit within the horizon, is
+    #: searched again (same seeds) with unstable gains counted as diverging. The second search only where
+    #: needed, so that every other condition keeps exactly the unconstrained search's result
     stable_only: bool = False
 
     def __post_init__(self) -> None:
@@ -590,6 +590,8 @@ def _search(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequen
     """``_restarted``, then (``cfg.stable_only``) the same search again, unstable gains counted as
     diverging, for the conditions whose best gains have an unstable closed loop."""
     best = _restarted(fits, cfg, seeds)
+    if not best:
+        return best
     plant = fits[0].plant
     if not (cfg.stable_only and Fitness.limits_free(plant)):
         return best

@@ -67,6 +67,10 @@ def discrete_matrices(p: MotorParams, dt: float) -> tuple[np.ndarray, np.ndarray
 # affine in the gains, p(z; g) = p0(z) - sum_j g_j q_j(z), so a whole population is tested with one
 # matrix product and the Schur-Cohn recursion; on the paper's plant (no limits) this is exact.
 _NZ = 6
+#: Ki below this is judged as Ki = 0: the integral's pole is then within rounding of z = 1 (it moves inside
+#: the unit circle for any Ki > 0), which no test on rounded coefficients can place; such an integral
+#: (1e-4 V per rad of accumulated error) does nothing within any horizon here
+KI_NEGLIGIBLE = 1e-4
 
 
 def _loop_parts(
@@ -120,22 +124,29 @@ def closed_loop_matrix(plant: object, gains: np.ndarray) -> np.ndarray:
 
 def closed_loop_radius(plant: object, gains: np.ndarray) -> np.ndarray:
     """Spectral radius per substep of the linearised closed loop of constant ``gains`` (..., 3): below 1
-    the loop is stable; above it a mode grows by that factor every ``dt_s`` (eigenvalues, for reports)."""
-    g = np.asarray(gains, dtype=np.float64)
+    the loop is stable; above it a mode grows by that factor every ``dt_s`` (eigenvalues, for reports).
+    Ki below ``KI_NEGLIGIBLE`` counts as 0, whose integral pole at z = 1 is not the motor's."""
+    g, no_i = _negligible_ki(gains)
     m = closed_loop_matrix(plant, g)
-    m[..., 3, 3] = np.where(g[..., 1] == 0.0, 0.0, 1.0)  # Ki = 0: the integral's own pole is not in the loop
+    m[..., 3, 3] = np.where(no_i, 0.0, 1.0)  # Ki = 0: the integral's own pole is not in the loop
     return np.max(np.abs(np.linalg.eigvals(m)), axis=-1)
+
+
+def _negligible_ki(gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    g = np.array(gains, dtype=np.float64)
+    no_i = g[..., 1] < KI_NEGLIGIBLE
+    g[..., 1] = np.where(no_i, 0.0, g[..., 1])
+    return g, no_i
 
 
 def closed_loop_stable(plant: object, gains: np.ndarray) -> np.ndarray:
     """Whether the linearised closed loop of constant ``gains`` (..., 3) is asymptotically stable (every
     pole strictly inside the unit circle), by the Schur-Cohn test of its characteristic polynomial."""
     p0, q = _charpoly_parts(*_plant_key(plant))
-    g = np.asarray(gains, dtype=np.float64)
+    g, no_i = _negligible_ki(gains)
     poly = p0 - g @ q  # (..., 7), highest power first, monic
-    # Ki = 0: the integral is out of the loop and keeps its pole at z = 1, which the motor never sees;
-    # replace it by a pole at 0 (z p(z) / (z - 1), synthetic division)
-    no_i = g[..., 1] == 0.0
+    # Ki = 0 (or negligible): the integral is out of the loop and keeps its pole at z = 1, which the motor
+    # never sees; replace it by a pole at 0 (z p(z) / (z - 1), synthetic division)
     if np.any(no_i):
         r = poly[no_i]
         quo = np.cumsum(r[..., :-1], axis=-1)  # p(z) / (z - 1) by Horner with root 1

@@ -274,10 +274,15 @@ def prepare(out: Path, cfg: LabelConfig) -> None:
             raise DatasetError(f"{man}: unreadable manifest ({e})") from None
         if old.get("config_hash") != cfg.config_hash():
             diffs = settings_diff(old.get("settings", {}), cfg.settings())
+            hint = (
+                " (it predates the labeller's stability check: add --allow-unstable)"
+                if any(d.startswith("ga.stable_only: None in the folder") for d in diffs)
+                else ""
+            )
             raise DatasetError(
                 f"refusing to resume into {out}: it was made with other settings ("
                 + "; ".join(diffs or ["config hash differs"])
-                + "). Use another --out or the same arguments."
+                + f"). Use another --out or the same arguments{hint}."
             )
         return
     if out.exists() and any(p.name not in ("shards", LOCK_NAME) for p in out.iterdir()):
@@ -384,11 +389,17 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
 
     path = out / "quality.json"
     plant = get_preset(cfg.preset)
+    gains_kind = "stable closed loops only" if Fitness.limits_free(plant) else "any"
     h = cfg.config_hash()
     if path.exists():
         try:
             old = json.loads(path.read_text())
-            if old.get("config_hash") == h and old.get("n_audit") == n_audit:
+            ref = (old.get("audit") or {}).get("reference", {}).get("gains")
+            if (
+                old.get("config_hash") == h
+                and old.get("n_audit") == n_audit
+                and (not n_audit or ref == gains_kind)
+            ):
                 return path
         except ValueError:
             pass
@@ -419,7 +430,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
             "indices": idx.tolist(),
             "reference": {
                 "method": "scipy differential_evolution + Nelder-Mead",
-                "gains": "stable closed loops only" if Fitness.limits_free(plant) else "any",
+                "gains": gains_kind,
                 **DE_SETTINGS,
             },
             "objective_label": obj[idx].tolist(),

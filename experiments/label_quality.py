@@ -1,14 +1,19 @@
 """Label quality: how close the labeller's constant gains come to the optimum of constant gains.
 
     python -m experiments.label_quality [--n 100] [--seed 777] [--engine vectorized] [--cache DIR]
+                                        [--reference stable|any] [--no-library] [--allow-unstable]
 
 For ``--n`` random paper-range conditions (condition i of a ``dcmotor label --seed SEED`` dataset, with
 the labeller's own per-condition seed), the labeller's objective J_label is compared with J_best, the
 result of an independent optimiser on the same objective and search space: scipy's differential
 evolution (population 90, 300 generations, no early stop, Sobol start) followed by Nelder-Mead from its
-best point. Prints the geometric mean of J_label / J_best, the share within 1.10x, the worst ratio and its
-condition, split into upward and downward steps, and the labeller's time per condition. The reference is
-slow (about 1.5 s per condition on one core); ``--cache`` keeps it between runs.
+best point; by default over the gains whose closed loop is stable (on a plant without limits: an
+unstable loop that has not yet diverged at the horizon is no controller; docs/model.md, "Closed-loop
+stability of constant gains"), with ``--reference any`` over the whole box. Prints the geometric mean of
+J_label / J_best, the share within 1.10x, the worst ratio and its condition, split into upward and
+downward steps, the labeller's time per condition and how many labels have an unstable loop. The
+reference is slow (about 1.5 s per condition on one core of the machine of the README's speed table);
+``--cache`` keeps it between runs.
 """
 
 from __future__ import annotations
@@ -96,7 +101,7 @@ def reference(
     """Conditions 0..n-1 of a ``--seed SEED`` dataset, and J_best with its gains (cached in ``cache``)."""
     duration_s = LabelConfig(n=n, seed=seed, preset=preset).duration_s
     scs = [condition(seed, i, duration_s)[0] for i in range(n)]
-    kind = "stable-" if stable_only else ""
+    kind = "stable-" if stable_only and Fitness.limits_free(get_preset(preset)) else ""
     cache_file = Path(cache) / f"reference-{preset}-{kind}{seed}-{n}.json" if cache is not None else None
     if cache_file is not None and cache_file.exists():
         d = json.loads(cache_file.read_text())
@@ -161,8 +166,13 @@ def run(
     scs, j_best, _ = reference(n, seed, preset, workers=workers, cache=cache, stable_only=stable_only)
     up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
     fig = ratio_figures(j_label, j_best, up)
-    fig["reference"] = "stable gains" if stable_only else "any gains"
-    fig["unstable_labels"] = int(np.sum(~closed_loop_stable(plant, np.array([r.gains for r in res]))))
+    checked = stable_only and Fitness.limits_free(plant)
+    fig["reference"] = "stable gains" if checked else "any gains"
+    fig["unstable_labels"] = (
+        int(np.sum(~closed_loop_stable(plant, np.array([r.gains for r in res]))))
+        if Fitness.limits_free(plant)
+        else None
+    )
     fig["label_seconds_per_condition"] = t_label / n
     fig["evaluations_per_condition"] = float(np.mean([r.evaluations for r in res]))
     fig["engine"] = cfg.ga.to_dict()
@@ -223,8 +233,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             )
     print(
         f"labeller: {1e3 * fig['label_seconds_per_condition']:.1f} ms per condition (this process),"
-        f" {fig['evaluations_per_condition']:.0f} evaluations per condition; {fig['unstable_labels']} of"
-        f" {fig['all']['n']} labels have an unstable closed loop"
+        f" {fig['evaluations_per_condition']:.0f} evaluations per condition"
+        + (
+            ""
+            if fig["unstable_labels"] is None
+            else f"; {fig['unstable_labels']} of {fig['all']['n']} labels have an unstable closed loop"
+        )
     )
     return fig
 

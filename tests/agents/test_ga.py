@@ -98,11 +98,12 @@ def test_config_validation(kwargs: dict, needle: str) -> None:
 
 
 def test_the_labeller_refuses_a_growing_loop_that_has_not_diverged_yet() -> None:
-    """Condition 56 of a ``--seed 779`` dataset (a 36 rpm downward step): the search that does not check
-    stability ends on (3.11, 9.15, 0.0524), a loop growing by 1.00003 per substep that is still finite at
-    1.5 s. The labeller searches that condition again with unstable gains counted as diverging; a
-    condition whose search ends stable (condition 0) keeps the unconstrained result bit for bit, alone or
-    among others, and a plant with a supply limit (where the loop chatters instead) is not checked."""
+    """Condition 56 of a ``--seed 779`` dataset (a 36 rpm downward step): the search that does not
+    check stability ends on (3.1055, 9.1521, 0.052444), a loop growing by 1.00003 per substep that is
+    still finite at 1.5 s. The labeller searches that condition again with unstable gains counted as
+    diverging; a condition whose search ends stable (condition 0) keeps the unconstrained result bit for
+    bit, alone or among others, and a plant with a supply limit (where the loop chatters instead) is not
+    checked."""
     from dataclasses import replace
 
     from agents.ga import LABELLER
@@ -130,3 +131,4 @@ def test_the_labeller_refuses_a_growing_loop_that_has_not_diverged_yet() -> None
     drive = Fitness([sc], get_preset("realistic"), ActionMap(), (1, 1, 1, 1), 1, stable_only=True)
     assert not drive.stable_only
     assert "stable_only" not in loose_cfg.to_dict() and LABELLER.to_dict()["stable_only"] is True
+    assert tune_many([], [], config=replace(LABELLER, engine="pygad")) == []

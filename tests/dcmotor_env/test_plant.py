@@ -346,6 +346,20 @@ def test_closed_loop_matrix_is_the_kernels_pid_loop(plant: PlantConfig) -> None:
     rho = closed_loop_radius(plant, g)
     assert 0.1 < np.mean(rho < 1.0) < 0.9 and np.sum(np.abs(rho - 1.0) < 1e-4) > 10
     np.testing.assert_array_equal(closed_loop_stable(plant, g), rho < 1.0)
+    # a negligible Ki (searches reach 1e-16 near Ki's lower bound) is judged as Ki = 0, not by rounding;
+    # from KI_NEGLIGIBLE up the integral's pole is resolved and the two tests still agree
+    g0 = g[::7]
+    for ki in (1e-300, 1e-12, 1e-6):
+        tiny = g0.copy()
+        tiny[:, 1] = ki
+        np.testing.assert_array_equal(closed_loop_stable(plant, tiny), closed_loop_stable(plant, g0))
+        np.testing.assert_array_equal(closed_loop_radius(plant, tiny), closed_loop_radius(plant, g0))
+    for ki in (2e-4, 1e-2):
+        small = g0.copy()
+        small[:, 1] = ki
+        np.testing.assert_array_equal(
+            closed_loop_stable(plant, small), closed_loop_radius(plant, small) < 1.0
+        )
 
 
 def test_an_unstable_loop_grows_by_its_radius_before_it_diverges() -> None:
@@ -357,7 +371,7 @@ def test_an_unstable_loop_grows_by_its_radius_before_it_diverges() -> None:
     rho = float(closed_loop_radius(PRESETS["paper"], g))
     assert rho == pytest.approx(1.000235, abs=2e-6) and not closed_loop_stable(PRESETS["paper"], g)
     r = simulate(Scenario(1500.0, 1450.0, 0.3, 3.0), tuple(g))
-    ripple = np.abs(np.diff(r.omega_rpm, 2))  # the growing mode alternates sign every substep
+    ripple = np.abs(np.diff(r.omega_rpm, 2))  # the growing pair has a period of 4 substeps
     assert not r.diverged
     assert ripple[20000:21000].max() / ripple[10000:11000].max() == pytest.approx(rho**10000, rel=0.05)
     assert not simulate(Scenario(1500.0, 1450.0, 0.3, 1.5), tuple(g)).diverged

@@ -222,3 +222,16 @@ def test_every_dataset_records_its_label_quality(tmp_path: Path) -> None:
         tmp_path, cfg(n=6, ga=GAConfig(population=8, generations=2)), workers=1, progress=False, audit=2
     )
     assert (tmp_path / "quality.json").stat().st_mtime_ns == before  # kept, not recomputed
+
+
+def test_a_folder_made_before_the_stability_check_names_the_flag_that_resumes_it(tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from agents.ga import LABELLER
+
+    old = label.LabelConfig(n=4, seed=0, ga=replace(LABELLER, stable_only=False))
+    label.prepare(tmp_path, old)
+    assert "stable_only" not in (tmp_path / "manifest.json").read_text()  # the hash of older folders
+    with pytest.raises(label.DatasetError, match="ga.stable_only.*add --allow-unstable"):
+        label.prepare(tmp_path, label.LabelConfig(n=4, seed=0))
+    label.prepare(tmp_path, old)  # the same settings resume
