@@ -232,6 +232,6 @@ def test_a_folder_made_before_the_stability_check_names_the_flag_that_resumes_it
     old = label.LabelConfig(n=4, seed=0, ga=replace(LABELLER, stable_only=False))
     label.prepare(tmp_path, old)
     assert "stable_only" not in (tmp_path / "manifest.json").read_text()  # the hash of older folders
-    with pytest.raises(label.DatasetError, match="ga.stable_only.*add --allow-unstable"):
+    with pytest.raises(label.DatasetError, match=r"ga\.stable_only.*add --allow-unstable"):
         label.prepare(tmp_path, label.LabelConfig(n=4, seed=0))
     label.prepare(tmp_path, old)  # the same settings resume
