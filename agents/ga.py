@@ -39,7 +39,7 @@ from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
 from dcmotor_env.params import GainBounds, PlantConfig, get_preset
-from dcmotor_env.plant import closed_loop_stable
+from dcmotor_env.plant import closed_loop_stable, limits_free
 from dcmotor_env.scenario import Scenario, as_scenario
 
 ENGINES = ("pygad", "vectorized")
@@ -172,15 +172,9 @@ class Fitness:
         self.action_map = action_map
         self.weights = np.asarray(mt.check_weights(weights))
         self.plant = plant
-        self.stable_only = stable_only and self.limits_free(plant)
+        self.stable_only = stable_only and limits_free(plant)
         self._batches: dict[int, tuple[MotorBatch, list[Scenario]]] = {}
         self.evaluations = 0
-
-    @staticmethod
-    def limits_free(plant: PlantConfig) -> bool:
-        """Whether ``plant`` has neither supply nor current limit: its closed loop is then the linear one
-        ``closed_loop_stable`` tests."""
-        return plant.vmax == math.inf and plant.imax == math.inf
 
     def _score(self, mb: MotorBatch, gains: np.ndarray) -> np.ndarray:
         j = mb.objective(self.weights)
@@ -593,7 +587,7 @@ def _search(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequen
     if not best:
         return best
     plant = fits[0].plant
-    if not (cfg.stable_only and Fitness.limits_free(plant)):
+    if not (cfg.stable_only and limits_free(plant)):
         return best
     bad = np.nonzero(~closed_loop_stable(plant, np.array([b.gains for b in best])))[0].tolist()
     if not bad:

@@ -8,12 +8,13 @@ gain box (docs/model.md, "Exact zero-order-hold integration, and why").
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
 import scipy.linalg
 
-from dcmotor_env.params import MotorParams
+from dcmotor_env.params import MotorParams, PlantConfig
 
 #: Layout of one row of discrete coefficients used by the kernel: (Ad, Bd) of (i, w), then the exact shaft
 #: angle increment over the step, ``theta[k+1] - theta[k] = c1 i + c2 w + cv V + ct T_L`` (the encoder).
@@ -105,24 +106,19 @@ def _charpoly_parts(p: MotorParams, dt: float, alpha: float, encoder: bool) -> t
     return p0, q
 
 
-def _plant_key(plant: object) -> tuple[MotorParams, float, float, bool]:
-    return (
-        plant.motor,  # type: ignore[attr-defined]
-        float(plant.dt_s),  # type: ignore[attr-defined]
-        float(plant.derivative_alpha),  # type: ignore[attr-defined]
-        plant.encoder_counts_per_rev > 0,  # type: ignore[attr-defined]
-    )
+def _plant_key(plant: PlantConfig) -> tuple[MotorParams, float, float, bool]:
+    return (plant.motor, float(plant.dt_s), float(plant.derivative_alpha), plant.encoder_counts_per_rev > 0)
 
 
-def closed_loop_matrix(plant: object, gains: np.ndarray) -> np.ndarray:
+def closed_loop_matrix(plant: PlantConfig, gains: np.ndarray) -> np.ndarray:
     """(..., 6, 6) linearised closed-loop matrices of constant ``gains`` (..., 3) on ``plant``
-    (a ``PlantConfig``): the state (i, w, y, integral, previous derivative input, D) over one substep."""
+    : the state (i, w, y, integral, previous derivative input, D) over one substep."""
     m0, b, cs = _loop_parts(*_plant_key(plant))
     c = np.asarray(gains, dtype=np.float64) @ cs
     return m0 + b[:, None] * c[..., None, :]
 
 
-def closed_loop_radius(plant: object, gains: np.ndarray) -> np.ndarray:
+def closed_loop_radius(plant: PlantConfig, gains: np.ndarray) -> np.ndarray:
     """Spectral radius per substep of the linearised closed loop of constant ``gains`` (..., 3): below 1
     the loop is stable; above it a mode grows by that factor every ``dt_s`` (eigenvalues, for reports).
     Ki below ``KI_NEGLIGIBLE`` counts as 0, whose integral pole at z = 1 is not the motor's."""
@@ -139,7 +135,7 @@ def _negligible_ki(gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return g, no_i
 
 
-def closed_loop_stable(plant: object, gains: np.ndarray) -> np.ndarray:
+def closed_loop_stable(plant: PlantConfig, gains: np.ndarray) -> np.ndarray:
     """Whether the linearised closed loop of constant ``gains`` (..., 3) is asymptotically stable (every
     pole strictly inside the unit circle), by the Schur-Cohn test of its characteristic polynomial."""
     p0, q = _charpoly_parts(*_plant_key(plant))
@@ -159,3 +155,15 @@ def closed_loop_stable(plant: object, gains: np.ndarray) -> np.ndarray:
             red = a_n * poly[..., : deg + 1] - a_0 * poly[..., deg::-1]
             poly = red[..., :deg] / red[..., :1]
     return stable
+
+
+def limits_free(plant: PlantConfig) -> bool:
+    """Whether ``plant`` has neither supply nor current limit: its closed loop is then the linear one that
+    ``closed_loop_stable`` tests (with a limit an unstable loop chatters at it instead, bounded)."""
+    return plant.vmax == math.inf and plant.imax == math.inf
+
+
+def unstable_count(plant: PlantConfig, gains: np.ndarray) -> int | None:
+    """How many of the constant ``gains`` (N, 3) have an unstable closed loop; None where the test does not
+    apply (a plant with limits)."""
+    return int(np.sum(~closed_loop_stable(plant, gains))) if limits_free(plant) else None

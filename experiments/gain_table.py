@@ -96,10 +96,8 @@ def run(
         + ("" if library else " --no-library")
         + ("" if stable else " --allow-unstable")
     )
-    ga = None  # None: build's default, the labeller
-    if not (library and stable):
-        lab = LabelConfig(n=1, seed=seed).ga
-        ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
+    lab = LabelConfig(n=1, seed=seed).ga
+    ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
     axes: dict[str, Any] = {}
     if grid is not None:
         axes = {

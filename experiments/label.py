@@ -32,12 +32,12 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
-from agents.ga import LABELLER, Fitness, GAConfig, tune_many
+from agents.ga import LABELLER, GAConfig, tune_many
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
-from dcmotor_env.plant import closed_loop_stable
+from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario
 from experiments.procs import LOCK_NAME
 
@@ -389,7 +389,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
 
     path = out / "quality.json"
     plant = get_preset(cfg.preset)
-    gains_kind = "stable closed loops only" if Fitness.limits_free(plant) else "any"
+    gains_kind = "stable closed loops only" if limits_free(plant) else "any"
     h = cfg.config_hash()
     if path.exists():
         try:
@@ -418,9 +418,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
             "diverged": int(np.sum(obj >= 1e6)),
             "share_ki_on_upper_bound": float(np.mean(gains[:, 1] >= GainBounds().high[1] * (1 - 1e-9))),
             # closed loops that grow (on a plant without limits; None where that test does not apply)
-            "unstable": int(np.sum(~closed_loop_stable(plant, gains)))
-            if Fitness.limits_free(plant)
-            else None,
+            "unstable": unstable_count(plant, gains),
         },
     }
     if idx.size:

@@ -32,7 +32,7 @@ from agents.ga import LABELLER, Fitness, GAConfig, tune_many
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PlantConfig, get_preset
-from dcmotor_env.plant import closed_loop_stable
+from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario
 from experiments.label import LabelConfig, condition
 
@@ -101,7 +101,7 @@ def reference(
     """Conditions 0..n-1 of a ``--seed SEED`` dataset, and J_best with its gains (cached in ``cache``)."""
     duration_s = LabelConfig(n=n, seed=seed, preset=preset).duration_s
     scs = [condition(seed, i, duration_s)[0] for i in range(n)]
-    kind = "stable-" if stable_only and Fitness.limits_free(get_preset(preset)) else ""
+    kind = "stable-" if stable_only and limits_free(get_preset(preset)) else ""
     cache_file = Path(cache) / f"reference-{preset}-{kind}{seed}-{n}.json" if cache is not None else None
     if cache_file is not None and cache_file.exists():
         d = json.loads(cache_file.read_text())
@@ -166,13 +166,8 @@ def run(
     scs, j_best, _ = reference(n, seed, preset, workers=workers, cache=cache, stable_only=stable_only)
     up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
     fig = ratio_figures(j_label, j_best, up)
-    checked = stable_only and Fitness.limits_free(plant)
-    fig["reference"] = "stable gains" if checked else "any gains"
-    fig["unstable_labels"] = (
-        int(np.sum(~closed_loop_stable(plant, np.array([r.gains for r in res]))))
-        if Fitness.limits_free(plant)
-        else None
-    )
+    fig["reference"] = "stable gains" if stable_only and limits_free(plant) else "any gains"
+    fig["unstable_labels"] = unstable_count(plant, np.array([r.gains for r in res]))
     fig["label_seconds_per_condition"] = t_label / n
     fig["evaluations_per_condition"] = float(np.mean([r.evaluations for r in res]))
     fig["engine"] = cfg.ga.to_dict()
