@@ -80,6 +80,15 @@ def feature_rows(info: dict[str, Any], spec: str) -> np.ndarray:
 SHIPPED = SHIPPED_ROOT
 
 
+def _checked_features(features: np.ndarray, n: int, k: int) -> np.ndarray:
+    """``features`` as float32 rows, refused unless finite, ``n`` wide and in ``k`` equal shares."""
+    f = np.atleast_2d(np.asarray(features, dtype=np.float32))
+    if f.shape[1] != n or f.shape[0] % k or not np.all(np.isfinite(f)):
+        rows = "B" if k == 1 else f"{k} x B"
+        raise ValueError(f"features of shape {f.shape}: must be finite ({rows}, {n})")
+    return f
+
+
 class LearnedGainController:
     kind: ClassVar[str] = ""
     #: acts on a batch of envs (the harness runs it through the vector env)
@@ -165,14 +174,16 @@ class LearnedGainController:
 
     def gains(self, features: np.ndarray) -> np.ndarray:
         """(B, n_features) raw inputs -> (B, 3) gains, advancing the state."""
-        f = np.atleast_2d(np.asarray(features, dtype=np.float32))
-        n = self.model_config.n_features
-        if f.shape[1] != n or not np.all(np.isfinite(f)):
-            raise ValueError(f"features of shape {f.shape}: must be finite (B, {n})")
+        f = _checked_features(features, self.model_config.n_features, 1)
         if f.shape[0] != self._batch:
             self.net.reset(f.shape[0])
             self._batch = f.shape[0]
-        out = self.net.step((f - self.mean) / self.std).astype(np.float64)
+        return self._head_gains(self.net.step((f - self.mean) / self.std))
+
+    def _head_gains(self, out: np.ndarray) -> np.ndarray:
+        """The network's outputs -> gains: a softplus head gives the gains, an "action" head the action
+        coordinates it was trained in (``target_map``). The one definition, also for the stack."""
+        out = out.astype(np.float64)
         return out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -193,7 +204,8 @@ class LearnedGainController:
         )
         # a subclass that changes how a decision is made is not what the stack computes
         own = all(
-            getattr(type(c0), f) is getattr(LearnedGainController, f) for f in ("act", "gains", "reset")
+            getattr(type(c0), f) is getattr(LearnedGainController, f)
+            for f in ("act", "gains", "_head_gains", "reset")
         )
         return StackedGainControllers(ctrls) if same and own and len(ctrls) > 1 else None
 
@@ -206,10 +218,9 @@ class StackedGainControllers:
     batched: ClassVar[bool] = True
 
     def __init__(self, ctrls: Sequence[LearnedGainController]) -> None:
-        c0 = ctrls[0]
+        c0 = self.c0 = ctrls[0]
         self.k = len(ctrls)
         self.spec, self.model_config = c0.spec, c0.model_config
-        self.target_map, self.action_map = c0.target_map, c0.action_map
         self.net = StackedNets([c.net for c in ctrls])
         self.mean = np.stack([c.mean for c in ctrls])[:, None, :]
         self.std = np.stack([c.std for c in ctrls])[:, None, :]
@@ -219,16 +230,12 @@ class StackedGainControllers:
         self._batch = 0
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        f = np.asarray(feature_rows(info, self.spec), dtype=np.float32)
         n = self.model_config.n_features
-        if f.shape[1] != n or f.shape[0] % self.k or not np.all(np.isfinite(f)):
-            raise ValueError(f"features of shape {f.shape}: must be finite ({self.k} x B, {n})")
+        f = _checked_features(feature_rows(info, self.spec), n, self.k)
         b = f.shape[0] // self.k
         if b != self._batch:
             self.net.reset(b)
             self._batch = b
         # as LearnedGainController.gains and act, per share
-        out = self.net.step((f.reshape(self.k, b, n) - self.mean) / self.std).astype(np.float64)
-        out = out.reshape(self.k * b, -1)
-        g = out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
-        return self.action_map.to_action(g)
+        out = self.net.step((f.reshape(self.k, b, n) - self.mean) / self.std).reshape(self.k * b, -1)
+        return self.c0.action_map.to_action(self.c0._head_gains(out))

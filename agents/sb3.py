@@ -100,6 +100,16 @@ def _policy_from_zip(p: Path, meta: dict[str, Any]) -> tuple[Any, ActionMap]:
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 
 
+def residual_problem(name: object, map_kind: object) -> str | None:
+    """Why a residual policy around the controller ``name`` with an action map of kind ``map_kind`` cannot
+    work, or None: the one rule that training, the vector env and the loader each apply to their input."""
+    if name not in RESIDUAL_BASES:
+        return f"residual_base = {name!r}: must be one of {RESIDUAL_BASES}"
+    if map_kind != "residual":
+        return f"residual_base = {name!r}: needs the residual action map (the policy's), not {map_kind!r}"
+    return None
+
+
 def load_base(
     name: str, preset: str, sha256: str | None = None, path: str | None = None
 ) -> GainTableController:
@@ -251,10 +261,9 @@ class SB3Controller:
                 )
             if not isinstance(rb.get("path"), (str, type(None))):
                 raise SB3LoadError(f"{meta_p}: residual_base path = {rb.get('path')!r}: must be a string")
-            if action_map.kind != "residual":
-                raise SB3LoadError(
-                    f"{meta_p}: a residual_base needs the residual action map, not {action_map.kind!r}"
-                )
+            problem = residual_problem(rb["controller"], action_map.kind)
+            if problem:
+                raise SB3LoadError(f"{meta_p}: {problem}")
             try:
                 base = load_base(rb["controller"], recorded, rb["sha256"], rb.get("path"))
             except (ValueError, SB3LoadError) as e:

@@ -61,13 +61,11 @@ class DCMotorSB3VecEnv(VecEnv):
         self.base: GainTableController | None = None
         if residual_base is not None:
             from agents.base import Task
-            from agents.sb3 import base_task, load_base
+            from agents.sb3 import base_task, load_base, residual_problem
 
-            if env_kwargs.get("action_map") != "residual":
-                raise ValueError(
-                    f"residual_base = {residual_base!r}: needs action_map='residual' (the policy's map),"
-                    f" got {env_kwargs.get('action_map')!r}"
-                )
+            problem = residual_problem(residual_base, env_kwargs.get("action_map", "log"))
+            if problem:
+                raise ValueError(f"{problem} (env option action_map='residual')")
             inner = {k: x for k, x in env_kwargs.items() if k not in ("action_map", "action_decades")}
             self.venv = DCMotorPIDVectorEnv(num_envs=num_envs, **inner)
             cfg = self.venv.config

@@ -35,6 +35,7 @@ from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario
 from experiments.label import LabelConfig, condition
+from experiments.summary import WITHIN, geomean
 
 #: differential evolution settings of the reference ("generous": about 27,000 evaluations per condition)
 DE_SETTINGS: dict[str, Any] = {
@@ -138,8 +139,8 @@ def ratio_figures(j_label: np.ndarray, j_best: np.ndarray, up: np.ndarray) -> di
             w = int(np.argmax(np.where(m, r, -np.inf)))
             out[name] = {
                 "n": int(m.sum()),
-                "geomean_ratio": float(np.exp(np.mean(np.log(r[m])))),
-                "within_1.10": float(np.mean(r[m] <= 1.10)),
+                "geomean_ratio": geomean(r[m]),
+                "within_1.10": float(np.mean(r[m] <= WITHIN)),
                 "worst_ratio": float(r[w]),
                 "worst_condition": w,
             }

@@ -22,6 +22,11 @@ KINDS = ("up", "down", "profile")
 WITHIN = 1.1
 
 
+def geomean(x: Sequence[float] | np.ndarray) -> float:
+    """Geometric mean of positive numbers: a 2x change of a small J weighs as much as of a large one."""
+    return float(np.exp(np.mean(np.log(np.asarray(x, dtype=np.float64)))))
+
+
 def quartiles(x: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     """(median, q1, q3); with infinite entries (never settled) take order statistics (no inf - inf)."""
     a = np.asarray(x, dtype=float)
@@ -51,7 +56,7 @@ def ratio_stats(j: np.ndarray, j_ref: np.ndarray, names: Sequence[str]) -> dict[
         r = j / np.maximum(j_ref, 1e-300)
         w = int(np.argmax(r))
         out |= {
-            "geomean_ratio": float(np.exp(np.mean(np.log(r)))),
+            "geomean_ratio": geomean(r),
             "median_ratio": float(np.median(r)),
             "within_1.1": float(np.mean(r <= WITHIN)),
             "worst_ratio": float(r[w]),

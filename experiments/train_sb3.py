@@ -35,12 +35,12 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
-from agents.registry import RESIDUAL_BASES
-from agents.sb3 import ALGOS, POLICY, algo_class, sha256_file
+from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem, sha256_file
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
+from experiments.summary import geomean
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
 ENV_KEY = dcmotor_env.ENV_ID  # the RL Zoo files are keyed by the env id
@@ -118,7 +118,7 @@ def _median_objective(runs: Any) -> float:
 
 
 def _geomean_objective(runs: Any) -> float:
-    return float(np.exp(np.mean(np.log([r.objective for r in runs]))))
+    return geomean([r.objective for r in runs])
 
 
 def train_sb3(
@@ -157,13 +157,9 @@ def train_sb3(
     hp = {**conf["hyperparams"], **check_hyperparams(algo, hyperparams or {})}
     ekw = {"preset": preset, **check_env_kwargs(env_kwargs or {})}
     if residual_base is not None:
-        if residual_base not in RESIDUAL_BASES:
-            raise ValueError(f"--residual-base {residual_base!r}: must be one of {RESIDUAL_BASES}")
-        if ekw.get("action_map") != "residual":
-            raise ValueError(
-                f"--residual-base {residual_base}: needs --env-kwargs action_map:residual (the policy's map),"
-                f" got action_map = {ekw.get('action_map', 'log')!r}"
-            )
+        problem = residual_problem(residual_base, ekw.get("action_map", "log"))
+        if problem:
+            raise ValueError(f"--residual-base: {problem} (--env-kwargs action_map:residual)")
         if algo == "recurrentppo":
             raise ValueError("--residual-base: not available for recurrentppo")
     elif residual_base_path is not None:

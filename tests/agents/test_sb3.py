@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from agents.sb3 import SB3Controller, SB3LoadError
+from agents.sb3_vec import DCMotorSB3VecEnv
 from dcmotor_env.scenario import Scenario
 from experiments.harness import evaluate
 from experiments.train_sb3 import train_sb3
@@ -253,7 +254,6 @@ def test_a_residual_policy_at_zero_is_its_base_in_training_and_in_the_benchmark(
     benchmark's) training and benchmark still agree."""
     from agents.gain_table import GainTableController
     from agents.sb3 import load_base
-    from agents.sb3_vec import DCMotorSB3VecEnv
 
     # different durations: the envs end and auto-reset at different steps
     scen = [Scenario(s.omega0_rpm, s.setpoint_rpm, s.load_torque_nm, d)
@@ -306,6 +306,21 @@ def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_
         (tmp_path / "model.json").write_text(json.dumps(m))
         with pytest.raises(SB3LoadError, match=match):
             SB3Controller.load(tmp_path)
+    # one rule (agents.sb3.residual_problem) for the loader, the vector env and training
+    g = json.loads(good)
+    for key, value, match in (
+        ("env_kwargs", {**g["env_kwargs"], "action_map": "log"}, "needs the residual action map"),
+        ("residual_base", {**g["residual_base"], "controller": "fixed"}, "must be one of"),
+    ):
+        m = json.loads(good)
+        m[key] = value
+        (tmp_path / "model.json").write_text(json.dumps(m))
+        with pytest.raises(SB3LoadError, match=match):
+            SB3Controller.load(tmp_path)
+    with pytest.raises(ValueError, match=r"needs the residual action map .* not 'log'"):
+        DCMotorSB3VecEnv(2, residual_base="gain-table")
+    with pytest.raises(ValueError, match="must be one of"):
+        DCMotorSB3VecEnv(2, residual_base="fixed", action_map="residual")
     (tmp_path / "model.json").write_text(good)
     # the table at --residual-base-table is recorded by path, and the model loads beside it
     other = tmp_path / "table"
