@@ -80,6 +80,18 @@ def _profile(name: str, value: Any, duration: float) -> Profile:
     return tuple(out)
 
 
+def check_setpoint_range(r: Any) -> tuple[float, float]:
+    """``r`` as (lo, hi) rpm, refused unless SETPOINT_RANGE_RPM[0] <= lo < hi <= SETPOINT_RANGE_RPM[1]."""
+    lo0, hi0 = SETPOINT_RANGE_RPM
+    try:
+        lo, hi = (float(x) for x in r)
+    except (TypeError, ValueError):
+        raise ValueError(f"setpoint_range_rpm = {r!r}: must be two numbers (lo, hi)") from None
+    if not lo0 <= lo < hi <= hi0:
+        raise ValueError(f"setpoint_range_rpm = {r!r}: must satisfy {lo0:g} <= lo < hi <= {hi0:g}")
+    return lo, hi
+
+
 @dataclass(frozen=True)
 class Scenario:
     """One operating condition. Speeds in rpm, torque in N m, time in s.
@@ -192,20 +204,34 @@ class Scenario:
         raise ValueError(f"trial = {n!r}: must be 1, 2, 3 or 'trial1' | 'trial2' | 'trial3'")
 
     @classmethod
-    def sample(cls, rng: np.random.Generator, duration_s: float = DEFAULT_DURATION_S) -> Scenario:
-        """A random condition from the paper's ranges (omega0, then set-point, then load)."""
+    def sample(
+        cls,
+        rng: np.random.Generator,
+        duration_s: float = DEFAULT_DURATION_S,
+        setpoint_range_rpm: tuple[float, float] = SETPOINT_RANGE_RPM,
+    ) -> Scenario:
+        """A random condition from the paper's ranges (omega0, then set-point, then load); the set-point
+        from ``setpoint_range_rpm`` (``check_setpoint_range``) instead when given."""
+        lo, hi = check_setpoint_range(setpoint_range_rpm)
         w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
-        sp = float(rng.uniform(*SETPOINT_RANGE_RPM))
+        sp = float(rng.uniform(lo, hi))
         tl = float(rng.uniform(*LOAD_RANGE_NM))
         return cls(w0, sp, tl, duration_s)
 
     @classmethod
-    def heldout(cls, n: int, seed: int) -> list[Scenario]:
-        """``n`` random conditions; condition i depends only on (seed, i), not on n."""
+    def heldout(
+        cls, n: int, seed: int, setpoint_range_rpm: tuple[float, float] = SETPOINT_RANGE_RPM
+    ) -> list[Scenario]:
+        """``n`` random conditions; condition i depends only on (seed, i), not on n. With a
+        ``setpoint_range_rpm`` inside the paper's, the set-points are drawn from it (the same draws of
+        omega0 and load)."""
         if n < 0:
             raise ValueError(f"n = {n!r}: must be >= 0")
+        check_setpoint_range(setpoint_range_rpm)
         root = np.random.SeedSequence(seed)
-        return [cls.sample(np.random.default_rng(s)) for s in root.spawn(n)]
+        return [
+            cls.sample(np.random.default_rng(s), setpoint_range_rpm=setpoint_range_rpm) for s in root.spawn(n)
+        ]
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], rng: np.random.Generator | None = None) -> Scenario:

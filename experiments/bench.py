@@ -27,7 +27,7 @@ from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
-from dcmotor_env.scenario import Scenario
+from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario
 from experiments import summary as sm
 from experiments.harness import Run, by_controller, evaluate
 from experiments.procs import output_folder
@@ -48,24 +48,35 @@ class ScenarioSet:
 
 
 def parse_scenarios(spec: str) -> ScenarioSet:
-    """``trials`` | ``heldout:N:SEED`` | a JSON file of scenario dicts (each may carry
+    """``trials`` | ``heldout:N:SEED[:LO-HI]`` | a JSON file of scenario dicts (each may carry
     ``reference_objective``, a J_ref for the ratio summaries)."""
     if spec == "trials":
         return ScenarioSet([Scenario.trial(k) for k in (1, 2, 3)], "trials (the paper's Trials 1-3)")
     if spec.startswith("heldout:"):
+        parts = spec.split(":")
         try:
-            _, n_s, seed_s = spec.split(":")
-            n, seed = int(n_s), int(seed_s)
+            if len(parts) not in (3, 4):
+                raise ValueError
+            n, seed = int(parts[1]), int(parts[2])
+            lo, hi = (float(x) for x in parts[3].split("-")) if len(parts) == 4 else SETPOINT_RANGE_RPM
         except ValueError:
             raise ValueError(
-                f"--scenarios {spec!r}: use heldout:N:SEED with integers N >= 1, SEED >= 0"
+                f"--scenarios {spec!r}: use heldout:N:SEED with integers N >= 1, SEED >= 0, optionally"
+                " :LO-HI, a set-point range in rpm (heldout:200:7:0-60)"
             ) from None
         if n < 1 or seed < 0 or n > MAX_HELDOUT:
             raise ValueError(f"--scenarios {spec!r}: heldout:N:SEED needs 1 <= N <= {MAX_HELDOUT}, SEED >= 0")
-        return ScenarioSet(Scenario.heldout(n, seed), f"{spec} (Scenario.heldout({n}, {seed}))")
+        try:
+            scs = Scenario.heldout(n, seed, (lo, hi))
+        except ValueError as e:
+            raise ValueError(f"--scenarios {spec!r}: {e}") from None
+        sp_arg = f", setpoint_range_rpm=({lo:g}, {hi:g})" if len(parts) == 4 else ""
+        return ScenarioSet(scs, f"{spec} (Scenario.heldout({n}, {seed}{sp_arg}))")
     path = Path(spec)
     if not path.is_file():
-        raise ValueError(f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED' or an existing JSON file")
+        raise ValueError(
+            f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]' or an existing JSON file"
+        )
     try:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as e:

@@ -408,7 +408,7 @@ def parser() -> argparse.ArgumentParser:
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
     _controllers(bn, None)
-    bn.add_argument("--scenarios", required=True, help="trials | heldout:N:SEED | FILE.json")
+    bn.add_argument("--scenarios", required=True, help="trials | heldout:N:SEED[:LO-HI] | FILE.json")
     bn.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
     bn.add_argument("--out", required=True, help="output folder")
     bn.add_argument("--seed", type=int, default=0, help="the seed of every run (env and controller reset)")

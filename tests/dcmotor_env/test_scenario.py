@@ -79,6 +79,22 @@ def test_sampler_ranges_and_seeding() -> None:
     assert Scenario.heldout(5, 3) != Scenario.heldout(5, 4)
 
 
+def test_heldout_in_a_setpoint_sub_range_keeps_the_other_draws() -> None:
+    full, low = Scenario.heldout(50, 3), Scenario.heldout(50, 3, (0.0, 60.0))
+    assert Scenario.heldout(50, 3, (0.0, 3000.0)) == full  # the paper's range: the same conditions
+    sp = np.array([s.setpoint_at(0) for s in low])
+    assert sp.min() >= 0 and sp.max() <= 60 and sp.max() > 40  # uniform over the sub-range
+    # the same uniform draw, rescaled: omega0 and load unchanged, set-point = draw x 60 / 3000
+    for a, b in zip(full, low, strict=True):
+        assert (a.omega0_rpm, a.load_torque_nm) == (b.omega0_rpm, b.load_torque_nm)
+        assert b.setpoint_at(0) == pytest.approx(a.setpoint_at(0) / 50.0, rel=1e-12)
+    for bad, rule in (((60.0, 0.0), "lo < hi"), ((-1.0, 60.0), "0 <= lo"), ((0.0, 4000.0), "hi <= 3000"),
+                      ((0.0,), "two numbers"), ((float("nan"), 60.0), "lo < hi")):  # fmt: skip
+        with pytest.raises(ValueError, match="setpoint_range_rpm") as e:
+            Scenario.heldout(5, 3, bad)  # type: ignore[arg-type]
+        assert rule in str(e.value)
+
+
 def test_missing_keys_drawn_from_rng() -> None:
     sc = Scenario.from_dict({"setpoint_rpm": 1234.0}, rng=np.random.default_rng(1))
     assert sc.setpoint_at(0) == 1234.0 and 500 <= sc.omega0_rpm <= 3000

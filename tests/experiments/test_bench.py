@@ -299,6 +299,9 @@ def test_bench_scenario_file_with_reference_objective(tmp_path: Path) -> None:
         ("lstm,lstm", "trials"),
         ("sac=agents/checkpoints/ppo", "trials"),
         ("fixed", "heldout:3"),
+        ("fixed", "heldout:3:1:60-0"),
+        ("fixed", "heldout:3:1:0-x"),
+        ("fixed", "heldout:3:1:0-60:9"),
         ("fixed", "no-such-file.json"),
     ],
 )
@@ -309,6 +312,15 @@ def test_bench_cli_bad_input_is_one_line_exit_2(
     assert main([*argv, "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("dcmotor bench:") and "\n" not in err
+
+
+def test_heldout_spec_with_a_setpoint_range() -> None:
+    sset = bench.parse_scenarios("heldout:20:4:0-60")
+    assert sset.scenarios == Scenario.heldout(20, 4, (0.0, 60.0))
+    assert sset.source == "heldout:20:4:0-60 (Scenario.heldout(20, 4, setpoint_range_rpm=(0, 60)))"
+    assert bench.parse_scenarios("heldout:20:4").scenarios == Scenario.heldout(20, 4)
+    with pytest.raises(ValueError, match="lo < hi"):
+        bench.parse_scenarios("heldout:20:4:60-0")
 
 
 def test_shipped_checkpoints_refused_for_another_preset(tmp_path: Path) -> None:
