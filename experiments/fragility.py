@@ -66,11 +66,15 @@ def shortened(sc: Scenario, by_s: float = CONTROL_DT_S) -> Scenario | None:
         return None
 
 
+def _duration_groups(scs: Sequence[Scenario]) -> list[list[int]]:
+    """Indices of ``scs`` grouped by duration (the kernel and the batched GA take one duration at a time)."""
+    return [[i for i, s in enumerate(scs) if s.duration_s == d] for d in sorted({s.duration_s for s in scs})]
+
+
 def _objectives(scs: Sequence[Scenario], gains: np.ndarray, preset: str) -> np.ndarray:
-    """eq. 21 of constant ``gains[i]`` on ``scs[i]`` (batched per duration, as the kernel needs)."""
+    """eq. 21 of constant ``gains[i]`` on ``scs[i]``."""
     out = np.empty(len(scs))
-    for dur in sorted({s.duration_s for s in scs}):
-        idx = [i for i, s in enumerate(scs) if s.duration_s == dur]
+    for idx in _duration_groups(scs):
         roll = dcmotor_env.simulate(
             [scs[i] for i in idx], gains[idx], preset=preset, batch=True, record="none", stats="objective"
         )
@@ -92,10 +96,13 @@ def oracle_fragility(
     check(load_change, factor)
     scs = list(scenarios)
     # GAOracleController.reset(seed=s) tunes with SeedSequence([0, s]); the same here, so J is the bench's
-    seeds = [np.random.SeedSequence([0, seed]) for _ in scs]
-    res = tune_many(scs, seeds, preset, config=LABELLER)
-    gains = np.array([r.gains for r in res])
-    j = np.array([r.objective for r in res])
+    gains = np.empty((len(scs), 3))
+    j = np.empty(len(scs))
+    for idx in _duration_groups(scs):  # a condition's result does not depend on its group
+        seeds = [np.random.SeedSequence([0, seed]) for _ in idx]
+        res = tune_many([scs[i] for i in idx], seeds, preset, config=LABELLER)
+        gains[idx] = [r.gains for r in res]
+        j[idx] = [r.objective for r in res]
     worse = np.zeros_like(j)
     for f in (1.0 - load_change, 1.0 + load_change):
         worse = np.maximum(worse, _objectives([scaled_load(s, f) for s in scs], gains, preset))

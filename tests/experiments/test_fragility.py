@@ -42,7 +42,7 @@ def test_shortened_is_one_decision_less() -> None:
 
 
 def test_the_oracle_is_the_benchmarks_and_a_cliff_condition_is_fragile() -> None:
-    scs = [CLIFF, ORDINARY, LATE]
+    scs = [CLIFF, ORDINARY, LATE, Scenario(2500.0, 1000.0, 0.3, 0.5)]  # durations differ: tuned apart
     f = oracle_fragility(scs)
     # J_oracle is the bench's ga-oracle (same labeller, same seeds), run through the harness
     bench = np.array([r.objective for r in evaluate([("ga-oracle", GAOracleController())], scs)])
@@ -53,7 +53,7 @@ def test_the_oracle_is_the_benchmarks_and_a_cliff_condition_is_fragile() -> None
         moved = [scaled_load(sc, 0.99), scaled_load(sc, 1.01), shortened(sc)]
         js[i] = [dcmotor_env.simulate(m, f["gains"][i], record="none").objective for m in moved]
         assert f["perturbed"][i] == pytest.approx(max(js[i]), rel=1e-9)
-    assert f["fragile"].tolist() == [True, False, True]
+    assert f["fragile"].tolist() == [True, False, True, False]
     assert max(js[2][:2]) < 1.1 * f["objective"][2] < 1e3 < js[2][2]  # only the horizon finds LATE
     assert f["perturbed"][0] > 1e3 > 10 * f["objective"][0]  # the penalty of a run that never settles
     assert f["perturbed"][1] < 1.1 * f["objective"][1]
