@@ -84,6 +84,8 @@ def check_setpoint_range(r: Any) -> tuple[float, float]:
     """``r`` as (lo, hi) rpm, refused unless SETPOINT_RANGE_RPM[0] <= lo < hi <= SETPOINT_RANGE_RPM[1]."""
     lo0, hi0 = SETPOINT_RANGE_RPM
     try:
+        if isinstance(r, (str, bytes)) or any(isinstance(x, (bool, str, bytes)) for x in r):
+            raise TypeError
         lo, hi = (float(x) for x in r)
     except (TypeError, ValueError):
         raise ValueError(f"setpoint_range_rpm = {r!r}: must be two numbers (lo, hi)") from None

@@ -47,6 +47,17 @@ class ScenarioSet:
     reference: list[float] | None = None
 
 
+def _range(text: str) -> tuple[float, float]:
+    """``LO-HI`` as two numbers; the separator is the first ``-`` after which both sides parse, so that
+    ``-5-60`` and ``1e-1-60`` read as (-5, 60) and (0.1, 60). ValueError if there is none."""
+    for k in (i for i, c in enumerate(text) if c == "-" and i > 0):
+        try:
+            return float(text[:k]), float(text[k + 1 :])
+        except ValueError:
+            continue
+    raise ValueError(text)
+
+
 def parse_scenarios(spec: str) -> ScenarioSet:
     """``trials`` | ``heldout:N:SEED[:LO-HI]`` | a JSON file of scenario dicts (each may carry
     ``reference_objective``, a J_ref for the ratio summaries)."""
@@ -58,7 +69,7 @@ def parse_scenarios(spec: str) -> ScenarioSet:
             if len(parts) not in (3, 4):
                 raise ValueError
             n, seed = int(parts[1]), int(parts[2])
-            lo, hi = (float(x) for x in parts[3].split("-")) if len(parts) == 4 else SETPOINT_RANGE_RPM
+            lo, hi = _range(parts[3]) if len(parts) == 4 else SETPOINT_RANGE_RPM
         except ValueError:
             raise ValueError(
                 f"--scenarios {spec!r}: use heldout:N:SEED with integers N >= 1, SEED >= 0, optionally"
@@ -70,7 +81,7 @@ def parse_scenarios(spec: str) -> ScenarioSet:
             scs = Scenario.heldout(n, seed, (lo, hi))
         except ValueError as e:
             raise ValueError(f"--scenarios {spec!r}: {e}") from None
-        sp_arg = f", setpoint_range_rpm=({lo:g}, {hi:g})" if len(parts) == 4 else ""
+        sp_arg = f", setpoint_range_rpm=({lo!r}, {hi!r})" if len(parts) == 4 else ""
         return ScenarioSet(scs, f"{spec} (Scenario.heldout({n}, {seed}{sp_arg}))")
     path = Path(spec)
     if not path.is_file():

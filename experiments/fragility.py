@@ -11,12 +11,13 @@ with the load torque scaled by ``1 - c`` and by ``1 + c`` (``--load-change c``),
 ``--factor`` times J_oracle. The oracle then stands on a cliff, and a controller's ratio there measures
 on which side of it the controller happens to land, not how good it is. Prints, per controller, the
 ratio summaries (``experiments.summary``) over all scenarios, the robust ones and the fragile ones, and
-writes DIR/fragility.json."""
+writes DIR/fragility.json. J_ref is always J_oracle: a scenario file's ``reference_objective`` is not used."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from collections.abc import Sequence
@@ -29,6 +30,7 @@ import dcmotor_env
 from agents.ga import LABELLER, tune_many
 from agents.registry import parse_specs
 from dcmotor_env._io import atomic_write_text
+from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import CONTROL_DT_S, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments import summary as sm
@@ -50,10 +52,10 @@ def scaled_load(sc: Scenario, factor: float) -> Scenario:
 
 
 def check(load_change: float, factor: float) -> None:
-    if not 0.0 < load_change < 1.0:
-        raise ValueError(f"load_change = {load_change!r}: must be in (0, 1)")
-    if not factor > 1.0:
-        raise ValueError(f"factor = {factor!r}: must be > 1")
+    if not 1e-6 <= load_change < 1.0:
+        raise ValueError(f"load_change = {load_change!r}: must be in [1e-6, 1)")
+    if not 1.0 < factor < math.inf:
+        raise ValueError(f"factor = {factor!r}: must be a finite number > 1")
 
 
 def shortened(sc: Scenario, by_s: float = CONTROL_DT_S) -> Scenario | None:
@@ -103,6 +105,10 @@ def oracle_fragility(
         res = tune_many([scs[i] for i in idx], seeds, preset, config=LABELLER)
         gains[idx] = [r.gains for r in res]
         j[idx] = [r.objective for r in res]
+    # the gains the bench's ga-oracle acts with: through the env's float32 action (GAOracleController)
+    amap = ActionMap()
+    gains = amap.to_gains(amap.to_action(gains))
+    j = _objectives(scs, gains, preset)
     worse = np.zeros_like(j)
     for f in (1.0 - load_change, 1.0 + load_change):
         worse = np.maximum(worse, _objectives([scaled_load(s, f) for s in scs], gains, preset))
@@ -111,7 +117,15 @@ def oracle_fragility(
     if keep:
         moved = [s for s in short if s is not None]
         worse[keep] = np.maximum(worse[keep], _objectives(moved, gains[keep], preset))
-    return {"gains": gains, "objective": j, "perturbed": worse, "fragile": worse > factor * j}
+    horizon = np.zeros(len(scs), dtype=bool)
+    horizon[keep] = True
+    return {
+        "gains": gains,
+        "objective": j,
+        "perturbed": worse,
+        "fragile": worse > factor * j,
+        "horizon_tested": horizon,
+    }
 
 
 def run(
@@ -147,6 +161,8 @@ def run(
         "n": len(scs),
         "n_fragile": int(fragile.sum()),
         "fragile": [names[i] for i in np.flatnonzero(fragile)],
+        # a profile that changes in its last 0.01 s (or a 0.01 s scenario) is not scored earlier
+        "horizon_untested": [names[i] for i in np.flatnonzero(~frag["horizon_tested"])],
         "oracle_seconds": t_oracle,
         "controllers": {},
         "per_scenario": [
@@ -169,7 +185,8 @@ def run(
 def report(result: dict[str, Any]) -> str:
     lines = [
         f"{result['scenarios']}: {result['n_fragile']} of {result['n']} fragile (the oracle's gains cost more"
-        f" than {result['factor']:g}x its J with the load {result['load_change']:.0%} off or 0.01 s less)",
+        f" than {result['factor']:g}x its J with the load {100 * result['load_change']:g} % off"
+        " or 0.01 s less)",
         f"{'controller':<14} {'part':<8} {'n':>4} {'gmean J/J_oracle':>16} {'<=1.1x':>7} {'worst':>9}"
         "  worst scenario",
     ]
@@ -180,6 +197,9 @@ def report(result: dict[str, Any]) -> str:
                 f" {st['worst_ratio']:>9.3g}  {st['worst_scenario']}"
             )
     lines += [f"  fragile: {n}" for n in result["fragile"][:50]]
+    lines += [
+        f"  not scored 0.01 s earlier (a change in its last 0.01 s): {n}" for n in result["horizon_untested"]
+    ]
     return "\n".join(lines)
 
 

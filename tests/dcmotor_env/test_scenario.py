@@ -89,7 +89,8 @@ def test_heldout_in_a_setpoint_sub_range_keeps_the_other_draws() -> None:
         assert (a.omega0_rpm, a.load_torque_nm) == (b.omega0_rpm, b.load_torque_nm)
         assert b.setpoint_at(0) == pytest.approx(a.setpoint_at(0) / 50.0, rel=1e-12)
     for bad, rule in (((60.0, 0.0), "lo < hi"), ((-1.0, 60.0), "0 <= lo"), ((0.0, 4000.0), "hi <= 3000"),
-                      ((0.0,), "two numbers"), ((float("nan"), 60.0), "lo < hi")):  # fmt: skip
+                      ((0.0,), "two numbers"), ((float("nan"), 60.0), "lo < hi"), ("06", "two numbers"),
+                      ((True, 60.0), "two numbers"), (("0", "60"), "two numbers")):  # fmt: skip
         with pytest.raises(ValueError, match="setpoint_range_rpm") as e:
             Scenario.heldout(5, 3, bad)  # type: ignore[arg-type]
         assert rule in str(e.value)

@@ -317,7 +317,13 @@ def test_bench_cli_bad_input_is_one_line_exit_2(
 def test_heldout_spec_with_a_setpoint_range() -> None:
     sset = bench.parse_scenarios("heldout:20:4:0-60")
     assert sset.scenarios == Scenario.heldout(20, 4, (0.0, 60.0))
-    assert sset.source == "heldout:20:4:0-60 (Scenario.heldout(20, 4, setpoint_range_rpm=(0, 60)))"
+    assert sset.source == "heldout:20:4:0-60 (Scenario.heldout(20, 4, setpoint_range_rpm=(0.0, 60.0)))"
+    # exponents and a sign read as numbers; the rule, not the syntax, refuses a negative set-point
+    assert bench.parse_scenarios("heldout:3:4:1e-1-6e1").scenarios == Scenario.heldout(3, 4, (0.1, 60.0))
+    with pytest.raises(ValueError, match="0 <= lo"):
+        bench.parse_scenarios("heldout:3:4:-5-60")
+    precise = bench.parse_scenarios("heldout:3:4:2999.9999999-3000").source  # reproducible from the report
+    assert precise.endswith("setpoint_range_rpm=(2999.9999999, 3000.0)))")
     assert bench.parse_scenarios("heldout:20:4").scenarios == Scenario.heldout(20, 4)
     with pytest.raises(ValueError, match="lo < hi"):
         bench.parse_scenarios("heldout:20:4:60-0")

@@ -46,7 +46,7 @@ def test_the_oracle_is_the_benchmarks_and_a_cliff_condition_is_fragile() -> None
     f = oracle_fragility(scs)
     # J_oracle is the bench's ga-oracle (same labeller, same seeds), run through the harness
     bench = np.array([r.objective for r in evaluate([("ga-oracle", GAOracleController())], scs)])
-    np.testing.assert_allclose(f["objective"], bench, rtol=1e-4)
+    np.testing.assert_allclose(f["objective"], bench, rtol=1e-12)
     # the perturbed objective: the oracle's gains on the scaled loads and the shorter horizon, the worst
     js = {}
     for i, sc in enumerate(scs):
@@ -57,6 +57,14 @@ def test_the_oracle_is_the_benchmarks_and_a_cliff_condition_is_fragile() -> None
     assert max(js[2][:2]) < 1.1 * f["objective"][2] < 1e3 < js[2][2]  # only the horizon finds LATE
     assert f["perturbed"][0] > 1e3 > 10 * f["objective"][0]  # the penalty of a run that never settles
     assert f["perturbed"][1] < 1.1 * f["objective"][1]
+
+
+def test_the_oracle_is_the_benchmarks_on_the_drive_too() -> None:
+    # the drive's encoder makes J sensitive to the gains' last bits: the bench acts through float32
+    scs = Scenario.heldout(2, 5)
+    f = oracle_fragility(scs, "realistic")
+    bench = [r.objective for r in evaluate([("ga-oracle", GAOracleController())], scs, "realistic")]
+    np.testing.assert_allclose(f["objective"], bench, rtol=1e-12)
 
 
 def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
@@ -73,12 +81,14 @@ def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
     assert parts["robust"]["worst_ratio"] == pytest.approx(j[1] / ref[1])
     assert parts["fragile"]["worst_ratio"] == pytest.approx(j[0] / ref[0])
     saved = json.loads((tmp_path / "o" / "fragility.json").read_text())  # strict JSON
-    assert saved["per_scenario"][0]["fragile"] is True
+    assert saved["per_scenario"][0]["fragile"] is True and saved["horizon_untested"] == []
     for argv, what in (
         (["--scenarios", "nope", "--controllers", "fixed"], "--scenarios 'nope'"),
         (["--scenarios", str(scs), "--controllers", "nosuch"], "nosuch"),
         (["--scenarios", str(scs), "--controllers", "fixed", "--load-change", "0"], "load_change = 0.0"),
         (["--scenarios", str(scs), "--controllers", "fixed", "--factor", "1"], "factor = 1.0"),
+        (["--scenarios", str(scs), "--controllers", "fixed", "--factor", "inf"], "factor = inf"),
+        (["--scenarios", str(scs), "--controllers", "fixed", "--load-change", "1e-300"], "load_change"),
     ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
