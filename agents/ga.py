@@ -647,17 +647,20 @@ class GAOracleController:
         self.result: GAResult | None = None
         self._action = np.zeros(3, dtype=np.float32)
 
+    def seed_sequence(self, seed: int | None = None) -> np.random.SeedSequence:
+        """The GA's seed for an episode reset with ``seed`` (``experiments.fragility`` tunes with it too)."""
+        return np.random.SeedSequence([self.seed] if seed is None else [self.seed, seed])
+
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         if task is None or task.scenario is None:
             raise ValueError("GAOracleController.reset needs task= with the scenario to tune for")
-        ss = np.random.SeedSequence([self.seed] if seed is None else [self.seed, seed])
         self.result = tune(
             task.scenario,
             task.plant,
             action_map=task.action_map,
             weights=task.weights,
             config=self.config,
-            seed=ss,
+            seed=self.seed_sequence(seed),
         )
         self._action = task.action_map.to_action(self.result.gains)
 

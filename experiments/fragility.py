@@ -4,8 +4,8 @@ fare with and without them (docs/metrics.md, "Fragile references").
     python -m experiments.fragility --scenarios heldout:300:2027 --controllers lstm,gain-table,ann
                                     [--load-change 0.01] [--factor 3] [--preset paper] [--out DIR]
 
-For every scenario the benchmark's ``ga-oracle`` (``agents.ga.LABELLER``, seeded as ``dcmotor bench``
-seeds it, so J_oracle is the bench's) tunes constant gains. Those gains are then run again three ways:
+For every scenario the benchmark's ``ga-oracle`` (``agents.ga.GAOracleController``: its config and its
+seed, so J_oracle is the bench's) tunes constant gains. Those gains are then run again three ways:
 with the load torque scaled by ``1 - c`` and by ``1 + c`` (``--load-change c``), and scored one decision
 (0.01 s) before the end. A scenario is *fragile* when the worst of the three costs more than
 ``--factor`` times J_oracle. The oracle then stands on a cliff, and a controller's ratio there measures
@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
-from agents.ga import LABELLER, tune_many
+from agents.ga import GAOracleController, tune_many
 from agents.registry import parse_specs
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
@@ -97,15 +97,14 @@ def oracle_fragility(
     ``factor`` times J (``fragile``)."""
     check(load_change, factor)
     scs = list(scenarios)
-    # GAOracleController.reset(seed=s) tunes with SeedSequence([0, s]); the same here, so J is the bench's
+    # the bench's ga-oracle, batched: its config and its seed for an episode reset with ``seed``
+    oracle = GAOracleController()
     gains = np.empty((len(scs), 3))
-    j = np.empty(len(scs))
     for idx in _duration_groups(scs):  # a condition's result does not depend on its group
-        seeds = [np.random.SeedSequence([0, seed]) for _ in idx]
-        res = tune_many([scs[i] for i in idx], seeds, preset, config=LABELLER)
+        seeds = [oracle.seed_sequence(seed) for _ in idx]
+        res = tune_many([scs[i] for i in idx], seeds, preset, config=oracle.config)
         gains[idx] = [r.gains for r in res]
-        j[idx] = [r.objective for r in res]
-    # the gains the bench's ga-oracle acts with: through the env's float32 action (GAOracleController)
+    # J of the gains it acts with: through the env's float32 action (GAOracleController.act)
     amap = ActionMap()
     gains = amap.to_gains(amap.to_action(gains))
     j = _objectives(scs, gains, preset)

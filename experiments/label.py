@@ -274,11 +274,8 @@ def prepare(out: Path, cfg: LabelConfig) -> None:
             raise DatasetError(f"{man}: unreadable manifest ({e})") from None
         if old.get("config_hash") != cfg.config_hash():
             diffs = settings_diff(old.get("settings", {}), cfg.settings())
-            hint = (
-                " (it predates the labeller's stability check: add --allow-unstable)"
-                if any(d.startswith("ga.stable_only: None in the folder") for d in diffs)
-                else ""
-            )
+            predates = "stable_only" not in (old.get("settings") or {}).get("ga", {}) and cfg.ga.stable_only
+            hint = " (it predates the labeller's stability check: add --allow-unstable)" if predates else ""
             raise DatasetError(
                 f"refusing to resume into {out}: it was made with other settings ("
                 + "; ".join(diffs or ["config hash differs"])
