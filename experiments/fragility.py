@@ -2,16 +2,24 @@
 fare with and without them (docs/metrics.md, "Fragile references").
 
     python -m experiments.fragility --scenarios heldout:300:2027 --controllers lstm,gain-table,ann
-                                    [--load-change 0.01] [--factor 3] [--preset paper] [--out DIR]
+                                    [--load-change 0.01] [--factor 3] [--schedules G] [--preset paper]
+                                    [--out DIR]
 
 For every scenario the benchmark's ``ga-oracle`` (``agents.ga.GAOracleController``: its config and its
 seed, so J_oracle is the bench's) tunes constant gains. Those gains are then run again three ways:
 with the load torque scaled by ``1 - c`` and by ``1 + c`` (``--load-change c``), and scored one decision
 (0.01 s) before the end. A scenario is *fragile* when the worst of the three costs more than
-``--factor`` times J_oracle. The oracle then stands on a cliff, and a controller's ratio there measures
-on which side of it the controller happens to land, not how good it is. Prints, per controller, the
+``--factor`` times J_oracle. The oracle then stands on a cliff, and a controller with constant gains
+lands on one side of it or the other by a hair. Prints, per controller, the
 ratio summaries (``experiments.summary``) over all scenarios, the robust ones and the fragile ones, and
-writes DIR/fragility.json. J_ref is always J_oracle: a scenario file's ``reference_objective`` is not used."""
+writes DIR/fragility.json. J_ref is always J_oracle: a scenario file's ``reference_objective`` is not used.
+
+``--schedules G`` also asks, for every fragile step, whether the cliff is one of constant gains only: CMA-ES
+(``cma``, G generations) searches gain *schedules* (``SCHEDULE_PHASES`` piecewise-constant phases, in the
+env's action coordinates, starting from the oracle's constant gains) for the lowest worst-case J over the
+same three perturbations and the nominal run (``robust_schedule``). A schedule whose worst case is below
+J_oracle is a time-varying controller that beats the oracle on that condition and does not fall off the
+cliff: what an adaptive scheduler could do there."""
 
 from __future__ import annotations
 
@@ -41,6 +49,9 @@ from experiments.procs import output_folder
 
 LOAD_CHANGE = 0.01
 FACTOR = 3.0
+#: phase boundaries of ``robust_schedule``'s gain schedules, as fractions of the horizon: short phases
+#: early (the transient), long ones late (the approach to the band)
+SCHEDULE_PHASES = (0.0, 0.02, 1 / 15, 0.2, 0.4, 2 / 3, 1.0)
 
 
 def scaled_load(sc: Scenario, factor: float) -> Scenario:
@@ -127,6 +138,83 @@ def oracle_fragility(
     }
 
 
+def robust_schedule(
+    sc: Scenario,
+    gains: np.ndarray,
+    preset: str = "paper",
+    *,
+    load_change: float = LOAD_CHANGE,
+    generations: int = 200,
+    popsize: int = 24,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """The gain schedule (piecewise constant on ``SCHEDULE_PHASES``) with the lowest worst-case J over the
+    nominal run, the load x (1 -/+ ``load_change``) and the horizon one decision shorter, found by CMA-ES
+    from the constant ``gains`` (seeded by ``seed``). Returns the schedule (n_steps, 3), its nominal J and
+    that worst case (``perturbed``). ``sc`` must be a step (one set-point)."""
+    import cma
+
+    check(load_change, 2.0)
+    if not sc.is_step:
+        raise ValueError(f"robust_schedule: {sc!r} is not a step (one set-point)")
+    if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
+        raise ValueError(f"generations = {generations!r}: must be an int >= 1")
+    plant = get_preset(preset)
+    n = sc.grid(plant)[0]
+    cuts = sorted({round(f * n) for f in SCHEDULE_PHASES})
+    if len(cuts) < 2:
+        raise ValueError(f"robust_schedule: a horizon of {n} decisions is too short for a schedule")
+    k = len(cuts) - 1
+    amap = ActionMap()
+    short = shortened(sc)
+    runs = [(scaled_load(sc, f), n) for f in (1.0, 1.0 - load_change, 1.0 + load_change)]
+    if short is not None:
+        runs.append((short, n - 1))
+
+    def schedules(x: np.ndarray) -> np.ndarray:
+        g = amap.to_gains(np.asarray(x).reshape(len(x), k, 3))  # clipped to [-1, 1] by the map
+        out = np.empty((len(x), n, 3))
+        for p in range(k):
+            out[:, cuts[p] : cuts[p + 1]] = g[:, p, None, :]
+        return out
+
+    def objectives(x: np.ndarray) -> np.ndarray:
+        sch = schedules(x)
+        return np.array(
+            [
+                dcmotor_env.simulate(
+                    [s] * len(x),
+                    sch[:, :m],
+                    preset=preset,
+                    batch=True,
+                    record="none",
+                    stats="objective",
+                    features=False,
+                ).objective
+                for s, m in runs
+            ]
+        )
+
+    x0 = np.tile(np.asarray(amap.to_action(np.asarray(gains, dtype=np.float64)), dtype=np.float64), k)
+    es = cma.CMAEvolutionStrategy(
+        x0, 0.05, {"popsize": popsize, "seed": seed + 1, "verbose": -9, "bounds": [-1.0, 1.0]}
+    )
+    best_x, best = x0, objectives(x0[None])[:, 0]
+    for _ in range(generations):
+        xs = np.asarray(es.ask())
+        js = objectives(xs)
+        worst = js.max(axis=0)
+        es.tell(list(xs), list(np.log(np.maximum(worst, 1e-300))))
+        i = int(np.argmin(worst))
+        if worst[i] < best.max():
+            best_x, best = xs[i].copy(), js[:, i]
+    return {
+        "schedule": schedules(best_x[None])[0],
+        "objective": float(best[0]),
+        "perturbed": float(best.max()),
+    }
+
+
 def run(
     controllers: Sequence[str],
     scenarios: str,
@@ -136,8 +224,11 @@ def run(
     factor: float = FACTOR,
     workers: int | None = None,
     out: str | Path | None = None,
+    schedules: int = 0,
 ) -> dict[str, Any]:
     check(load_change, factor)
+    if isinstance(schedules, bool) or not isinstance(schedules, int) or schedules < 0:
+        raise ValueError(f"schedules = {schedules!r}: must be an int >= 0 (CMA-ES generations; 0: no search)")
     sset = parse_scenarios(scenarios)
     scs = sset.scenarios
     plant = get_preset(preset)
@@ -169,6 +260,23 @@ def run(
             for n, a, b, f in zip(names, ref, frag["perturbed"], fragile, strict=True)
         ],
     }
+    if schedules:
+        result["schedules"] = [
+            {
+                "scenario": names[i],
+                "oracle_objective": float(ref[i]),
+                "oracle_perturbed": float(frag["perturbed"][i]),
+                **{
+                    key: val
+                    for key, val in robust_schedule(
+                        scs[i], frag["gains"][i], preset, load_change=load_change, generations=schedules
+                    ).items()
+                    if key != "schedule"
+                },
+            }
+            for i in np.flatnonzero(fragile)
+            if scs[i].is_step
+        ]
     for label, rs in by_controller(runs).items():
         j = np.array([r.objective for r in rs])
         parts: dict[str, Any] = {}
@@ -196,6 +304,12 @@ def report(result: dict[str, Any]) -> str:
                 f" {st['worst_ratio']:>9.3g}  {st['worst_scenario']}"
             )
     lines += [f"  fragile: {n}" for n in result["fragile"][:50]]
+    for r in result.get("schedules", []):
+        lines.append(
+            f"  schedule: {r['scenario']}: oracle J {r['oracle_objective']:.3g} (perturbed"
+            f" {r['oracle_perturbed']:.3g}), best robust schedule J {r['objective']:.3g} (perturbed"
+            f" {r['perturbed']:.3g})"
+        )
     lines += [
         f"  not scored 0.01 s earlier (a change in its last 0.01 s): {n}" for n in result["horizon_untested"]
     ]
@@ -211,6 +325,13 @@ def main(argv: list[str] | None = None) -> int:
         "--load-change", type=float, default=LOAD_CHANGE, help="relative load change (0.01: 1 %%)"
     )
     ap.add_argument("--factor", type=float, default=FACTOR, help="J increase that makes a reference fragile")
+    ap.add_argument(
+        "--schedules",
+        type=int,
+        default=0,
+        metavar="G",
+        help="search robust gain schedules on the fragile steps (G CMA-ES generations; 0: off)",
+    )
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", default=None, help="folder for fragility.json")
     a = ap.parse_args(argv)
@@ -223,6 +344,7 @@ def main(argv: list[str] | None = None) -> int:
             factor=a.factor,
             workers=a.workers,
             out=a.out,
+            schedules=a.schedules,
         )
     except _user_errors() as e:
         print(f"experiments.fragility: {e}", file=sys.stderr)

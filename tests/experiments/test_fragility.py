@@ -10,7 +10,7 @@ import dcmotor_env
 from agents.ga import GAOracleController
 from agents.registry import parse_specs
 from dcmotor_env.scenario import Scenario
-from experiments.fragility import main, oracle_fragility, run, scaled_load, shortened
+from experiments.fragility import main, oracle_fragility, robust_schedule, run, scaled_load, shortened
 from experiments.harness import evaluate
 
 # a 1942 rpm step down to 17.7 rpm under 0.42 N m: the load-induced error left at 1.5 s is about the
@@ -67,12 +67,34 @@ def test_the_oracle_is_the_benchmarks_on_the_drive_too() -> None:
     np.testing.assert_allclose(f["objective"], bench, rtol=1e-12)
 
 
+def test_a_gain_schedule_clears_the_cliff_that_constant_gains_stand_on() -> None:
+    f = oracle_fragility([CLIFF])
+    r = robust_schedule(CLIFF, f["gains"][0], generations=20)
+    sch = r["schedule"]
+    assert sch.shape == (150, 3) and len(np.unique(sch, axis=0)) > 1  # time-varying, not constant
+    # its figures are the simulator's: nominal, the load 1 % off both ways, one decision less
+    js = [
+        dcmotor_env.simulate(CLIFF, sch, record="none").objective,
+        dcmotor_env.simulate(scaled_load(CLIFF, 0.99), sch, record="none").objective,
+        dcmotor_env.simulate(scaled_load(CLIFF, 1.01), sch, record="none").objective,
+        dcmotor_env.simulate(shortened(CLIFF), sch[:-1], record="none").objective,
+    ]
+    assert r["objective"] == pytest.approx(js[0], rel=1e-9)
+    assert r["perturbed"] == pytest.approx(max(js), rel=1e-9)
+    # below the oracle's J in the worst case, where the oracle's own gains cost the never-settled penalty
+    assert r["perturbed"] < 0.8 * f["objective"][0] < 1e3 < f["perturbed"][0]
+    with pytest.raises(ValueError, match="not a step"):
+        robust_schedule(Scenario.trial(3), f["gains"][0])
+    with pytest.raises(ValueError, match="generations = 0"):
+        robust_schedule(CLIFF, f["gains"][0], generations=0)
+
+
 def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     scs = tmp_path / "s.json"
     scs.write_text(json.dumps([CLIFF.to_dict(), ORDINARY.to_dict()]))
-    res = run(["fixed"], str(scs), out=tmp_path / "o")
+    res = run(["fixed"], str(scs), out=tmp_path / "o", schedules=5)
     parts = res["controllers"]["fixed"]
     assert (parts["all"]["n"], parts["robust"]["n"], parts["fragile"]["n"]) == (2, 1, 1)
     assert res["n_fragile"] == 1 and res["fragile"] == ["#0 1960->18 rpm, 0.42 N m"]
@@ -80,6 +102,9 @@ def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
     ref = np.array([p["oracle_objective"] for p in res["per_scenario"]])
     assert parts["robust"]["worst_ratio"] == pytest.approx(j[1] / ref[1])
     assert parts["fragile"]["worst_ratio"] == pytest.approx(j[0] / ref[0])
+    # the schedule search ran on the fragile step only
+    assert [r["scenario"] for r in res["schedules"]] == ["#0 1960->18 rpm, 0.42 N m"]
+    assert res["schedules"][0]["perturbed"] <= res["schedules"][0]["oracle_perturbed"]
     saved = json.loads((tmp_path / "o" / "fragility.json").read_text())  # strict JSON
     assert saved["per_scenario"][0]["fragile"] is True and saved["horizon_untested"] == []
     for argv, what in (
@@ -89,6 +114,7 @@ def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
         (["--scenarios", str(scs), "--controllers", "fixed", "--factor", "1"], "factor = 1.0"),
         (["--scenarios", str(scs), "--controllers", "fixed", "--factor", "inf"], "factor = inf"),
         (["--scenarios", str(scs), "--controllers", "fixed", "--load-change", "1e-300"], "load_change"),
+        (["--scenarios", str(scs), "--controllers", "fixed", "--schedules", "-1"], "schedules = -1"),
     ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()
