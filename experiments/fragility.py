@@ -17,15 +17,17 @@ writes DIR/fragility.json. J_ref is always J_oracle: a scenario file's ``referen
 ``--schedules G`` also asks, for every fragile step, whether the cliff is one of constant gains only: CMA-ES
 (``cma``, G generations) searches gain *schedules* (``SCHEDULE_PHASES`` piecewise-constant phases, in the
 env's action coordinates, starting from the oracle's constant gains) for the lowest worst-case J over the
-same three perturbations and the nominal run (``robust_schedule``). A schedule whose worst case is below
-J_oracle is a time-varying controller that beats the oracle on that condition and does not fall off the
-cliff: what an adaptive scheduler could do there."""
+nominal run and wider perturbations than the oracle's: the load x (1 -/+ ``SCHEDULE_LOAD_CHANGE``) and the
+horizon 0.01 s and ``SCHEDULE_MARGIN_S`` shorter (``robust_schedule``). A schedule whose worst case is
+below J_oracle is a time-varying controller that beats the oracle on that condition with a margin on
+both sides of the cliff: what an adaptive scheduler could do there."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import numbers
 import sys
 import time
 from collections.abc import Sequence
@@ -52,6 +54,10 @@ FACTOR = 3.0
 #: phase boundaries of ``robust_schedule``'s gain schedules, as fractions of the horizon: short phases
 #: early (the transient), long ones late (the approach to the band)
 SCHEDULE_PHASES = (0.0, 0.02, 1 / 15, 0.2, 0.4, 2 / 3, 1.0)
+#: the perturbations a schedule must survive, wider than those that define "fragile": a schedule tuned
+#: only to the oracle's +-1 % and one decision moves the cliff's edge by a decision or two, no more
+SCHEDULE_LOAD_CHANGE = 0.05
+SCHEDULE_MARGIN_S = 0.2
 
 
 def scaled_load(sc: Scenario, factor: float) -> Scenario:
@@ -138,38 +144,57 @@ def oracle_fragility(
     }
 
 
+def _in_band_from_start(sc: Scenario) -> bool:
+    """A step whose initial speed is already inside its 2 % band: rise and settling times are 0, so J is
+    only the overshoot and the last sample's error (a degenerate case of eq. 21; docs/metrics.md)."""
+    sp = sc.setpoint_profile[0][1]
+    return abs(sc.omega0_rpm - sp) <= 0.02 * abs(sp)
+
+
 def robust_schedule(
     sc: Scenario,
-    gains: np.ndarray,
+    gains: Sequence[float] | np.ndarray,
     preset: str = "paper",
     *,
-    load_change: float = LOAD_CHANGE,
+    load_change: float = SCHEDULE_LOAD_CHANGE,
+    margin_s: float = SCHEDULE_MARGIN_S,
     generations: int = 200,
     popsize: int = 24,
     seed: int = 0,
 ) -> dict[str, Any]:
     """The gain schedule (piecewise constant on ``SCHEDULE_PHASES``) with the lowest worst-case J over the
-    nominal run, the load x (1 -/+ ``load_change``) and the horizon one decision shorter, found by CMA-ES
-    from the constant ``gains`` (seeded by ``seed``). Returns the schedule (n_steps, 3), its nominal J and
-    that worst case (``perturbed``). ``sc`` must be a step (one set-point)."""
+    nominal run, the load x (1 -/+ ``load_change``), and the horizon one decision and ``margin_s`` shorter,
+    found by CMA-ES (seeded by ``seed``) from the constant ``gains``. Returns the schedule (n_steps, 3),
+    its nominal J (``objective``), that worst case (``perturbed_objective``) and the runs it covers
+    (``runs``: a horizon that leaves none is not run). ``sc`` must be a step (one set-point)."""
     import cma
 
+    from agents.ga import _global_rng_untouched
+
     check(load_change, 2.0)
+    if not (
+        isinstance(margin_s, (int, float)) and not isinstance(margin_s, bool) and 0.0 <= margin_s < math.inf
+    ):
+        raise ValueError(f"margin_s = {margin_s!r}: must be a finite number >= 0")
+    for name, val, lo in (("generations", generations, 1), ("popsize", popsize, 2), ("seed", seed, 0)):
+        if isinstance(val, bool) or not isinstance(val, numbers.Integral) or val < lo:
+            raise ValueError(f"{name} = {val!r}: must be an int >= {lo}")
+    g0 = np.asarray(gains, dtype=np.float64)
+    if g0.shape != (3,) or not np.all(np.isfinite(g0)):
+        raise ValueError(f"gains = {gains!r}: must be 3 finite numbers (Kp, Ki, Kd)")
     if not sc.is_step:
-        raise ValueError(f"robust_schedule: {sc!r} is not a step (one set-point)")
-    if isinstance(generations, bool) or not isinstance(generations, int) or generations < 1:
-        raise ValueError(f"generations = {generations!r}: must be an int >= 1")
+        raise ValueError(f"robust_schedule: {sm.describe(sc.to_dict(), 0)[3:]} is not a step (one set-point)")
     plant = get_preset(preset)
     n = sc.grid(plant)[0]
     cuts = sorted({round(f * n) for f in SCHEDULE_PHASES})
-    if len(cuts) < 2:
-        raise ValueError(f"robust_schedule: a horizon of {n} decisions is too short for a schedule")
     k = len(cuts) - 1
     amap = ActionMap()
-    short = shortened(sc)
-    runs = [(scaled_load(sc, f), n) for f in (1.0, 1.0 - load_change, 1.0 + load_change)]
-    if short is not None:
-        runs.append((short, n - 1))
+    runs = {"nominal": (sc, n)}
+    runs.update({f"load x{f:g}": (scaled_load(sc, f), n) for f in (1.0 - load_change, 1.0 + load_change)})
+    for by in sorted({CONTROL_DT_S, round(margin_s / CONTROL_DT_S) * CONTROL_DT_S}):
+        short = shortened(sc, by) if by > 0 else None
+        if short is not None:
+            runs[f"{by:g} s earlier"] = (short, short.grid(plant)[0])
 
     def schedules(x: np.ndarray) -> np.ndarray:
         g = amap.to_gains(np.asarray(x).reshape(len(x), k, 3))  # clipped to [-1, 1] by the map
@@ -191,27 +216,29 @@ def robust_schedule(
                     stats="objective",
                     features=False,
                 ).objective
-                for s, m in runs
+                for s, m in runs.values()
             ]
         )
 
-    x0 = np.tile(np.asarray(amap.to_action(np.asarray(gains, dtype=np.float64)), dtype=np.float64), k)
-    es = cma.CMAEvolutionStrategy(
-        x0, 0.05, {"popsize": popsize, "seed": seed + 1, "verbose": -9, "bounds": [-1.0, 1.0]}
-    )
+    x0 = np.tile(np.asarray(amap.to_action(g0), dtype=np.float64), k)
     best_x, best = x0, objectives(x0[None])[:, 0]
-    for _ in range(generations):
-        xs = np.asarray(es.ask())
-        js = objectives(xs)
-        worst = js.max(axis=0)
-        es.tell(list(xs), list(np.log(np.maximum(worst, 1e-300))))
-        i = int(np.argmin(worst))
-        if worst[i] < best.max():
-            best_x, best = xs[i].copy(), js[:, i]
+    with _global_rng_untouched():  # cma seeds numpy's global generator
+        es = cma.CMAEvolutionStrategy(
+            x0, 0.05, {"popsize": int(popsize), "seed": int(seed) + 1, "verbose": -9, "bounds": [-1.0, 1.0]}
+        )
+        for _ in range(int(generations)):
+            xs = np.asarray(es.ask())
+            js = objectives(xs)
+            worst = js.max(axis=0)
+            es.tell(list(xs), list(np.log(np.maximum(worst, 1e-300))))
+            i = int(np.argmin(worst))
+            if worst[i] < best.max():
+                best_x, best = xs[i].copy(), js[:, i]
     return {
         "schedule": schedules(best_x[None])[0],
         "objective": float(best[0]),
-        "perturbed": float(best.max()),
+        "perturbed_objective": float(best.max()),
+        "runs": list(runs),
     }
 
 
@@ -261,22 +288,31 @@ def run(
         ],
     }
     if schedules:
-        result["schedules"] = [
-            {
-                "scenario": names[i],
-                "oracle_objective": float(ref[i]),
-                "oracle_perturbed": float(frag["perturbed"][i]),
-                **{
-                    key: val
-                    for key, val in robust_schedule(
-                        scs[i], frag["gains"][i], preset, load_change=load_change, generations=schedules
-                    ).items()
-                    if key != "schedule"
-                },
-            }
-            for i in np.flatnonzero(fragile)
-            if scs[i].is_step
-        ]
+        result["schedule_search"] = {
+            "generations": schedules,
+            "phases": list(SCHEDULE_PHASES),
+            "load_change": SCHEDULE_LOAD_CHANGE,
+            "margin_s": SCHEDULE_MARGIN_S,
+            "seed": 0,
+        }
+        result["schedules"] = []
+        result["schedules_not_searched"] = [names[i] for i in np.flatnonzero(fragile) if not scs[i].is_step]
+        for i in np.flatnonzero(fragile):
+            if not scs[i].is_step:
+                continue
+            r = robust_schedule(scs[i], frag["gains"][i], preset, generations=schedules)
+            result["schedules"].append(
+                {
+                    "scenario": names[i],
+                    "oracle_objective": float(ref[i]),
+                    "oracle_perturbed_objective": float(frag["perturbed"][i]),
+                    "objective": r["objective"],
+                    "perturbed_objective": r["perturbed_objective"],
+                    "runs": r["runs"],
+                    "in_band_from_start": _in_band_from_start(scs[i]),
+                    "schedule": r["schedule"].tolist(),
+                }
+            )
     for label, rs in by_controller(runs).items():
         j = np.array([r.objective for r in rs])
         parts: dict[str, Any] = {}
@@ -304,12 +340,24 @@ def report(result: dict[str, Any]) -> str:
                 f" {st['worst_ratio']:>9.3g}  {st['worst_scenario']}"
             )
     lines += [f"  fragile: {n}" for n in result["fragile"][:50]]
+    if "schedule_search" in result:
+        ss = result["schedule_search"]
+        lines.append(
+            f"  schedules (CMA-ES, {ss['generations']} generations): worst J over the load"
+            f" x(1 -/+ {ss['load_change']:g}) and the horizon 0.01 s and {ss['margin_s']:g} s shorter"
+        )
     for r in result.get("schedules", []):
         lines.append(
             f"  schedule: {r['scenario']}: oracle J {r['oracle_objective']:.3g} (perturbed"
-            f" {r['oracle_perturbed']:.3g}), best robust schedule J {r['objective']:.3g} (perturbed"
-            f" {r['perturbed']:.3g})"
+            f" {r['oracle_perturbed_objective']:.3g}), schedule J {r['objective']:.3g} (worst"
+            f" {r['perturbed_objective']:.3g})"
+            + (
+                "; in the band from t = 0: J is overshoot + last error only"
+                if r["in_band_from_start"]
+                else ""
+            )
         )
+    lines += [f"  no schedule searched (not a step): {n}" for n in result.get("schedules_not_searched", [])]
     lines += [
         f"  not scored 0.01 s earlier (a change in its last 0.01 s): {n}" for n in result["horizon_untested"]
     ]

@@ -1,6 +1,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -69,24 +70,40 @@ def test_the_oracle_is_the_benchmarks_on_the_drive_too() -> None:
 
 def test_a_gain_schedule_clears_the_cliff_that_constant_gains_stand_on() -> None:
     f = oracle_fragility([CLIFF])
+    np.random.seed(123)  # noqa: NPY002 (the search must leave numpy's global generator alone)
+    before = np.random.get_state()[1].copy()  # noqa: NPY002
     r = robust_schedule(CLIFF, f["gains"][0], generations=20)
+    np.testing.assert_array_equal(np.random.get_state()[1], before)  # noqa: NPY002
     sch = r["schedule"]
     assert sch.shape == (150, 3) and len(np.unique(sch, axis=0)) > 1  # time-varying, not constant
-    # its figures are the simulator's: nominal, the load 1 % off both ways, one decision less
+    # its figures are the simulator's: nominal, the load 5 % off both ways, 0.01 s and 0.2 s less
+    assert r["runs"] == ["nominal", "load x0.95", "load x1.05", "0.01 s earlier", "0.2 s earlier"]
+    d = CLIFF.to_dict()
     js = [
         dcmotor_env.simulate(CLIFF, sch, record="none").objective,
-        dcmotor_env.simulate(scaled_load(CLIFF, 0.99), sch, record="none").objective,
-        dcmotor_env.simulate(scaled_load(CLIFF, 1.01), sch, record="none").objective,
+        dcmotor_env.simulate(scaled_load(CLIFF, 0.95), sch, record="none").objective,
+        dcmotor_env.simulate(scaled_load(CLIFF, 1.05), sch, record="none").objective,
         dcmotor_env.simulate(shortened(CLIFF), sch[:-1], record="none").objective,
+        dcmotor_env.simulate({**d, "duration_s": 1.3}, sch[:-20], record="none").objective,
     ]
     assert r["objective"] == pytest.approx(js[0], rel=1e-9)
-    assert r["perturbed"] == pytest.approx(max(js), rel=1e-9)
+    assert r["perturbed_objective"] == pytest.approx(max(js), rel=1e-9)
     # below the oracle's J in the worst case, where the oracle's own gains cost the never-settled penalty
-    assert r["perturbed"] < 0.8 * f["objective"][0] < 1e3 < f["perturbed"][0]
+    assert r["perturbed_objective"] < 0.8 * f["objective"][0] < 1e3 < f["perturbed"][0]
+    again = robust_schedule(CLIFF, f["gains"][0], generations=20)
+    np.testing.assert_array_equal(again["schedule"], sch)  # seeded
+    for kw, what in (
+        ({"generations": 0}, "generations = 0"),
+        ({"seed": -1}, "seed = -1"),
+        ({"popsize": 1}, "popsize = 1"),
+        ({"margin_s": math.inf}, "margin_s = inf"),
+        ({"gains": [1.0, math.nan, 0.01]}, "gains = "),
+    ):
+        args = {"gains": f["gains"][0], **kw}
+        with pytest.raises(ValueError, match=what):
+            robust_schedule(CLIFF, **args)  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="not a step"):
         robust_schedule(Scenario.trial(3), f["gains"][0])
-    with pytest.raises(ValueError, match="generations = 0"):
-        robust_schedule(CLIFF, f["gains"][0], generations=0)
 
 
 def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
@@ -104,7 +121,9 @@ def test_run_splits_the_ratio_summaries_and_bad_input_is_one_line(
     assert parts["fragile"]["worst_ratio"] == pytest.approx(j[0] / ref[0])
     # the schedule search ran on the fragile step only
     assert [r["scenario"] for r in res["schedules"]] == ["#0 1960->18 rpm, 0.42 N m"]
-    assert res["schedules"][0]["perturbed"] <= res["schedules"][0]["oracle_perturbed"]
+    sch = res["schedules"][0]
+    assert sch["perturbed_objective"] <= sch["oracle_perturbed_objective"] and not sch["in_band_from_start"]
+    assert res["schedules_not_searched"] == [] and res["schedule_search"]["generations"] == 5
     saved = json.loads((tmp_path / "o" / "fragility.json").read_text())  # strict JSON
     assert saved["per_scenario"][0]["fragile"] is True and saved["horizon_untested"] == []
     for argv, what in (
