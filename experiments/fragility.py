@@ -41,6 +41,7 @@ from agents.ga import GAOracleController, tune_many
 from agents.registry import parse_specs
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.metrics import SETTLE_BAND
 from dcmotor_env.params import CONTROL_DT_S, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments import summary as sm
@@ -68,9 +69,13 @@ def scaled_load(sc: Scenario, factor: float) -> Scenario:
     return Scenario.from_dict(d)
 
 
-def check(load_change: float, factor: float) -> None:
+def check_load_change(load_change: float) -> None:
     if not 1e-6 <= load_change < 1.0:
         raise ValueError(f"load_change = {load_change!r}: must be in [1e-6, 1)")
+
+
+def check(load_change: float, factor: float) -> None:
+    check_load_change(load_change)
     if not 1.0 < factor < math.inf:
         raise ValueError(f"factor = {factor!r}: must be a finite number > 1")
 
@@ -145,10 +150,10 @@ def oracle_fragility(
 
 
 def _in_band_from_start(sc: Scenario) -> bool:
-    """A step whose initial speed is already inside its 2 % band: rise and settling times are 0, so J is
-    only the overshoot and the last sample's error (a degenerate case of eq. 21; docs/metrics.md)."""
+    """A step whose initial speed is already inside its settling band: rise and settling times are 0, so J
+    is only the overshoot and the last sample's error (a degenerate case of eq. 21; docs/metrics.md)."""
     sp = sc.setpoint_profile[0][1]
-    return abs(sc.omega0_rpm - sp) <= 0.02 * abs(sp)
+    return abs(sc.omega0_rpm - sp) <= SETTLE_BAND * abs(sp)
 
 
 def robust_schedule(
@@ -171,7 +176,7 @@ def robust_schedule(
 
     from agents.ga import _global_rng_untouched
 
-    check(load_change, 2.0)
+    check_load_change(load_change)
     if not (
         isinstance(margin_s, (int, float)) and not isinstance(margin_s, bool) and 0.0 <= margin_s < math.inf
     ):
@@ -297,9 +302,7 @@ def run(
         }
         result["schedules"] = []
         result["schedules_not_searched"] = [names[i] for i in np.flatnonzero(fragile) if not scs[i].is_step]
-        for i in np.flatnonzero(fragile):
-            if not scs[i].is_step:
-                continue
+        for i in (i for i in np.flatnonzero(fragile) if scs[i].is_step):
             r = robust_schedule(scs[i], frag["gains"][i], preset, generations=schedules)
             result["schedules"].append(
                 {
