@@ -74,7 +74,21 @@ def cmd_label(a: argparse.Namespace) -> int:
         seed_points=() if a.no_library else LABELLER.seed_points,
         stable_only=not a.allow_unstable,
     )
-    cfg = label.LabelConfig(n=a.n, seed=a.seed, preset=a.preset, shard_size=a.shard_size, ga=ga)
+    try:
+        low_range = tuple(float(x) for x in a.low_setpoint_range.split(","))
+    except ValueError:
+        raise ValueError(
+            f"--low-setpoint-range {a.low_setpoint_range!r}: must be two comma-separated numbers (rpm)"
+        ) from None
+    cfg = label.LabelConfig(
+        n=a.n,
+        seed=a.seed,
+        preset=a.preset,
+        shard_size=a.shard_size,
+        ga=ga,
+        low_setpoint_share=a.low_setpoint_share,
+        low_setpoint_range_rpm=low_range,  # type: ignore[arg-type]  # LabelConfig checks it is 2 numbers
+    )
     path = label.run(
         a.out,
         cfg,
@@ -280,6 +294,13 @@ def parser() -> argparse.ArgumentParser:
         help="conditions re-optimised by differential evolution for DIR/quality.json (0: statistics only)",
     )
     lb.add_argument("--shard-size", type=int, default=25, help="conditions per shard file")
+    lb.add_argument(
+        "--low-setpoint-share",
+        type=float,
+        default=0.0,
+        help="share of conditions whose set-point is drawn from --low-setpoint-range (0: the paper's range)",
+    )
+    lb.add_argument("--low-setpoint-range", default="0,30", help="LO,HI rpm of those set-points")
     _progress(lb)
 
     from experiments.train import CONSTANT_STARTS

@@ -1,7 +1,8 @@
 """``dcmotor label``: GA-optimal constant gains for N random operating conditions, as a resumable dataset.
 
 Condition i depends only on (seed, i): its scenario is drawn from ``SeedSequence(seed, spawn_key=(i, 0))``
-within the paper's ranges and its GA is seeded from ``SeedSequence(seed, spawn_key=(i, 1))``. Conditions
+within the paper's ranges (a ``low_setpoint_share`` of them with the set-point from a low range instead)
+and its GA is seeded from ``SeedSequence(seed, spawn_key=(i, 1))``. Conditions
 are computed in shards of ``shard_size``; each shard is a pure function of the settings and its index, so
 the dataset is the same whatever the backend, the number of workers, or how often the run was interrupted.
 
@@ -38,7 +39,7 @@ from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
-from dcmotor_env.scenario import Scenario
+from dcmotor_env.scenario import Scenario, check_setpoint_range
 from experiments.procs import LOCK_NAME
 
 FORMAT_VERSION = 1
@@ -62,6 +63,12 @@ class LabelConfig:
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     ga: GAConfig = LABELLER
     duration_s: float = 1.5
+    #: share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm`` instead of the
+    #: paper's whole range (the same omega0 and load draws). Below about 20 rpm under a large load the
+    #: 2 % band is narrower than the error a P-only loop leaves, and a scheduler trained on the paper's
+    #: range alone (0.7 % of its draws there) never learns to keep the integral on
+    low_setpoint_share: float = 0.0
+    low_setpoint_range_rpm: tuple[float, float] = (0.0, 30.0)
 
     def __post_init__(self) -> None:
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
@@ -72,6 +79,15 @@ class LabelConfig:
             raise ValueError(f"LabelConfig.shard_size = {self.shard_size!r}: must be an int >= 1")
         get_preset(self.preset)
         object.__setattr__(self, "weights", check_weights(self.weights))
+        share = self.low_setpoint_share
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+            raise ValueError(f"LabelConfig.low_setpoint_share = {share!r}: must be a number in [0, 1]")
+        try:
+            rng = check_setpoint_range(self.low_setpoint_range_rpm)
+        except ValueError as e:
+            raise ValueError(f"LabelConfig.low_{e}") from None
+        object.__setattr__(self, "low_setpoint_share", float(share))
+        object.__setattr__(self, "low_setpoint_range_rpm", rng)
 
     @property
     def n_shards(self) -> int:
@@ -100,10 +116,19 @@ class LabelConfig:
             "package_version": dcmotor_env.__version__,
             "feature_names": list(FEATURE_NAMES),
             "metric_names": list(METRIC_NAMES),
+            # recorded only when used, so that the hash of a paper-range dataset stays what it was
+            **({"low_setpoints": self._low_setpoints()} if self.low_setpoint_share > 0 else {}),
         }
+
+    def _low_setpoints(self) -> dict[str, Any]:
+        return {"share": self.low_setpoint_share, "range_rpm": list(self.low_setpoint_range_rpm)}
 
     def config_hash(self) -> str:
         return settings_hash(self.settings())
+
+    def condition(self, i: int) -> tuple[Scenario, np.random.SeedSequence]:
+        """Scenario and GA seed of condition ``i`` of this dataset (:func:`condition`)."""
+        return condition(self.seed, i, self.duration_s, self.low_setpoint_share, self.low_setpoint_range_rpm)
 
     def manifest(self) -> dict[str, Any]:
         return {"config_hash": self.config_hash(), "settings": self.settings()}
@@ -118,6 +143,14 @@ class LabelConfig:
             weights=tuple(s["weights"]),
             ga=GAConfig(**s["ga"]),
             duration_s=s["duration_s"],
+            **(
+                {
+                    "low_setpoint_share": s["low_setpoints"]["share"],
+                    "low_setpoint_range_rpm": tuple(s["low_setpoints"]["range_rpm"]),
+                }
+                if "low_setpoints" in s
+                else {}
+            ),
         )
 
 
@@ -126,9 +159,25 @@ def settings_hash(settings: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def condition(seed: int, i: int, duration_s: float = 1.5) -> tuple[Scenario, np.random.SeedSequence]:
-    """Scenario and GA seed of condition ``i``."""
-    sc = Scenario.sample(np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 0))), duration_s)
+def condition(
+    seed: int,
+    i: int,
+    duration_s: float = 1.5,
+    low_setpoint_share: float = 0.0,
+    low_setpoint_range_rpm: tuple[float, float] = (0.0, 30.0),
+) -> tuple[Scenario, np.random.SeedSequence]:
+    """Scenario and GA seed of condition ``i``. With ``low_setpoint_share`` > 0, a uniform draw from
+    ``SeedSequence(seed, spawn_key=(i, 2))`` below it moves the set-point's draw into
+    ``low_setpoint_range_rpm``; every other condition is the one the share 0 gives."""
+    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 0)))
+    low = low_setpoint_share > 0 and (
+        np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 2))).uniform() < low_setpoint_share
+    )
+    sc = (
+        Scenario.sample(rng, duration_s, setpoint_range_rpm=low_setpoint_range_rpm)
+        if low
+        else Scenario.sample(rng, duration_s)
+    )
     return sc, np.random.SeedSequence(seed, spawn_key=(i, 1))
 
 
@@ -144,7 +193,7 @@ def compute_shard(
         numba.set_num_threads(max(1, min(numba_threads, max_threads)))
     cfg = LabelConfig.from_settings(settings)
     idx = np.array(cfg.shard_range(k), dtype=np.int64)
-    conds = [condition(cfg.seed, int(i), cfg.duration_s) for i in idx]
+    conds = [cfg.condition(int(i)) for i in idx]
     scs = [c[0] for c in conds]
     results = tune_many(scs, [c[1] for c in conds], cfg.preset, weights=cfg.weights, config=cfg.ga)
     gains = np.array([r.gains for r in results])
@@ -419,7 +468,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
         },
     }
     if idx.size:
-        scs = [condition(cfg.seed, int(i), cfg.duration_s)[0] for i in idx]
+        scs = [cfg.condition(int(i))[0] for i in idx]
         ref = np.array([r[0] for r in _reference_many(scs, plant, workers)])
         body["audit"] = {
             "indices": idx.tolist(),

@@ -191,3 +191,10 @@ def test_api_reproducers_raise_value_errors_naming_the_field() -> None:
     sc = Scenario(np.float32(500.0), np.float32(1500.0), np.float32(0.2))
     assert sc.setpoint_rpm == 1500.0
     assert json.dumps(sc.to_dict())
+
+
+def test_label_bad_low_setpoint_range(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["label", "--n", "3", "--seed", "0", "--out", str(tmp_path / "d"), "--no-progress"]
+    one_line_exit_2([*argv, "--low-setpoint-range", "a,b"], capsys, "--low-setpoint-range 'a,b'")
+    one_line_exit_2([*argv, "--low-setpoint-share", "2"], capsys, "low_setpoint_share = 2.0")
+    assert not (tmp_path / "d").exists()

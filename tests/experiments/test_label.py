@@ -235,3 +235,36 @@ def test_a_folder_made_before_the_stability_check_names_the_flag_that_resumes_it
     with pytest.raises(label.DatasetError, match=r"ga\.stable_only.*add --allow-unstable"):
         label.prepare(tmp_path, label.LabelConfig(n=4, seed=0))
     label.prepare(tmp_path, old)  # the same settings resume
+
+
+def test_low_setpoint_share_moves_only_the_chosen_set_points(tmp_path: Path) -> None:
+    paper, low = cfg(), cfg(low_setpoint_share=0.5, low_setpoint_range_rpm=(0.0, 30.0))
+    # a paper-range dataset's settings (so its config hash, which checkpoints record) do not change
+    assert "low_setpoints" not in paper.settings() and paper.config_hash() != low.config_hash()
+    assert low.settings()["low_setpoints"] == {"share": 0.5, "range_rpm": [0.0, 30.0]}
+    assert LabelConfig.from_settings(low.settings()) == low
+    label.run(tmp_path, low, workers=1, progress=False)
+    d = shards(tmp_path)
+    moved = 0
+    for i in range(low.n):
+        a, b = paper.condition(i)[0], low.condition(i)[0]
+        assert (a.omega0_rpm, a.load_at(0.0)) == (b.omega0_rpm, b.load_at(0.0))  # same draws
+        if a != b:
+            moved += 1
+            assert 0.0 <= b.setpoint_at(0.0) <= 30.0
+        assert d["setpoint_rpm"][i] == b.setpoint_at(0.0)
+    assert 3 <= moved <= 9  # about half of 12
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        ({"low_setpoint_share": 1.5}, r"low_setpoint_share = 1\.5: must be a number in \[0, 1\]"),
+        ({"low_setpoint_share": True}, r"low_setpoint_share = True"),
+        ({"low_setpoint_range_rpm": (30.0, 0.0)}, r"low_setpoint_range_rpm = \(30\.0, 0\.0\): must satisfy"),
+        ({"low_setpoint_range_rpm": (0.0,)}, r"low_setpoint_range_rpm = \(0\.0,\): must be two numbers"),
+    ],
+)
+def test_bad_low_setpoint_settings_are_named(kw: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        cfg(**kw)
