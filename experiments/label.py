@@ -64,9 +64,8 @@ class LabelConfig:
     ga: GAConfig = LABELLER
     duration_s: float = 1.5
     #: share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm`` instead of the
-    #: paper's whole range (the same omega0 and load draws). Below about 20 rpm under a large load the
-    #: 2 % band is narrower than the error a P-only loop leaves, and a scheduler trained on the paper's
-    #: range alone (0.7 % of its draws there) never learns to keep the integral on
+    #: paper's whole range (the same omega0 and load draws): below about 20 rpm under a large load, where
+    #: constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of its conditions
     low_setpoint_share: float = 0.0
     low_setpoint_range_rpm: tuple[float, float] = (0.0, 30.0)
 
