@@ -74,8 +74,13 @@ def cmd_label(a: argparse.Namespace) -> int:
         seed_points=() if a.no_library else LABELLER.seed_points,
         stable_only=not a.allow_unstable,
     )
+    if a.low_setpoint_range is not None and not a.low_setpoint_share:
+        raise ValueError(
+            f"--low-setpoint-range {a.low_setpoint_range}: needs --low-setpoint-share > 0 (without it every"
+            " set-point is drawn from the paper's range)"
+        )
     try:
-        low_range = tuple(float(x) for x in a.low_setpoint_range.split(","))
+        low_range = tuple(float(x) for x in (a.low_setpoint_range or "0,30").split(","))
     except ValueError:
         raise ValueError(
             f"--low-setpoint-range {a.low_setpoint_range!r}: must be two comma-separated numbers (rpm)"
@@ -300,7 +305,7 @@ def parser() -> argparse.ArgumentParser:
         default=0.0,
         help="share of conditions whose set-point is drawn from --low-setpoint-range (0: the paper's range)",
     )
-    lb.add_argument("--low-setpoint-range", default="0,30", help="LO,HI rpm of those set-points")
+    lb.add_argument("--low-setpoint-range", default=None, help="LO,HI rpm of those set-points (default 0,30)")
     _progress(lb)
 
     from experiments.train import CONSTANT_STARTS
