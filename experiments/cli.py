@@ -80,7 +80,8 @@ def cmd_label(a: argparse.Namespace) -> int:
             " set-point is drawn from the paper's range)"
         )
     try:
-        low_range = tuple(float(x) for x in (a.low_setpoint_range or "0,30").split(","))
+        rng = "0,30" if a.low_setpoint_range is None else a.low_setpoint_range  # "" is an error, not 0,30
+        low_range = tuple(float(x) for x in rng.split(","))
     except ValueError:
         raise ValueError(
             f"--low-setpoint-range {a.low_setpoint_range!r}: must be two comma-separated numbers (rpm)"
@@ -303,9 +304,16 @@ def parser() -> argparse.ArgumentParser:
         "--low-setpoint-share",
         type=float,
         default=0.0,
-        help="share of conditions whose set-point is drawn from --low-setpoint-range (0: the paper's range)",
+        metavar="SHARE",
+        help="in [0, 1]: each condition's set-point is drawn from --low-setpoint-range with this probability"
+        " (0: all from the paper's range)",
     )
-    lb.add_argument("--low-setpoint-range", default=None, help="LO,HI rpm of those set-points (default 0,30)")
+    lb.add_argument(
+        "--low-setpoint-range",
+        default=None,
+        metavar="LO,HI",
+        help="rpm, 0 <= LO < HI <= 3000, with --low-setpoint-share > 0 (default: 0,30)",
+    )
     _progress(lb)
 
     from experiments.train import CONSTANT_STARTS

@@ -23,6 +23,7 @@ import hashlib
 import io
 import json
 import math
+import numbers
 import os
 import zipfile
 from collections.abc import Callable, Iterator
@@ -79,7 +80,7 @@ class LabelConfig:
         get_preset(self.preset)
         object.__setattr__(self, "weights", check_weights(self.weights))
         share = self.low_setpoint_share
-        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0.0 <= share <= 1.0:
+        if isinstance(share, bool) or not isinstance(share, numbers.Real) or not 0.0 <= share <= 1.0:
             raise ValueError(f"LabelConfig.low_setpoint_share = {share!r}: must be a number in [0, 1]")
         try:
             rng = check_setpoint_range(self.low_setpoint_range_rpm)

@@ -197,6 +197,7 @@ def test_label_bad_low_setpoint_range(tmp_path: Path, capsys: pytest.CaptureFixt
     argv = ["label", "--n", "3", "--seed", "0", "--out", str(tmp_path / "d"), "--no-progress"]
     share = ["--low-setpoint-share", "0.1"]
     one_line_exit_2([*argv, *share, "--low-setpoint-range", "a,b"], capsys, "--low-setpoint-range 'a,b'")
+    one_line_exit_2([*argv, *share, "--low-setpoint-range", ""], capsys, "--low-setpoint-range ''")
     one_line_exit_2([*argv, "--low-setpoint-share", "2"], capsys, "low_setpoint_share = 2.0")
     # a range without a share would silently label the paper's range
     one_line_exit_2([*argv, "--low-setpoint-range", "0,20"], capsys, "needs --low-setpoint-share > 0")

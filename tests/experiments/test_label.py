@@ -243,6 +243,7 @@ def test_low_setpoint_share_moves_only_the_chosen_set_points(tmp_path: Path) -> 
     assert "low_setpoints" not in paper.settings() and paper.config_hash() != low.config_hash()
     assert low.settings()["low_setpoints"] == {"share": 0.5, "range_rpm": [0.0, 30.0]}
     assert LabelConfig.from_settings(low.settings()) == low
+    assert cfg(low_setpoint_share=np.float32(0.5)).low_setpoint_share == 0.5  # any real number
     label.run(tmp_path, low, workers=1, progress=False)
     d = shards(tmp_path)
     moved = 0
