@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,7 @@ from dcmotor_env.params import get_preset
 from experiments import summary as sm
 from experiments.dataset import LabelDataset
 from experiments.harness import Run, evaluate
-from experiments.label import METRIC_NAMES
+from experiments.label import METRIC_NAMES, DatasetError
 from experiments.records import dumps
 
 
@@ -50,6 +51,25 @@ def best_fixed_gains(ds: LabelDataset, train: np.ndarray, n_fit: int, seed: int 
     return np.asarray(cands[int(np.argmin(scores))])
 
 
+def training_overlap(meta: dict[str, Any], ds: LabelDataset, test: np.ndarray) -> int | None:
+    """How many of ``ds``'s conditions ``test`` a checkpoint (``meta``) was trained or selected on: the
+    training split of the dataset it records, read from its recorded path. None when no dataset of the
+    recorded size is there (nothing to check against). The split is a seeded permutation of the indices,
+    so another ``--split-seed``, or a dataset of the same ``--seed`` and another ``--n``, puts a model's
+    training conditions into the test set."""
+    rec, sp = meta.get("dataset") or {}, meta.get("split") or {}
+    try:
+        tds = LabelDataset.load(rec["path"])
+        n = int(sp["n_train"]) + int(sp["n_val"]) + int(sp["n_test"])
+        if len(tds) != n:
+            return None
+        train = tds.split(int(sp["seed"]), float(sp["test_fraction"])).train
+    except (KeyError, TypeError, ValueError, OSError, DatasetError):
+        return None
+    seen = {tuple(c) for c in tds.conditions[train].tolist()}
+    return sum(tuple(c) in seen for c in ds.conditions[test].tolist())
+
+
 def run(
     data: str | Path,
     controllers: list[str],
@@ -67,6 +87,23 @@ def run(
     g = best_fixed_gains(ds, split.train, n_fit)
     fixed = ControllerSpec("fixed-best", "fixed", ",".join(f"{x:.6g}" for x in g))
     specs = [fixed, *parse_specs(controllers)]
+    for spec in specs:
+        if spec.name not in ("lstm", "ann"):
+            continue
+        meta = spec.build(ds.preset).meta
+        k = training_overlap(meta, ds, test)
+        if k is None:
+            print(
+                f"note: {spec.label}: its training dataset ({meta.get('dataset', {}).get('path')}) is not"
+                " there, so whether it saw these test conditions is not checked"
+            )
+        elif k:
+            raise ValueError(
+                f"--controllers {spec.label}: {k} of the {len(test)} test conditions of {data} (split seed"
+                f" {split_seed}) are training conditions of its checkpoint (dataset"
+                f" {meta['dataset']['path']}, split seed {meta['split']['seed']}); its figures would not be"
+                " held out: use that dataset's split or a dataset labelled with another --seed"
+            )
     runs: list[Run] = evaluate(specs, scs, ds.preset, workers=workers, progress=progress)
     ref = ds.arrays["objective"][test]
     plant = get_preset(ds.preset)

@@ -141,6 +141,28 @@ def test_heldout_summaries_against_the_labels(data: Path, tmp_path: Path) -> Non
     assert summ["fixed"]["all"]["n"] == n_test and (tmp_path / "heldout.md").exists()
 
 
+def test_heldout_refuses_test_conditions_a_checkpoint_trained_on(data: Path, tmp_path: Path) -> None:
+    """Another --split-seed puts training conditions into the test set; heldout said nothing and
+    reported them as held out."""
+    from experiments.dataset import LabelDataset
+    from experiments.heldout import run, training_overlap
+
+    train(data, tmp_path / "m", TrainConfig(**SMALL), progress=False)
+    spec = [f"m=lstm={tmp_path / 'm'}"]
+    assert run(data, spec, n_fit=4, workers=1)["m"]["all"]["n"] == len(LabelDataset.load(data).split(0).test)
+    ds = LabelDataset.load(data)
+    other = ds.split(1).test
+    seen = set(ds.split(0).train.tolist())
+    k = sum(int(i) in seen for i in other)
+    assert k > 0
+    with pytest.raises(ValueError, match=rf"{k} of the {other.size} test conditions .* training conditions"):
+        run(data, spec, n_fit=4, split_seed=1, workers=1)
+    _, meta = ck.load(tmp_path / "m")
+    assert training_overlap(meta, ds, other) == k
+    gone = {**meta, "dataset": {**meta["dataset"], "path": str(tmp_path / "nowhere")}}
+    assert training_overlap(gone, ds, other) is None  # nothing to check against: a note, not an error
+
+
 def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> None:
     from experiments.closed_loop import ClosedLoopConfig
 
