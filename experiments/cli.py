@@ -80,8 +80,12 @@ def cmd_label(a: argparse.Namespace) -> int:
             " set-point is drawn from the paper's range)"
         )
     try:
-        rng = "0,30" if a.low_setpoint_range is None else a.low_setpoint_range  # "" is an error, not 0,30
-        low_range = tuple(float(x) for x in rng.split(","))
+        # None: the default; "" is an error, not the default
+        low_range = (
+            label.LOW_SETPOINT_RANGE_RPM
+            if a.low_setpoint_range is None
+            else tuple(float(x) for x in a.low_setpoint_range.split(","))
+        )
     except ValueError:
         raise ValueError(
             f"--low-setpoint-range {a.low_setpoint_range!r}: must be two comma-separated numbers (rpm)"
@@ -300,6 +304,8 @@ def parser() -> argparse.ArgumentParser:
         help="conditions re-optimised by differential evolution for DIR/quality.json (0: statistics only)",
     )
     lb.add_argument("--shard-size", type=int, default=25, help="conditions per shard file")
+    from experiments.label import LOW_SETPOINT_RANGE_RPM
+
     lb.add_argument(
         "--low-setpoint-share",
         type=float,
@@ -312,7 +318,8 @@ def parser() -> argparse.ArgumentParser:
         "--low-setpoint-range",
         default=None,
         metavar="LO,HI",
-        help="rpm, 0 <= LO < HI <= 3000, with --low-setpoint-share > 0 (default: 0,30)",
+        help="rpm, 0 <= LO < HI <= 3000, with --low-setpoint-share > 0 (default:"
+        f" {','.join(f'{x:g}' for x in LOW_SETPOINT_RANGE_RPM)})",
     )
     _progress(lb)
 

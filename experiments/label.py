@@ -46,6 +46,8 @@ from experiments.procs import LOCK_NAME
 FORMAT_VERSION = 1
 METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
 FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
+#: the default ``LabelConfig.low_setpoint_range_rpm`` (and ``dcmotor label --low-setpoint-range``)
+LOW_SETPOINT_RANGE_RPM = (0.0, 30.0)
 CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
 
 
@@ -68,7 +70,7 @@ class LabelConfig:
     #: paper's whole range (the same omega0 and load draws): below about 20 rpm under a large load, where
     #: constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of its conditions
     low_setpoint_share: float = 0.0
-    low_setpoint_range_rpm: tuple[float, float] = (0.0, 30.0)
+    low_setpoint_range_rpm: tuple[float, float] = LOW_SETPOINT_RANGE_RPM
 
     def __post_init__(self) -> None:
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
@@ -164,7 +166,7 @@ def condition(
     i: int,
     duration_s: float = 1.5,
     low_setpoint_share: float = 0.0,
-    low_setpoint_range_rpm: tuple[float, float] = (0.0, 30.0),
+    low_setpoint_range_rpm: tuple[float, float] = LOW_SETPOINT_RANGE_RPM,
 ) -> tuple[Scenario, np.random.SeedSequence]:
     """Scenario and GA seed of condition ``i``. With ``low_setpoint_share`` > 0, a uniform draw from
     ``SeedSequence(seed, spawn_key=(i, 2))`` below it moves the set-point's draw into
