@@ -152,7 +152,7 @@ def oracle_fragility(
 def _in_band_from_start(sc: Scenario) -> bool:
     """A step whose initial speed is already inside its settling band: rise and settling times are 0, so J
     is only the overshoot and the last sample's error (a degenerate case of eq. 21; docs/metrics.md)."""
-    sp = sc.setpoint_profile[0][1]
+    sp = sc.setpoint_at(0.0)
     return abs(sc.omega0_rpm - sp) <= SETTLE_BAND * abs(sp)
 
 
@@ -303,7 +303,16 @@ def run(
         result["schedules"] = []
         result["schedules_not_searched"] = [names[i] for i in np.flatnonzero(fragile) if not scs[i].is_step]
         for i in (i for i in np.flatnonzero(fragile) if scs[i].is_step):
-            r = robust_schedule(scs[i], frag["gains"][i], preset, generations=schedules)
+            ss = result["schedule_search"]  # what is recorded is what is run
+            r = robust_schedule(
+                scs[i],
+                frag["gains"][i],
+                preset,
+                load_change=ss["load_change"],
+                margin_s=ss["margin_s"],
+                generations=schedules,
+                seed=ss["seed"],
+            )
             result["schedules"].append(
                 {
                     "scenario": names[i],

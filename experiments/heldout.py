@@ -59,7 +59,9 @@ def training_overlap(meta: dict[str, Any], ds: LabelDataset, test: np.ndarray) -
     training conditions into the test set."""
     rec, sp = meta.get("dataset") or {}, meta.get("split") or {}
     try:
-        tds = LabelDataset.load(rec["path"])
+        # the usual case is the dataset being tested: it is loaded already
+        same = Path(rec["path"]).resolve() == ds.root.resolve()
+        tds = ds if same else LabelDataset.load(rec["path"])
         n = int(sp["n_train"]) + int(sp["n_val"]) + int(sp["n_test"])
         if len(tds) != n:
             return None
@@ -94,7 +96,7 @@ def run(
         k = training_overlap(meta, ds, test)
         if k is None:
             print(
-                f"note: {spec.label}: its training dataset ({meta.get('dataset', {}).get('path')}) is not"
+                f"note: {spec.label}: its training dataset ({(meta.get('dataset') or {}).get('path')}) is not"
                 " there, so whether it saw these test conditions is not checked"
             )
         elif k:
