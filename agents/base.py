@@ -31,7 +31,8 @@ class Task:
 @runtime_checkable
 class Controller(Protocol):
     """``reset`` at the start of every episode; ``act`` every 0.01 s with the env's observation and info,
-    returning an action in the env's action space (``Box(-1, 1, (3,))``).
+    returning an action in the env's action space (``Box(-1, 1, (3,))``; float32, or float64, which
+    the env maps to gains in float64 without rounding them to float32 first).
 
     A controller whose class sets ``batched = True`` also acts on a vector env's batch: observations
     (N, 5) and infos of arrays in, actions (N, 3) out, one row per env; the evaluation harness then runs

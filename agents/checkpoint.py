@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_bytes
+from dcmotor_env._io import atomic_write_bytes, loads_strict
 
 FORMAT = "dcmotor-pid-checkpoint/2"
 #: the format before the per-field hashes; ``upgrade`` re-saves it
@@ -113,7 +113,7 @@ def _read(d: Path, fmt: str, note: str = "") -> tuple[dict[str, Any], bytes]:
         if not p.is_file():
             raise CheckpointError(f"{p}: missing (a checkpoint folder holds {META} and {WEIGHTS})")
     try:
-        meta = json.loads(meta_path.read_text())
+        meta = loads_strict(meta_path.read_text())
         blob = w_path.read_bytes()
     except (OSError, ValueError) as e:
         raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None

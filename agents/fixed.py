@@ -8,9 +8,21 @@ import numpy as np
 
 from agents.base import Task
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import NOMINAL_GAINS
+from dcmotor_env.params import NOMINAL_GAINS, GainBounds
 
 __all__ = ["NOMINAL_GAINS", "FixedController"]
+
+
+def check_in_bounds(gains: np.ndarray, bounds: GainBounds, what: str | None = None) -> None:
+    """Refuse gains outside the env's gain box: the env would clip them, and a run reported as Kp = 100
+    would be a run of Kp = 10. ``what`` names their source in the message (default: the gains)."""
+    for name, g, lo, hi in zip(("Kp", "Ki", "Kd"), gains, bounds.low, bounds.high, strict=True):
+        if not lo <= g <= hi:
+            src = what or f"gains = {tuple(float(x) for x in gains)}"
+            raise ValueError(
+                f"{src}: {name} = {g:g} is outside the env's gain bounds [{lo:g}, {hi:g}] (the env would"
+                " clip it)"
+            )
 
 
 class FixedController:
@@ -24,11 +36,12 @@ class FixedController:
         if g.shape != (3,) or not np.all(np.isfinite(g)) or np.any(g < 0):
             raise ValueError(f"gains = {gains!r}: must be 3 finite numbers >= 0 (Kp, Ki, Kd)")
         self.gains = g
-        self._action = ActionMap().to_action(g)
+        self._action = ActionMap().to_action(g, np.float64)  # reset maps it with the task's action map
 
     def reset(self, seed: int | None = None, task: Task | None = None) -> None:
         amap = task.action_map if task is not None else ActionMap()
-        self._action = amap.to_action(self.gains)
+        check_in_bounds(self.gains, amap.bounds)
+        self._action = amap.to_action(self.gains, np.float64)  # these gains, not their float32 rounding
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         o = np.asarray(obs)

@@ -645,7 +645,7 @@ class GAOracleController:
         self.config = config or LABELLER
         self.seed = seed
         self.result: GAResult | None = None
-        self._action = np.zeros(3, dtype=np.float32)
+        self._action = np.zeros(3, dtype=np.float64)
 
     def seed_sequence(self, seed: int | None = None) -> np.random.SeedSequence:
         """The GA's seed for an episode reset with ``seed`` (``experiments.fragility`` tunes with it too)."""
@@ -662,7 +662,7 @@ class GAOracleController:
             config=self.config,
             seed=self.seed_sequence(seed),
         )
-        self._action = task.action_map.to_action(self.result.gains)
+        self._action = task.action_map.to_action(self.result.gains, np.float64)  # the gains tuned
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         return self._action.copy()

@@ -19,7 +19,6 @@ and the settings of the labeller that made it (``dcmotor gain-table``, ``experim
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,9 +27,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents.base import Task
+from agents.fixed import check_in_bounds
 from agents.learned import measured_speed_rpm
 from agents.registry import SHIPPED_ROOT, shipped_artifact
 from agents.sb3 import sha256_file
+from dcmotor_env._io import loads_strict
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
 
@@ -143,7 +144,7 @@ def load_table(
     if not p.is_file():
         raise GainTableError(f"{p}: missing (make one with `dcmotor gain-table --out DIR`)")
     try:
-        d = json.loads(p.read_text())
+        d = loads_strict(p.read_text())
     except (OSError, ValueError) as e:
         raise GainTableError(f"{p}: not valid JSON ({e})") from None
     table = GainTable.from_dict(d, str(p))
@@ -182,6 +183,12 @@ class GainTableController:
         if task is not None:
             self.action_map = task.action_map
             self._kt, self._b = task.plant.motor.kt, task.plant.motor.b
+        bounds = self.action_map.bounds
+        for tbl in (self.table.gains, self.table.gains_change):
+            if tbl is not None:  # as for fixed=: gains the env would clip are refused, not run as others
+                rows = tbl.reshape(-1, 3)
+                check_in_bounds(rows.min(axis=0), bounds, what=f"gain table {self.path or ''}".rstrip())
+                check_in_bounds(rows.max(axis=0), bounds, what=f"gain table {self.path or ''}".rstrip())
         self._sp, self._action, self._fresh = None, None, None
 
     def restart(self, mask: np.ndarray) -> None:

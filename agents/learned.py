@@ -135,12 +135,17 @@ class LearnedGainController:
         self.std = np.asarray(norm["std"], dtype=np.float32)
         # the action coordinates an "action" head was trained in (they map to gains)
         ts = meta.get("target_space", {})
-        am = ts.get("action_map")
-        self.target_map = (
-            ActionMap(GainBounds(tuple(am["low"]), tuple(am["high"])), am["kind"], tuple(am["decades"]))
-            if am
-            else ActionMap()
-        )
+        am = ts.get("action_map") if isinstance(ts, dict) else None
+        try:
+            self.target_map = (
+                ActionMap(GainBounds(tuple(am["low"]), tuple(am["high"])), am["kind"], tuple(am["decades"]))
+                if am
+                else ActionMap()
+            )
+        except (KeyError, TypeError, ValueError) as e:  # an edited checkpoint.json
+            raise ck.CheckpointError(
+                f"{path}: field target_space.action_map = {am!r}: must hold low, high, kind, decades ({e})"
+            ) from None
         self.action_map = ActionMap()
         self._batch = 0
 

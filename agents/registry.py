@@ -80,6 +80,8 @@ class ControllerSpec:
         text = text.strip()
         if not text:
             raise ValueError("controller spec '': empty (use NAME, NAME=ARG or LABEL=NAME[=ARG])")
+        if text.startswith("=") or text.endswith("="):  # "=fixed" and "fixed=" ran as plain fixed
+            raise ValueError(f"controller spec {text!r}: an empty label or argument around '='")
         first, _, rest = text.partition("=")
         if _is_name(first) and not _is_name(rest.partition("=")[0]):
             name, arg, label = first, rest or None, None
@@ -103,8 +105,8 @@ def default_label(name: str, arg: str | None) -> str:
     """``name`` for the shipped artifact; ``name[folder]`` for another; ``name[Kp,Ki,Kd]`` for gains."""
     if arg is None:
         return name
-    if name == "fixed":
-        return f"fixed[{arg}]"
+    if name == "fixed" or ":" in name:  # gains, or a user class's argument (not a path: =0.1 is not 0)
+        return f"{name}[{arg}]"
     p = Path(arg)
     short = p.parent.name if p.suffix == ".zip" and p.stem == "model" else p.stem if p.suffix else p.name
     return f"{name}[{short or arg}]"
@@ -120,7 +122,9 @@ def split_specs(values: str | Iterable[str]) -> list[str]:
             tok = tok.strip()
             prev = out[-1] if out else ""
             gains_open = "fixed=" in prev and prev.rsplit("=", 1)[1].count(",") < 2
-            if _NUMBER.match(tok) and gains_open:
+            # a fixed= spec takes 3 fields: the next ones are its own even when not numbers ("nan", a
+            # typo), so that its error shows them instead of a second spec's
+            if gains_open and tok:
                 out[-1] = f"{prev},{tok}"
             elif tok:
                 out.append(tok)
@@ -164,7 +168,15 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
                 gains = ()
             if len(gains) != 3:
                 raise ValueError(f"controller {spec!r}: fixed=Kp,Ki,Kd takes three numbers, got {arg!r}")
-            return FixedController(gains)
+            from agents.fixed import check_in_bounds
+            from dcmotor_env.params import GainBounds
+
+            try:  # the bench's env has the default gain box
+                ctrl = FixedController(gains)
+                check_in_bounds(ctrl.gains, GainBounds())
+            except ValueError as e:
+                raise ValueError(f"controller {spec!r}: {e}") from None
+            return ctrl
         return FixedController(NOMINAL_GAINS)
     if name == "gain-table":
         from agents.gain_table import GainTableController
@@ -205,6 +217,8 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
 def user_class(name: str) -> type:
     """The class ``module:Class`` names (imported, not instantiated); anything else is refused."""
     mod, _, cls = name.partition(":")
+    if not mod or not cls:
+        raise ValueError(f"controller {name!r}: module:Class needs both a module and a class")
     try:
         obj = getattr(importlib.import_module(mod), cls)
     except (ImportError, AttributeError) as e:

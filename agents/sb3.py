@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from agents.registry import RESIDUAL_BASES, SHIPPED_ROOT, shipped_artifact
+from dcmotor_env._io import loads_strict
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PRESETS, plant_mismatch
 
@@ -216,7 +217,7 @@ class SB3Controller:
         if not meta_p.is_file():
             raise SB3LoadError(f"{p}: no {meta_p.name} beside it; refusing to load an unverified SB3 zip")
         try:
-            meta = json.loads(meta_p.read_text())
+            meta = loads_strict(meta_p.read_text())
         except ValueError as e:
             raise SB3LoadError(f"{meta_p}: not valid JSON ({e})") from None
         if not isinstance(meta, dict):

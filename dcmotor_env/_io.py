@@ -2,11 +2,41 @@
 
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
+
+
+def loads_strict(text: str | bytes) -> Any:
+    """Strict JSON (RFC 8259) of a file a user hands us: ValueError for a syntax error, for the non-standard
+    tokens NaN / Infinity, for a number that overflows a float (1e400), for a key that appears twice in an
+    object (json keeps the last silently) and for nesting too deep to parse."""
+
+    def refuse(token: str) -> Any:
+        raise ValueError(f"non-strict JSON token {token}")
+
+    def pairs(items: list[tuple[str, Any]]) -> dict[str, Any]:
+        d: dict[str, Any] = {}
+        for k, v in items:
+            if k in d:
+                raise ValueError(f"key {k!r} appears twice in an object")
+            d[k] = v
+        return d
+
+    def number(token: str) -> float:
+        x = float(token)
+        if not math.isfinite(x):  # 1e400 parses as inf
+            raise ValueError(f"number {token[:20]} overflows a float")
+        return x
+
+    try:
+        return json.loads(text, parse_constant=refuse, parse_float=number, object_pairs_hook=pairs)
+    except RecursionError:
+        raise ValueError("nested too deeply") from None
 
 
 def _umask() -> int:

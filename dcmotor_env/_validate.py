@@ -6,13 +6,22 @@ import math
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
+
 
 def finite(owner: str, name: str, value: Any) -> float:
+    # float("500") and float(True) succeed: a string or a bool here is a mistake, not a number
+    if isinstance(value, (str, bytes, bool, np.bool_)):
+        raise ValueError(f"{owner}.{name} = {value!r}: must be a real number")
     try:
-        x = float(value)
+        # a float32 is read as the decimal it prints as (np.float32(0.3) -> 0.3, not 0.30000001, which is
+        # off the 0.01 s grid): the number its author wrote
+        x = float(str(value)) if isinstance(value, np.floating) and value.dtype.itemsize < 8 else float(value)
     except (TypeError, ValueError):
         raise ValueError(f"{owner}.{name} = {value!r}: must be a real number") from None
-    if isinstance(value, bool) or not math.isfinite(x):
+    except OverflowError:  # an int of hundreds of digits
+        raise ValueError(f"{owner}.{name} = {str(value)[:20]}...: must be a finite real number") from None
+    if not math.isfinite(x):
         raise ValueError(f"{owner}.{name} = {value!r}: must be a finite real number")
     return x
 
@@ -29,6 +38,20 @@ def non_negative(owner: str, name: str, value: Any) -> float:
     if x < 0.0:
         raise ValueError(f"{owner}.{name} = {value!r}: must be >= 0")
     return x
+
+
+def triple(owner: str, name: str, value: Any) -> tuple[float, float, float]:
+    """``value`` as 3 finite real numbers (Kp, Ki, Kd order); a string is not a sequence of numbers."""
+    try:
+        if isinstance(value, (str, bytes)):
+            raise TypeError
+        items = list(value)
+    except TypeError:
+        raise ValueError(f"{owner}.{name} = {value!r}: must be 3 numbers") from None
+    if len(items) != 3:
+        raise ValueError(f"{owner}.{name} = {value!r}: must be 3 numbers")
+    a, b, c = (finite(owner, f"{name}[{k}]", x) for k, x in enumerate(items))
+    return a, b, c
 
 
 def reject_unknown(owner: str, given: Mapping[str, Any], allowed: set[str] | frozenset[str]) -> None:

@@ -16,9 +16,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dcmotor_env._validate import triple
 from dcmotor_env.params import NOMINAL_GAINS, GainBounds
 
 ACTION_MAPS = ("log", "linear", "residual")
+#: decades a map may span per gain: beyond about 300 10^d overflows float64 and every gain is NaN; 15 is
+#: already float64's resolution
+MAX_DECADES = 15.0
 
 
 @dataclass(frozen=True)
@@ -30,9 +34,14 @@ class ActionMap:
     def __post_init__(self) -> None:
         if self.kind not in ACTION_MAPS:
             raise ValueError(f"ActionMap.kind = {self.kind!r}: must be one of {ACTION_MAPS}")
-        d = tuple(float(x) for x in self.decades)
-        if len(d) != 3 or not all(np.isfinite(x) and x > 0 for x in d):
-            raise ValueError(f"ActionMap.decades = {self.decades!r}: must be 3 finite numbers > 0")
+        try:
+            d = triple("ActionMap", "decades", self.decades)
+        except ValueError:
+            d = (0.0, 0.0, 0.0)  # refused below, with the rule
+        if not all(0 < x <= MAX_DECADES for x in d):
+            raise ValueError(
+                f"ActionMap.decades = {self.decades!r}: must be 3 finite numbers in (0, {MAX_DECADES:g}]"
+            )
         object.__setattr__(self, "decades", d)
         lo = np.asarray(self.bounds.low)
         span = np.asarray(self.bounds.high) - lo
@@ -61,8 +70,17 @@ class ActionMap:
             return np.minimum(np.maximum(g, self._lo), self._lo + self._span)  # type: ignore[attr-defined]
         return self._lo + self._scale * np.expm1(self._c * u)  # type: ignore[attr-defined]
 
-    def to_action(self, gains: np.ndarray) -> np.ndarray:
-        """Inverse of :meth:`to_gains` (gains outside the bounds are clipped), as float32."""
+    def to_action(self, gains: np.ndarray, dtype: type = np.float32) -> np.ndarray:
+        """Inverse of :meth:`to_gains` (gains outside the bounds are clipped), as float32 (the action
+        space's dtype), or as ``dtype``: the env maps a float64 action in float64, so a controller that
+        states its gains (``fixed``, ``ga-oracle``) applies those, not their float32 rounding (Kp = 2.05
+        is 2.0499998 through float32, which moves the realistic preset's Trial 1 J by 9 %)."""
+        try:  # np.dtype(None) is float64: None is refused as the mistake it likely is
+            floating = dtype is not None and np.issubdtype(np.dtype(dtype), np.floating)
+        except TypeError:
+            floating = False
+        if not floating:
+            raise ValueError(f"dtype = {dtype!r}: must be a floating dtype (np.float32 or np.float64)")
         lo = np.asarray(self.bounds.low)
         hi = np.asarray(self.bounds.high)
         g = np.clip(np.asarray(gains, dtype=np.float64), lo, hi)
@@ -72,8 +90,8 @@ class ActionMap:
         elif self.kind == "residual":
             with np.errstate(divide="ignore"):  # a gain of 0 is the lowest action
                 a = np.log(np.maximum(g, 1e-300) / np.asarray(NOMINAL_GAINS)) / self._c  # type: ignore[attr-defined]
-            return np.clip(a, -1.0, 1.0).astype(np.float32)
+            return np.clip(a, -1.0, 1.0).astype(dtype)
         else:
             d = np.asarray(self.decades)
             u = np.log1p(f * np.expm1(d * np.log(10.0))) / (d * np.log(10.0))
-        return np.clip(2.0 * u - 1.0, -1.0, 1.0).astype(np.float32)
+        return np.clip(2.0 * u - 1.0, -1.0, 1.0).astype(dtype)

@@ -34,6 +34,19 @@ def _events(p: Profile, dt: float, scale: float) -> tuple[list[int], list[float]
 STATS_LEVELS = {"none": kn.STATS_NONE, "objective": kn.STATS_OBJECTIVE, "full": kn.STATS_FULL}
 
 
+def check_speeds(s: Scenario, plant: PlantConfig) -> None:
+    """Refuse a scenario whose initial speed or a set-point is beyond the plant's ``omega_limit_rpm``: the
+    run would count as diverged from its start, or be asked for a speed that counts as divergence."""
+    lim = plant.omega_limit_rpm
+    for field, vals in (("omega0_rpm", [s.omega0_rpm]), ("setpoint_rpm", [x for _, x in s.setpoint_profile])):
+        for x in vals:
+            if abs(x) > lim:
+                raise ValueError(
+                    f"Scenario.{field} = {x!r}: |speed| must be <= the plant's omega_limit_rpm = {lim:g}"
+                    " (beyond it a run counts as diverged)"
+                )
+
+
 class MotorBatch:
     """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
 
@@ -101,6 +114,10 @@ class MotorBatch:
         ids = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
         if len(scenarios) != ids.size:
             raise ValueError(f"got {len(scenarios)} scenarios for {ids.size} motors")
+        substeps = []
+        for s in scenarios:  # before any motor is touched: a refused batch keeps its state
+            check_speeds(s, self.plant)
+            substeps.append(s.grid(self.plant)[1])
         dt = self.plant.dt_s
         self._grow(
             max(len(s.setpoint_profile) for s in scenarios), max(len(s.load_profile) for s in scenarios)
@@ -117,7 +134,7 @@ class MotorBatch:
             self.tl_v[b] = 0.0
             self.tl_v[b, : len(tlv)] = tlv
             self.n_segments[b] = len(spt)
-            self.n_substeps[b] = s.grid(self.plant)[1]
+            self.n_substeps[b] = substeps[j]
             if motor_params is not None:
                 mp = motor_params[j]
                 self.coef[b] = zoh_coefficients(mp, dt)

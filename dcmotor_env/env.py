@@ -51,11 +51,19 @@ class EnvConfig:
         elif isinstance(gain_bounds, GainBounds):
             gb = gain_bounds
         else:
-            lo, hi = gain_bounds
-            gb = GainBounds(tuple(lo), tuple(hi))  # type: ignore[arg-type]
+            try:
+                if isinstance(gain_bounds, (str, bytes)):
+                    raise TypeError
+                lo, hi = gain_bounds
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"DCMotorPID-v0.gain_bounds = {gain_bounds!r}: must be a GainBounds or (low, high), each"
+                    " 3 numbers (Kp, Ki, Kd)"
+                ) from None
+            gb = GainBounds(lo, hi)  # type: ignore[arg-type]  # GainBounds checks they are 3 numbers
         return cls(
             plant=get_preset(preset),
-            action_map=ActionMap(gb, action_map, tuple(action_decades)),  # type: ignore[arg-type]
+            action_map=ActionMap(gb, action_map, action_decades),  # type: ignore[arg-type]
             weights=mt.check_weights(weights),
             scenario=None if scenario is None else as_scenario(scenario),
             reward_j_scale=j_scale,
@@ -137,7 +145,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     1)`` is a residual of one decade either way around the documented fixed PID (2.05, 10, 0.009), so
     that the action 0 is a stable controller (for reinforcement learning).
     ``env.unwrapped.action_to_gains(a)`` and ``gains_to_action(g)`` convert. Actions outside the box are
-    clipped; NaN, inf or a wrong shape raise ``ValueError``.
+    clipped; NaN, inf or a wrong shape raise ``ValueError``. A float64 action is mapped in float64:
+    ``gains_to_action(g, dtype=np.float64)`` applies the gains ``g`` exactly, not their float32 rounding.
 
     ## Observation Space
 
@@ -175,6 +184,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     ``duration_s``, or ``{"scenario": "trial1" | "trial2" | "trial3", "seed": s}``; missing keys are drawn
     at random), else the ``scenario`` argument, else a random condition from the paper's ranges
     (w0 in [500, 3000] rpm, set-point in [0, 3000] rpm, T_L in [0, 0.5] N m), using ``self.np_random``.
+    A scenario whose w0 or a set-point is beyond ``omega_limit_rpm``, or a load beyond 1000 N m
+    (``scenario.MAX_LOAD_NM``), is refused with a ``ValueError`` naming the field.
 
     ## Episode End
 
@@ -202,6 +213,7 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
       defaults are unchanged). Later still: the drive features of ``PlantConfig`` and
       ``info["measured_omega_rpm"]``; the ``realistic`` preset now uses them (the ``paper`` preset and its
       trajectories are unchanged; ``info["voltage_v"]`` after reset is now the holding voltage, not 0).
+      Scenarios beyond the speed limit or 1000 N m are refused (they overflowed the features before).
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012
@@ -242,9 +254,11 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         """(Kp, Ki, Kd) for an action (clipped to the box)."""
         return self.config.action_map.to_gains(np.asarray(action, dtype=np.float64))
 
-    def gains_to_action(self, gains: Any) -> np.ndarray:
-        """The action whose gains are ``gains`` (clipped to the gain bounds)."""
-        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64))
+    def gains_to_action(self, gains: Any, dtype: type = np.float32) -> np.ndarray:
+        """The action whose gains are ``gains`` (clipped to the gain bounds), in the action space's
+        float32, or as ``dtype``: ``dtype=np.float64`` applies exactly the stated gains (float32 rounds
+        Kp = 2.05 to 2.0499998, which moves the realistic preset's Trial 1 J by 9 %)."""
+        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64), dtype=dtype)
 
     @property
     def plant(self) -> PlantConfig:
@@ -259,10 +273,18 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
+        rng, rng_seed = self._np_random, self._np_random_seed
+        state: Any = None if rng is None else rng.bit_generator.state
         super().reset(seed=seed)
-        sc = self.config.pick_scenario(options, self.np_random)
-        self._scenario = sc
-        self._mb.reset([sc], noise_keys=noise_keys(self._mb, [self.np_random]))
+        try:
+            sc = self.config.pick_scenario(options, self.np_random)
+            self._mb.reset([sc], noise_keys=noise_keys(self._mb, [self.np_random]))
+        except BaseException:  # a refused reset loses nothing: not the episode, nor the draws to come
+            self._np_random, self._np_random_seed = rng, rng_seed
+            if rng is not None:
+                rng.bit_generator.state = state
+            raise
+        self._scenario = sc  # after the batch accepted it: a refused scenario leaves the episode as it was
         self._phi = float(
             potential(self._mb, self._w, self.config.reward_j_scale, np.zeros(1, dtype=bool))[0]
         )

@@ -20,8 +20,9 @@ Conventions (docs/metrics.md, "The paper's metrics (generalised)"). For a step f
   and ``overshoot_step_pct`` (relative to the step size), ``iae`` [rpm s], ``ise`` [rpm^2 s],
   ``itae`` [rpm s^2], ``energy_j`` (electrical input, sum of V i dt), ``peak_voltage_v``, ``peak_current_a``.
 
-Times are sample times measured from the step's start (t0 = 0 unless given); the initial state counts as a
-sample at t0, so a response that starts inside a band has a time of 0 for it.
+Times are sample times measured from the step's start (t0 = 0 unless given); for the times the initial
+state counts as a sample at t0, so a response that starts inside a band has a time of 0 for it. The
+extremes (overshoot, peak time) are over the samples after t0 (docs/metrics.md, "A step: notation").
 """
 
 from __future__ import annotations

@@ -53,7 +53,9 @@ class MotorParams:
     def scaled(self, **factors: float) -> MotorParams:
         """A copy with some constants multiplied, e.g. ``p.scaled(j=1.2, ra=0.8)`` (robustness studies)."""
         v.reject_unknown("MotorParams.scaled", factors, {f.name for f in dataclasses.fields(self)})
-        return dataclasses.replace(self, **{k: getattr(self, k) * float(x) for k, x in factors.items()})
+        return dataclasses.replace(
+            self, **{k: getattr(self, k) * v.positive("MotorParams.scaled", k, x) for k, x in factors.items()}
+        )
 
     def steady_current_a(self, omega_rad_s: float, load_nm: float) -> float:
         """Armature current holding ``omega`` against ``load`` (dw/dt = 0)."""
@@ -237,6 +239,8 @@ def plant_mismatch(recorded: Any, preset: str) -> str | None:
             f"records no plant settings: made before preset {preset!r} got its current definition; retrain it"
         )
     now = get_preset(preset).to_dict()
+    if not isinstance(recorded, dict):
+        return f"plant = {recorded!r}: must be the preset's settings (a JSON object); retrain it"
     if recorded == now:
         return None
     diff = sorted(k for k in set(now) | set(recorded) if now.get(k) != recorded.get(k))
@@ -254,11 +258,9 @@ class GainBounds:
         for name in ("low", "high"):
             val = getattr(self, name)
             try:
-                vals = tuple(float(x) for x in val)
-            except TypeError:
-                raise ValueError(f"GainBounds.{name} = {val!r}: must be 3 numbers (Kp, Ki, Kd)") from None
-            if len(vals) != 3:
-                raise ValueError(f"GainBounds.{name} = {val!r}: must be 3 numbers (Kp, Ki, Kd)")
+                vals = v.triple("GainBounds", name, val)
+            except ValueError as e:
+                raise ValueError(f"{e} (Kp, Ki, Kd)") from None
             for g, x in zip(("kp", "ki", "kd"), vals, strict=True):
                 if not math.isfinite(x) or x < 0:
                     raise ValueError(f"GainBounds.{name}[{g}] = {x!r}: must be finite and >= 0")

@@ -30,6 +30,9 @@ SETPOINT_RANGE_RPM = (0.0, 3000.0)
 LOAD_RANGE_NM = (0.0, 0.5)
 DEFAULT_DURATION_S = 1.5
 MAX_DURATION_S = 3600.0
+#: |load torque| [N m] a scenario may ask for: 2,000x the paper's range, and small enough that the initial
+#: current i0 = T_L / Kt and the features computed from it stay finite in float32
+MAX_LOAD_NM = 1e3
 
 #: Trial 3 (Section VI): set-points on [0,1), [1,2), ... s, loads redrawn at t = 0 and each change.
 TRIAL3_SETPOINTS_RPM = (1500.0, 2000.0, 2500.0, 2100.0, 1700.0)
@@ -126,10 +129,19 @@ class Scenario:
             raw = getattr(self, name)
             constant = isinstance(raw, (int, float, np.floating, np.integer)) and not isinstance(raw, bool)
             object.__setattr__(self, name, p[0][1] if constant else p)
+        big = [x for _, x in self.load_profile if abs(x) > MAX_LOAD_NM]
+        if big:
+            raise ValueError(f"Scenario.load_torque_nm = {big[0]!r}: |T_L| must be <= {MAX_LOAD_NM:g} N m")
         if self.seed is not None and (
-            isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer))
+            isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)) or self.seed < 0
         ):
-            raise ValueError(f"Scenario.seed = {self.seed!r}: must be an int or None")
+            raise ValueError(f"Scenario.seed = {self.seed!r}: must be an int >= 0 or None")
+        if self.seed is not None:
+            object.__setattr__(self, "seed", int(self.seed))  # np.int64(3) is stored (and written) as 3
+        if self.name is not None and (
+            not isinstance(self.name, str) or any(not c.isprintable() for c in self.name)
+        ):  # it is a column of the CSV and a cell of report.md
+            raise ValueError(f"Scenario.name = {self.name!r}: must be a printable string (one line) or None")
 
     # -- views ---------------------------------------------------------------------------------------
     @property
@@ -189,6 +201,8 @@ class Scenario:
         Trial 3 draws its five loads from ``np.random.default_rng(seed)`` (seed 0 when None).
         """
         key = str(n).removeprefix("trial")
+        if seed is not None and key in ("1", "2"):  # it would be silently ignored
+            raise ValueError(f"seed = {seed!r}: only Trial 3 has a seed (its loads); trial {key} has none")
         if key == "1":
             return cls(500.0, 1500.0, 0.2, 1.5, name="trial1")
         if key == "2":
@@ -249,6 +263,12 @@ class Scenario:
                 raise ValueError(f"scenario: {e}") from None
         v.reject_unknown("scenario", d, KEYS | {"name", "seed"})
         missing = [k for k in ("omega0_rpm", "setpoint_rpm", "load_torque_nm") if k not in d]
+        if "seed" in d and missing:
+            # it records where a named trial came from; it draws nothing (reset(seed=...) seeds the draws)
+            raise ValueError(
+                f"scenario: seed = {d['seed']!r} draws nothing here: the missing key(s) {missing} are drawn"
+                " from the env's generator (reset(seed=...)); a seed is for {'scenario': 'trial3', 'seed': S}"
+            )
         if missing:
             if rng is None:
                 raise ValueError(f"scenario: missing key(s) {missing}")

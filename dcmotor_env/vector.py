@@ -5,7 +5,9 @@ Semantics match ``gym.vector.SyncVectorEnv`` over N single envs: seeds ``seed + 
 (the step after an episode ends returns the reset observation with reward 0), infos as dicts of arrays with
 ``_key`` masks. ``reset(options={"scenarios": [s_0, ..., s_{N-1}]})`` gives each env its own scenario
 (a ``Scenario`` or its dict form); other options apply to every env, as with ``SyncVectorEnv``. Autoresets
-draw from each env's own generator (or the ``scenario`` argument).
+draw from each env's own generator (or the ``scenario`` argument); so does ``reset()`` without a seed
+(before 2026-12 it reseeded every env from the OS's entropy). A refused reset changes nothing: not the
+episodes, nor any generator.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from gymnasium.vector.utils import batch_space
 
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
-from dcmotor_env.batch import MotorBatch
+from dcmotor_env.batch import MotorBatch, check_speeds
 from dcmotor_env.env import EnvConfig, check_action, noise_keys, observe, potential
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig
 from dcmotor_env.scenario import Scenario
@@ -47,8 +49,10 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         render_mode: str | None = None,
         reward_j_scale: float = 1.0,
     ) -> None:
-        if not isinstance(num_envs, int) or num_envs < 1:
+        ok = isinstance(num_envs, (int, np.integer)) and not isinstance(num_envs, (bool, np.bool_))
+        if not ok or num_envs < 1:
             raise ValueError(f"num_envs = {num_envs!r}: must be an int >= 1")
+        num_envs = int(num_envs)
         if render_mode is not None:
             raise ValueError(
                 f"render_mode = {render_mode!r}: the vector env does not render; use the single env"
@@ -75,8 +79,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
     def action_to_gains(self, action: Any) -> np.ndarray:
         return self.config.action_map.to_gains(np.asarray(action, dtype=np.float64))
 
-    def gains_to_action(self, gains: Any) -> np.ndarray:
-        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64))
+    def gains_to_action(self, gains: Any, dtype: type = np.float32) -> np.ndarray:
+        """As ``DCMotorPIDEnv.gains_to_action`` (``dtype=np.float64`` applies exactly those gains)."""
+        return self.config.action_map.to_action(np.asarray(gains, dtype=np.float64), dtype=dtype)
 
     @property
     def scenarios(self) -> list[Scenario | None]:
@@ -89,9 +94,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             scens = [self.config.pick_scenario(per_env[i], self._rngs[i]) for i in ids]
         else:
             scens = [self.config.pick_scenario(options, self._rngs[i]) for i in ids]
-        for i, s in zip(ids, scens, strict=True):
-            self._scenarios[i] = s
         self._mb.reset(scens, ids, noise_keys=noise_keys(self._mb, [self._rngs[i] for i in ids]))
+        for i, s in zip(ids, scens, strict=True):  # after the batch accepted them (a refusal changes nothing)
+            self._scenarios[i] = s
         self._phi[ids] = potential(
             self._mb, self._w, self.config.reward_j_scale, np.zeros(self.num_envs, dtype=bool)
         )[ids]
@@ -104,10 +109,16 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         n = self.num_envs
         if seed is None:
             seeds: list[int | None] = [None] * n
-        elif isinstance(seed, (int, np.integer)):
+        elif isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             seeds = [int(seed) + i for i in range(n)]
         else:
+            if isinstance(seed, (str, bytes, bool)) or not isinstance(seed, Sequence | np.ndarray):
+                raise ValueError(f"seed = {seed!r}: must be an int, None, or a list of num_envs ints or None")
             seeds = list(seed)
+            for x in seeds:
+                if x is not None and (isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 0):
+                    raise ValueError(f"seed list {seeds!r}: each seed must be an int >= 0 or None")
+            seeds = [None if x is None else int(x) for x in seeds]
             if len(seeds) != n:
                 raise ValueError(f"seed list has length {len(seeds)}: must match num_envs = {n}")
         opts = dict(options) if options else {}
@@ -119,22 +130,46 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             if mask.shape != (n,):
                 raise ValueError(f"options['reset_mask'] has shape {mask.shape}: must be ({n},)")
             ids = np.nonzero(mask)[0]
+        rngs, states = list(self._rngs), [r.bit_generator.state for r in self._rngs]
+        try:
+            return self._reset_checked(seeds, opts, mask, ids)
+        except BaseException:  # a refused reset loses nothing: not the episodes, nor the draws to come
+            self._rngs = rngs
+            for r, st in zip(rngs, states, strict=True):
+                r.bit_generator.state = st
+            raise
+
+    def _reset_checked(
+        self, seeds: list[int | None], opts: dict[str, Any], mask: np.ndarray | None, ids: np.ndarray
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        n = self.num_envs
         for i in ids:
-            if seeds[i] is not None or mask is None:
+            if seeds[i] is not None:  # seed=None continues each generator, as gymnasium's vector envs do
                 self._rngs[i] = seeding.np_random(seeds[i])[0]
+        per_env = opts.pop("scenarios", None)
+        if per_env is not None:  # checked whole, before the envs a reset_mask leaves alone are skipped
+            if opts:
+                raise ValueError(f"options: 'scenarios' cannot be combined with {sorted(opts)}")
+            if isinstance(per_env, (str, bytes, Mapping)) or not isinstance(per_env, Sequence):
+                raise ValueError(
+                    f"options['scenarios'] = {per_env!r}: must be a list of num_envs = {n} entries"
+                )
+            if len(per_env) != n:
+                raise ValueError(f"options['scenarios'] has {len(per_env)} entries: must be num_envs = {n}")
+            per_env = [s.to_dict() if isinstance(s, Scenario) else s for s in per_env]
+            for i in np.setdiff1d(np.arange(n), ids):  # not reset, but a bad entry is still a mistake
+                try:  # as the motors check it, drawing any missing key from a generator of its own
+                    sc = self.config.pick_scenario(per_env[i], np.random.default_rng(0))
+                    check_speeds(sc, self.config.plant)
+                    sc.grid(self.config.plant)
+                except ValueError as e:
+                    raise ValueError(f"options['scenarios'][{i}] (not reset by reset_mask): {e}") from None
         if ids.size == 0:  # nothing to reset (gymnasium's semantics): the current state
             if not self._was_reset:
                 raise gym.error.ResetNeeded(
                     "reset(): the first reset must reset every env (reset_mask all False)"
                 )
             return observe(self._mb), self._infos(np.zeros(n, dtype=bool))
-        per_env = opts.pop("scenarios", None)
-        if per_env is not None:
-            if opts:
-                raise ValueError(f"options: 'scenarios' cannot be combined with {sorted(opts)}")
-            if len(per_env) != n:
-                raise ValueError(f"options['scenarios'] has {len(per_env)} entries: must be num_envs = {n}")
-            per_env = [s.to_dict() if isinstance(s, Scenario) else s for s in per_env]
         if mask is not None and not self._was_reset and ids.size != n:
             raise gym.error.ResetNeeded("reset(): the first reset must reset every env")
         self._reset_envs(ids, opts or None, per_env)

@@ -8,10 +8,13 @@ integrated by DOP853 at rtol 1e-10): prints the worst absolute and relative spee
 
 from __future__ import annotations
 
+import argparse
+
 import numpy as np
 
 from dcmotor_env import Scenario, simulate
-from experiments.reference import closed_loop
+from dcmotor_env.params import get_preset
+from experiments.reference import closed_loop, options_of
 
 CASES = [
     ("paper", (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),
@@ -24,15 +27,17 @@ CASES = [
 ]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    argparse.ArgumentParser(description=__doc__).parse_args(argv)  # it takes no arguments: refuse typos
     worst = {"omega_rpm": 0.0, "current_a": 0.0, "voltage_v": 0.0}
     worst_rel = 0.0
     print(f"{'preset':>9} {'gains':>22} {'w0->sp (rpm)':>16} {'max|dw| rpm':>12} {'rel':>9}")
     for preset, gains, w0, sp, tl in CASES:
         sc = Scenario(w0, sp, tl, 0.05)
         r = simulate(sc, gains, preset=preset)
-        vmax = 24.0 if preset == "realistic" else None
-        w, i, v, _ = closed_loop(w0, sp, tl, gains, sc.n_substeps, vmax=vmax, anti_windup=vmax is not None)
+        # every drive option of the preset (the realistic one's current limit, encoder, filter,
+        # derivative on the measurement and bumpless start too, not only its voltage limit)
+        w, i, v, _ = closed_loop(w0, sp, tl, gains, sc.n_substeps, **options_of(get_preset(preset)))
         dw = float(np.max(np.abs(r.omega_rpm - w)))
         rel = dw / float(np.max(np.abs(w)))
         worst["omega_rpm"] = max(worst["omega_rpm"], dw)

@@ -6,8 +6,8 @@ distribution (docs/metrics.md, "Comparing controllers").
 Writes DIR/results.json (strict JSON records), DIR/results.csv, DIR/report.md (the run's provenance,
 ratio summaries per controller and scenario kind, metric medians, for up to 5 scenarios the paper's
 Table 1 layout and one figure per scenario), DIR/profile.png (the Dolan-More performance profile) and
-prints the summary in 100 columns. The reference J_ref of the ratios is the scenario file's
-``reference_objective`` when it has one, else ``--reference LABEL``, else the ``ga-oracle`` of the run.
+prints the summary in 100 columns. The reference J_ref of the ratios is ``--reference LABEL`` when given,
+else the scenario file's ``reference_objective`` when it has one, else the ``ga-oracle`` of the run.
 """
 
 from __future__ import annotations
@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import platform
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +25,8 @@ import numpy as np
 
 import dcmotor_env
 from agents.registry import ControllerSpec, parse_specs
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env._io import atomic_write_text, loads_strict
+from dcmotor_env.batch import check_speeds
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario
@@ -36,6 +38,10 @@ from experiments.records import dumps, write_csv, write_records
 MAX_FIGURES = 5
 MAX_HELDOUT = 100_000
 REFERENCE_KEY = "reference_objective"
+
+
+#: the files a bench writes into --out (beside its figures)
+OUTPUTS = ("results.json", "results.csv", "summary.json", "report.md")
 
 
 @dataclass(frozen=True)
@@ -84,12 +90,16 @@ def parse_scenarios(spec: str) -> ScenarioSet:
         sp_arg = f", setpoint_range_rpm=({lo!r}, {hi!r})" if len(parts) == 4 else ""
         return ScenarioSet(scs, f"{spec} (Scenario.heldout({n}, {seed}{sp_arg}))")
     path = Path(spec)
-    if not path.is_file():
+    try:
+        is_file = path.is_file()
+    except OSError as e:  # e.g. a name too long for the file system
+        raise ValueError(f"--scenarios {spec[:80]!r}...: not a readable file ({e.strerror or e})") from None
+    if not is_file:
         raise ValueError(
             f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]' or an existing JSON file"
         )
     try:
-        data = json.loads(path.read_text())
+        data = loads_strict(path.read_text())
     except (OSError, UnicodeDecodeError, ValueError) as e:
         raise ValueError(f"--scenarios {spec}: not readable JSON ({e})") from None
     if isinstance(data, dict):
@@ -159,7 +169,12 @@ def table1_layout(runs: Sequence[Run]) -> str:
     n_sc = len(next(iter(groups.values())))
     cols = [(i, n) for i in range(n_sc) for n in names]
     head = (
-        "| metric | " + " | ".join(f"{groups[n][i].scenario.name or f's{i}'} `{n}`" for i, n in cols) + " |"
+        "| metric | "
+        + " | ".join(
+            f"{sm.md_cell(groups[n][i].scenario.name or f's{i}')} `{sm.md_cell(n, code=True)}`"
+            for i, n in cols
+        )
+        + " |"
     )
     lines = [head, "|---|" + "---|" * len(cols)]
     for k in (*METRIC_KEYS[:8], "objective"):
@@ -205,11 +220,26 @@ def run(
         scenarios if isinstance(scenarios, ScenarioSet) else ScenarioSet(list(scenarios), "given scenarios")
     )
     plant = get_preset(preset)
+    for i, sc in enumerate(sset.scenarios):  # here, naming the entry, not in the first controller's reset
+        try:
+            check_speeds(sc, plant)
+        except ValueError as e:
+            raise ValueError(f"--scenarios {sset.source}: entry {i}: {e}") from None
     ctrls = [s.build(plant) for s in specs_l]  # fail fast on a bad name or artifact, and note the hashes
     if reference is not None and reference not in [s.label for s in specs_l]:
         raise ValueError(f"--reference {reference!r}: not a controller label of this run")
     out = output_folder(out)
+    src = Path(sset.source)
+    for name in OUTPUTS:  # the records would replace the scenarios they came from
+        if (out / name).is_file() and src.is_file() and src.samefile(out / name):
+            raise ValueError(f"--scenarios {src}: is the run's output {name} in --out {out}; copy it first")
     runs = evaluate(specs_l, sset.scenarios, plant, seed=seed, workers=workers, progress=progress)
+    n = len(sset.scenarios)
+    if (out / "report.md").is_file():  # an earlier report's figures of other scenarios, in a reused --out
+        for old in out.iterdir():
+            m = re.fullmatch(r"scenario([0-9]+)\.png", old.name)
+            if m and old.is_file() and not (n <= MAX_FIGURES and int(m.group(1)) < n):
+                old.unlink()
     recs = [r.record() for r in runs]
     write_records(out / "results.json", recs)
     write_csv(out / "results.csv", recs)
@@ -219,10 +249,9 @@ def run(
     groups = by_controller(runs)
     performance_profile_figure(
         out / "profile.png",
-        {k: [max(r.objective, 1e-12) for r in v] for k, v in groups.items()},  # J = 0 is possible
+        {k: [max(r.objective, sm.J_FLOOR) for r in v] for k, v in groups.items()},  # J = 0 is possible
         f"Performance profile: {sset.source.split(' (')[0]}, preset {plant.name}",
     )
-    n = len(sset.scenarios)
     md = [
         f"# dcmotor bench: {n} scenarios, preset `{plant.name}`",
         "",
@@ -251,7 +280,7 @@ def run(
             scenario_figure(
                 out / f"scenario{i}.png", sc, plant, {k: v[i].gains for k, v in groups.items()}, title
             )
-            md.append(f"![{title}](scenario{i}.png)")
+            md.append(f"![{sm.md_cell(title).replace('[', '(').replace(']', ')')}](scenario{i}.png)")
         md.append("")
     atomic_write_text(out / "report.md", "\n".join(md))
     print(sm.terminal_table(summ, ref_name))

@@ -10,11 +10,18 @@ import argparse
 import json
 import sys
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NoReturn
 
 from agents.registry import RESIDUAL_BASES, SB3_NAMES
 
 PRESETS = ["paper", "realistic"]
+
+
+class _Parser(argparse.ArgumentParser):
+    """A bad argument is one line and exit 2, as every other bad input (argparse prints the usage too)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: {message} (see {self.prog} --help)\n")
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter):
@@ -136,6 +143,7 @@ def cmd_train(a: argparse.Namespace) -> int:
             minutes=a.closed_loop_minutes,
             profile_share=a.closed_loop_profiles,
             profile_change_rpm=a.closed_loop_profile_change,
+            profile_reference=a.closed_loop_profile_reference,
             cvar=a.closed_loop_cvar,
             start=a.closed_loop_start,
         ),
@@ -174,6 +182,7 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
         conf_file=a.conf_file,
         residual_base=a.residual_base,
         residual_base_path=a.residual_base_table,
+        force=a.force,
     )
     print(
         json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
@@ -254,7 +263,7 @@ def _controllers(p: argparse.ArgumentParser, default: list[str] | None) -> None:
 
 
 def parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="dcmotor", description="DC-motor PID gain-scheduling testbed")
+    ap = _Parser(prog="dcmotor", description="DC-motor PID gain-scheduling testbed")
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, help_: str, fn: Callable[[argparse.Namespace], int]) -> argparse.ArgumentParser:
@@ -323,6 +332,7 @@ def parser() -> argparse.ArgumentParser:
     )
     _progress(lb)
 
+    from experiments.closed_loop import PROFILE_REFERENCES
     from experiments.train import CONSTANT_STARTS
 
     tr = add("train", "train the LSTM (or ANN) gain predictor on a label dataset", cmd_train)
@@ -360,6 +370,12 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         default=0.0,
         help="rpm by which a profile's set-point moves at each change (0: drawn over the whole range)",
+    )
+    tr.add_argument(
+        "--closed-loop-profile-reference",
+        default="fixed",
+        choices=list(PROFILE_REFERENCES),
+        help="a profile's J_ref in the fitness: the fixed gains' J, or the GA oracle's (tuned per profile)",
     )
     tr.add_argument(
         "--closed-loop-start",
@@ -409,6 +425,7 @@ def parser() -> argparse.ArgumentParser:
         "--conf-file", default=None, help="RL Zoo hyperparameter file (default: agents/hyperparams/ALGO.yml)"
     )
     rl.add_argument("--out", required=True, help="output folder (model.zip, model.json, tb/, monitor/)")
+    rl.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
     rl.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
     rl.add_argument("--seed", type=int, default=0, help="training seed")
     rl.add_argument("--eval-freq", type=int, default=15_000, help="evaluate every this many steps")
@@ -520,16 +537,21 @@ def main(argv: list[str] | None = None) -> int:
     fn: Callable[[argparse.Namespace], int] = args.fn
     from experiments.procs import Terminated, sigterm_as_interrupt
 
-    try:
-        with sigterm_as_interrupt():
+    def last_words(terminated: bool) -> str:
+        what = "terminated" if terminated else "interrupted"
+        return f"dcmotor {args.command}: {what}; {interrupted_message(args)}"
+
+    # the watchdog outlives the block: it also ends a clean-up that hangs at interpreter exit
+    with sigterm_as_interrupt(last_words) as watchdog:
+        try:
             return fn(args)
-    except _user_errors() as e:
-        print(f"dcmotor {args.command}: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)
-        what = "terminated" if isinstance(e, Terminated) else "interrupted"
-        print(f"dcmotor {args.command}: {what}; {interrupted_message(args)}", file=sys.stderr)
-        return 143 if isinstance(e, Terminated) else 130
+        except _user_errors() as e:
+            print(f"dcmotor {args.command}: {e}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)
+            watchdog.said = True
+            print(last_words(isinstance(e, Terminated)), file=sys.stderr)
+            return 143 if isinstance(e, Terminated) else 130
 
 
 if __name__ == "__main__":

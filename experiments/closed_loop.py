@@ -31,6 +31,7 @@ from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE
 from experiments.harness import evaluate
 
 HEAD_KEYS = ("head.weight", "head.bias")
+PROFILE_REFERENCES = ("fixed", "oracle")
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,11 @@ class ClosedLoopConfig:
     #: > 0: after the first, each set-point moves from the last by up to this many rpm (the moderate
     #: changes of a drive in operation, with the integrator charged by the load)
     profile_change_rpm: float = 0.0
+    #: what a profile's J is compared with: ``"fixed"``, the documented fixed gains' J; ``"oracle"``, the
+    #: GA's best constant gains for the whole profile (as the bench's ``ga-oracle``, tuned once per
+    #: profile). The mean log-ratio does not depend on it, but the worst 10 % (``cvar``) does: against the
+    #: fixed gains profiles look easy and that term never sees them
+    profile_reference: str = "fixed"
     #: fitness = mean log-ratio + ``cvar`` x the mean of the worst 10 % (weights the failures)
     cvar: float = 0.0
     #: where CMA-ES starts: ``"best"`` (the start head that scores best on validation), ``"imitation"``,
@@ -71,6 +77,10 @@ class ClosedLoopConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not (isinstance(val, (int, float)) and 0.0 <= val <= hi):
                 raise ValueError(f"{o}.{name} = {val!r}: must be a number in [0, {hi:g}]")
+        if self.profile_reference not in PROFILE_REFERENCES:
+            raise ValueError(
+                f"{o}.profile_reference = {self.profile_reference!r}: must be one of {PROFILE_REFERENCES}"
+            )
         if not isinstance(self.start, str) or not self.start:
             raise ValueError(f"{o}.start = {self.start!r}: must be 'best', 'imitation' or a start's name")
         if isinstance(self.n_profiles, bool) or not isinstance(self.n_profiles, int) or self.n_profiles < 0:
@@ -115,6 +125,29 @@ def training_profiles(
             )
         )
     return out
+
+
+def profile_references(profiles: Sequence[Scenario], preset: str, kind: str, seed: int) -> np.ndarray:
+    """J_ref of each profile (``ClosedLoopConfig.profile_reference``): the documented fixed gains', or
+    the GA oracle's (the bench's ``ga-oracle`` settings, seeded per profile from ``seed``; J of the gains
+    as the env applies them, through a float64 action as the oracle's)."""
+    if kind == "fixed":
+        from agents.fixed import FixedController
+
+        return np.array([r.objective for r in evaluate([("fixed", FixedController())], profiles, preset)])
+    import dcmotor_env
+    from agents.ga import GAOracleController, tune_many
+    from dcmotor_env.actions import ActionMap
+
+    scs = list(profiles)
+    if len({s.duration_s for s in scs}) > 1:
+        raise ValueError("profile_references: the profiles must share one duration")
+    seeds = [np.random.SeedSequence([seed, 13, i]) for i in range(len(scs))]
+    res = tune_many(scs, seeds, preset, config=GAOracleController().config)
+    amap = ActionMap()
+    gains = amap.to_gains(amap.to_action(np.array([r.gains for r in res]), np.float64))
+    roll = dcmotor_env.simulate(scs, gains, preset=preset, batch=True, record="none", stats="objective")
+    return np.asarray(roll.objective)
 
 
 def fitness_of(lr: np.ndarray, cvar: float) -> float:
@@ -219,12 +252,11 @@ def finetune_head(
     prof_ref = np.zeros(0)
     n_prof_val = 0
     if cfg.profile_share > 0 and cfg.n_profiles > 0:
-        # profiles have no GA label: their reference is the documented fixed gains' objective (in log
-        # space a per-scenario constant, so it moves no optimum; it only scales the reported ratio)
-        from agents.fixed import FixedController
-
+        # profiles have no label in the dataset: their reference is made here (in log space a
+        # per-scenario constant: it moves the mean term's optimum nowhere, but it decides which
+        # log-ratios are the worst 10 % and it scales the reported ratio)
         profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
-        prof_ref = np.array([r.objective for r in evaluate([("fixed", FixedController())], profiles, preset)])
+        prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
         n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
     val_all = list(val_scs) + profiles[:n_prof_val]
     val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val]])

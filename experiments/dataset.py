@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env._io import atomic_write_text, loads_strict
 from dcmotor_env.scenario import Scenario
 from experiments.label import (
     FEATURE_NAMES,
@@ -70,7 +70,7 @@ class LabelDataset:
         root = Path(root)
         man_path = root / "manifest.json"
         try:
-            manifest = json.loads(man_path.read_text())
+            manifest = loads_strict(man_path.read_text())
             cfg = LabelConfig.from_settings(manifest["settings"])
         except (OSError, ValueError, KeyError, TypeError) as e:
             raise DatasetError(f"{man_path}: not a dcmotor label manifest ({e})") from None

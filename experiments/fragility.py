@@ -90,6 +90,19 @@ def shortened(sc: Scenario, by_s: float = CONTROL_DT_S) -> Scenario | None:
         return None
 
 
+def perturbed(
+    sc: Scenario, load_change: float, earlier_s: Sequence[float] = (CONTROL_DT_S,)
+) -> dict[str, Scenario]:
+    """The runs that test ``sc``'s reference, by name: the load x (1 -/+ ``load_change``) and the horizon
+    each of ``earlier_s`` shorter (left out where :func:`shortened` leaves none; 0 is no run)."""
+    out = {f"load x{f:g}": scaled_load(sc, f) for f in (1.0 - load_change, 1.0 + load_change)}
+    for by in sorted(set(earlier_s)):
+        short = shortened(sc, by) if by > 0 else None
+        if short is not None:
+            out[f"{by:g} s earlier"] = short
+    return out
+
+
 def _duration_groups(scs: Sequence[Scenario]) -> list[list[int]]:
     """Indices of ``scs`` grouped by duration (the kernel and the batched GA take one duration at a time)."""
     return [[i for i, s in enumerate(scs) if s.duration_s == d] for d in sorted({s.duration_s for s in scs})]
@@ -126,20 +139,16 @@ def oracle_fragility(
         seeds = [oracle.seed_sequence(seed) for _ in idx]
         res = tune_many([scs[i] for i in idx], seeds, preset, config=oracle.config)
         gains[idx] = [r.gains for r in res]
-    # J of the gains it acts with: through the env's float32 action (GAOracleController.act)
+    # J of the gains it acts with (GAOracleController.act: a float64 action, mapped back in float64)
     amap = ActionMap()
-    gains = amap.to_gains(amap.to_action(gains))
+    gains = amap.to_gains(amap.to_action(gains, np.float64))
     j = _objectives(scs, gains, preset)
     worse = np.zeros_like(j)
-    for f in (1.0 - load_change, 1.0 + load_change):
-        worse = np.maximum(worse, _objectives([scaled_load(s, f) for s in scs], gains, preset))
-    short = [shortened(s) for s in scs]
-    keep = [i for i, s in enumerate(short) if s is not None]
-    if keep:
-        moved = [s for s in short if s is not None]
-        worse[keep] = np.maximum(worse[keep], _objectives(moved, gains[keep], preset))
-    horizon = np.zeros(len(scs), dtype=bool)
-    horizon[keep] = True
+    per = [perturbed(s, load_change) for s in scs]
+    for name in dict.fromkeys(k for p in per for k in p):  # each kind of run once, in order
+        idx = [i for i, p in enumerate(per) if name in p]
+        worse[idx] = np.maximum(worse[idx], _objectives([per[i][name] for i in idx], gains[idx], preset))
+    horizon = np.array([f"{CONTROL_DT_S:g} s earlier" in p for p in per], dtype=bool)
     return {
         "gains": gains,
         "objective": j,
@@ -195,11 +204,8 @@ def robust_schedule(
     k = len(cuts) - 1
     amap = ActionMap()
     runs = {"nominal": (sc, n)}
-    runs.update({f"load x{f:g}": (scaled_load(sc, f), n) for f in (1.0 - load_change, 1.0 + load_change)})
-    for by in sorted({CONTROL_DT_S, round(margin_s / CONTROL_DT_S) * CONTROL_DT_S}):
-        short = shortened(sc, by) if by > 0 else None
-        if short is not None:
-            runs[f"{by:g} s earlier"] = (short, short.grid(plant)[0])
+    earlier = (CONTROL_DT_S, round(margin_s / CONTROL_DT_S) * CONTROL_DT_S)
+    runs.update({k: (s, s.grid(plant)[0]) for k, s in perturbed(sc, load_change, earlier).items()})
 
     def schedules(x: np.ndarray) -> np.ndarray:
         g = amap.to_gains(np.asarray(x).reshape(len(x), k, 3))  # clipped to [-1, 1] by the map
@@ -395,6 +401,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None)
     ap.add_argument("--out", default=None, help="folder for fragility.json")
     a = ap.parse_args(argv)
+    if a.workers is not None and a.workers < 1:  # checked before the oracle's tuning, naming the flag
+        ap.exit(2, f"experiments.fragility: --workers {a.workers}: must be an int >= 1\n")
     try:
         res = run(
             a.controllers.split(","),

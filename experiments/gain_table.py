@@ -90,13 +90,13 @@ def run(
 
     from experiments.procs import output_folder
 
+    lab = LabelConfig(n=1, seed=seed).ga  # a bad seed is refused here, before --out is created
     out = output_folder(out)
     cmd = (
         f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"
         + ("" if library else " --no-library")
         + ("" if stable else " --allow-unstable")
     )
-    lab = LabelConfig(n=1, seed=seed).ga
     ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
     axes: dict[str, Any] = {}
     if grid is not None:

@@ -353,14 +353,36 @@ def evaluate(
     """Run every controller on every scenario; runs in controller order, then scenario order.
 
     ``controllers``: ``ControllerSpec``s (built in the worker that runs them) or ``(label, controller)``
-    pairs (run in this process). ``workers``: processes for the spec entries (None: all cores); the
+    pairs (run in this process). ``workers``: processes for the spec entries (0 or None: all cores); the
     records do not depend on it. ``trace_keys``: info entries to keep per decision (e.g. ``"features"``).
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed = {seed!r}: must be an int >= 0")
-    scs = list(scenarios)
+    scs = [Scenario.from_dict(s) if isinstance(s, Mapping) else s for s in scenarios]  # as simulate takes
     if not scs:
         raise ValueError("scenarios: none given")
+    bad = [i for i, s in enumerate(scs) if not isinstance(s, Scenario)]
+    if bad:
+        raise ValueError(f"scenarios[{bad[0]}] = {scs[bad[0]]!r}: must be a Scenario or its dict")
+    if isinstance(trace_keys, str):  # "features" was read as the keys f, e, a, ...
+        raise ValueError(
+            f"trace_keys = {trace_keys!r}: must be a sequence of info keys, e.g. ({trace_keys!r},)"
+        )
+    controllers = list(controllers)  # read more than once below
+    if not controllers:
+        raise ValueError("controllers: none given")
+    for e in controllers:
+        if not isinstance(e, ControllerSpec) and not (
+            isinstance(e, (tuple, list)) and len(e) == 2 and isinstance(e[0], str)
+        ):
+            raise ValueError(
+                f"controller entry {e!r}: must be a ControllerSpec (agents.registry.parse_specs) or a"
+                " (label, controller) pair"
+            )
+    if workers is not None and (
+        isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 0
+    ):
+        raise ValueError(f"workers = {workers!r}: must be an int >= 0 (0 or None: all cores)")
     labels = [e.label if isinstance(e, ControllerSpec) else e[0] for e in controllers]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
@@ -369,8 +391,6 @@ def evaluate(
     from joblib import cpu_count
 
     w = workers or cpu_count()
-    if w < 1:
-        raise ValueError(f"workers = {workers!r}: must be >= 1")
     # tasks: (entry indices, scenario range). Batched controllers share vector envs: those run here
     # form one task, the specs are split into one task per worker. Any other controller is one task
     # per worker's share of the scenarios (a spec) or one task (an instance).
@@ -409,7 +429,7 @@ def evaluate(
     if remote:
         from joblib import delayed
 
-        from experiments.procs import parallel
+        from experiments.procs import close_quietly, parallel
 
         par = parallel(min(w, len(remote)), return_as="generator")
         gen = par(
@@ -418,8 +438,11 @@ def evaluate(
             )
             for t in remote
         )
-        for task, runs in zip(remote, gen, strict=True):
-            done(task, runs)
+        try:
+            for task, runs in zip(remote, gen, strict=True):
+                done(task, runs)
+        finally:
+            close_quietly(gen)
     if bar is not None:
         bar.close()
     return [run for key in sorted(results) for run in results[key]]

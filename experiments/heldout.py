@@ -26,6 +26,7 @@ from experiments import summary as sm
 from experiments.dataset import LabelDataset
 from experiments.harness import Run, evaluate
 from experiments.label import METRIC_NAMES, DatasetError
+from experiments.procs import output_folder
 from experiments.records import dumps
 
 
@@ -82,12 +83,17 @@ def run(
     out: str | Path | None = None,
     progress: bool = False,
 ) -> dict[str, dict[str, dict[str, object]]]:
+    for flag, val, lo in (("--n-fit", n_fit, 1), ("--split-seed", split_seed, 0)):
+        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+            raise ValueError(f"{flag} {val!r}: must be an int >= {lo}")
     ds = LabelDataset.load(data)
+    out_dir = output_folder(out) if out is not None else None  # before any work
     split = ds.split(split_seed)
     test = split.test
     scs = ds.scenarios(test)
     g = best_fixed_gains(ds, split.train, n_fit)
-    fixed = ControllerSpec("fixed-best", "fixed", ",".join(f"{x:.6g}" for x in g))
+    # the gains exactly (repr), not rounded to 6 digits: heldout.json records these
+    fixed = ControllerSpec("fixed-best", "fixed", ",".join(repr(float(x)) for x in g))
     specs = [fixed, *parse_specs(controllers)]
     for spec in specs:
         if spec.name not in ("lstm", "ann"):
@@ -124,9 +130,9 @@ def run(
     summ = sm.summarize(oracle + runs, ref)
     print(f"held-out: {len(test)} test conditions of {data}; best single fixed gains {fixed.arg}")
     print(sm.terminal_table(summ, "the GA labels"))
-    if out is not None:
-        atomic_write_text(Path(out) / "heldout.json", dumps({"fixed_gains": g, "controllers": summ}))
-        atomic_write_text(Path(out) / "heldout.md", sm.markdown_tables(summ, "the GA labels") + "\n")
+    if out_dir is not None:
+        atomic_write_text(out_dir / "heldout.json", dumps({"fixed_gains": g, "controllers": summ}))
+        atomic_write_text(out_dir / "heldout.md", sm.markdown_tables(summ, "the GA labels") + "\n")
     return summ
 
 

@@ -35,7 +35,7 @@ import numpy as np
 
 import dcmotor_env
 from agents.ga import LABELLER, GAConfig, tune_many
-from dcmotor_env._io import atomic_write, atomic_write_text
+from dcmotor_env._io import atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
@@ -88,6 +88,12 @@ class LabelConfig:
             rng = check_setpoint_range(self.low_setpoint_range_rpm)
         except ValueError as e:
             raise ValueError(f"LabelConfig.low_{e}") from None
+        if share == 0 and rng != LOW_SETPOINT_RANGE_RPM:
+            # the range would be silently unused (and left out of the hash)
+            raise ValueError(
+                f"LabelConfig.low_setpoint_range_rpm = {self.low_setpoint_range_rpm!r}: needs"
+                " low_setpoint_share > 0 (with 0 every set-point is drawn from the paper's range)"
+            )
         object.__setattr__(self, "low_setpoint_share", float(share))
         object.__setattr__(self, "low_setpoint_range_rpm", rng)
 
@@ -320,9 +326,11 @@ def prepare(out: Path, cfg: LabelConfig) -> None:
     man = out / "manifest.json"
     if man.exists():
         try:
-            old = json.loads(man.read_text())
+            old = loads_strict(man.read_text())
         except (OSError, ValueError) as e:
             raise DatasetError(f"{man}: unreadable manifest ({e})") from None
+        if not isinstance(old, dict):
+            raise DatasetError(f"{man}: unreadable manifest (not a JSON object)")
         if old.get("config_hash") != cfg.config_hash():
             diffs = settings_diff(old.get("settings", {}), cfg.settings())
             predates = "stable_only" not in (old.get("settings") or {}).get("ga", {}) and cfg.ga.stable_only
@@ -367,7 +375,7 @@ def _run_loky(
             yield k, compute_shard(settings, k, threads)
         return
     par = parallel(workers, return_as="generator_unordered")
-    yield from par(delayed(_indexed)(settings, k, threads) for k in todo)
+    yield from par(delayed(_indexed)(settings, k, threads) for k in todo)  # closed with us (_run_locked)
 
 
 def _indexed(settings: dict[str, Any], k: int, threads: int | None) -> tuple[int, dict[str, np.ndarray]]:
@@ -441,7 +449,9 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
     h = cfg.config_hash()
     if path.exists():
         try:
-            old = json.loads(path.read_text())
+            old = loads_strict(path.read_text())
+            if not isinstance(old, dict):
+                raise ValueError("not a JSON object")
             ref = (old.get("audit") or {}).get("reference", {}).get("gains")
             if (
                 old.get("config_hash") == h
@@ -502,9 +512,14 @@ def run(
     out = Path(out)
     if backend not in ("loky", "dask"):
         raise ValueError(f"backend = {backend!r}: must be 'loky' or 'dask'")
+    if scheduler and backend != "dask":  # it was ignored: the run went to local processes
+        raise ValueError(f"--scheduler {scheduler}: needs --backend dask")
     w = workers or os.cpu_count() or 1
     if w < 1:
         raise ValueError(f"workers = {workers!r}: must be >= 1")
+    if isinstance(audit, bool) or not isinstance(audit, (int, np.integer)) or audit < 0:
+        # checked before labelling: the audit runs last
+        raise ValueError(f"audit = {audit!r}: must be an int >= 0 (conditions to audit)")
     from experiments.procs import folder_lock
 
     with folder_lock(out):  # one writer: no run ever deletes another's temp shard
@@ -521,6 +536,8 @@ def _run_locked(
     on_shard: Callable[[int], None] | None,
     audit: int,
 ) -> Path:
+    from experiments.procs import close_quietly
+
     prepare(out, cfg)
     todo = pending_shards(out, cfg)
     settings = cfg.settings()
@@ -536,12 +553,15 @@ def _run_locked(
                 _run_dask(settings, todo, w, scheduler) if backend == "dask" else _run_loky(settings, todo, w)
             )
             h = cfg.config_hash()
-            for k, arrays in it:
-                write_shard(shard_path(out, k), arrays, h)
-                if bar is not None:
-                    bar.update(len(cfg.shard_range(k)))
-                if on_shard is not None:
-                    on_shard(k)
+            try:
+                for k, arrays in it:
+                    write_shard(shard_path(out, k), arrays, h)
+                    if bar is not None:
+                        bar.update(len(cfg.shard_range(k)))
+                    if on_shard is not None:
+                        on_shard(k)
+            finally:
+                close_quietly(it)
     finally:
         if bar is not None:
             bar.close()

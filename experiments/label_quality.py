@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from agents.ga import LABELLER, Fitness, GAConfig, tune_many
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env._io import atomic_write_text, loads_strict
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
@@ -105,8 +105,18 @@ def reference(
     kind = "stable-" if stable_only and limits_free(get_preset(preset)) else ""
     cache_file = Path(cache) / f"reference-{preset}-{kind}{seed}-{n}.json" if cache is not None else None
     if cache_file is not None and cache_file.exists():
-        d = json.loads(cache_file.read_text())
-        return scs, np.array(d["objective"]), np.array(d["gains"])
+        try:
+            d = loads_strict(cache_file.read_text())
+            j, g = np.asarray(d["objective"], dtype=float), np.asarray(d["gains"], dtype=float)
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ValueError(f"--cache {cache_file}: unreadable ({e}); delete it to recompute") from None
+        if j.shape != (n,) or g.shape != (n, 3) or not (np.all(np.isfinite(j)) and np.all(np.isfinite(g))):
+            # one entry per condition, or a figure would silently pair a reference with another condition
+            raise ValueError(
+                f"--cache {cache_file}: holds objectives of shape {j.shape} and gains {g.shape}, not ({n},)"
+                f" and ({n}, 3) finite numbers; delete it to recompute"
+            )
+        return scs, j, g
     t1 = time.perf_counter()
     ref = _reference_many(scs, get_preset(preset), workers, stable_only)
     print(f"reference (differential evolution + Nelder-Mead): {time.perf_counter() - t1:.0f} s")
@@ -203,6 +213,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         help="measure the labeller as it was before it refused unstable closed loops",
     )
     args = ap.parse_args(argv)
+    try:
+        return _main(args)
+    except ValueError as e:  # bad input: one line, exit 2 (the CLI's contract)
+        ap.exit(2, f"{ap.prog}: {e}\n")
+
+
+def _main(args: argparse.Namespace) -> dict[str, Any]:
+    for flag, val, lo in (("--n", args.n, 1), ("--seed", args.seed, 0), ("--workers", args.workers, 1)):
+        if val < lo:
+            raise ValueError(f"{flag} {val}: must be an int >= {lo}")
+    if not 0 <= args.library <= args.n:
+        raise ValueError(f"--library {args.library}: must be in [0, --n] (k-means centres of the optima)")
+    if args.cache:
+        from experiments.procs import output_folder
+
+        try:  # a file in the way is one line, before the reference's minutes
+            output_folder(args.cache)
+        except ValueError as e:
+            raise ValueError(str(e).replace("--out", "--cache", 1)) from None
     stable = args.reference == "stable"
     if args.library:
         _, _, gains = reference(

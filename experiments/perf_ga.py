@@ -48,6 +48,8 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--n", type=int, default=40, help="conditions per measurement")
     args = ap.parse_args(argv)
+    if args.n < 1:
+        ap.error(f"--n {args.n}: must be an int >= 1")
     label.compute_shard(
         label.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2)).settings(), 0
     )

@@ -11,6 +11,7 @@ harness call each (as it did before), side by side, with a check that the object
 
 from __future__ import annotations
 
+import argparse
 import time
 from collections.abc import Callable
 
@@ -30,7 +31,8 @@ def per_call(fn: Callable[[], object], n: int) -> float:
     return best
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> None:
+    argparse.ArgumentParser(description=__doc__).parse_args(argv)  # it takes no arguments: refuse typos
     import torch
 
     from agents.lstm import LSTMController

@@ -75,6 +75,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     ap.add_argument("--timesteps", type=int, default=None, help="PPO steps per run (default: 4 rollouts)")
     ap.add_argument("--n-envs", type=int, default=conf["n_envs"], help="motors in the batched VecEnv")
     a = ap.parse_args(argv)
+    for flag, val in (("--timesteps", a.timesteps), ("--n-envs", a.n_envs)):
+        if val is not None and val < 1:
+            ap.error(f"{flag} {val}: must be an int >= 1")
     torch.set_num_threads(1)
     n = a.n_envs
     before_hp = dict(BEFORE)

@@ -13,7 +13,8 @@ from __future__ import annotations
 import os
 import signal
 import sys
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -48,6 +49,23 @@ def parallel(n_jobs: int, **kwargs: Any) -> Any:
     return Parallel(n_jobs=n_jobs, backend="loky", initializer=die_with_parent, **kwargs)
 
 
+def close_quietly(results: Any) -> None:
+    """Close a generator of pool results now, whatever ended its loop (an interrupt above all).
+
+    Left to the garbage collector, a joblib generator suspended at a ``yield`` was closed only when
+    the interrupt's traceback was freed, after the CLI's one-line message (then joblib warned about
+    the tasks it dropped), or not until interpreter exit, while its callback thread kept dispatching
+    tasks. Closing aborts the pool's remaining tasks; the warning about them is expected here."""
+    import warnings
+
+    close = getattr(results, "close", None)
+    if close is None:
+        return
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=UserWarning, module="joblib.parallel")  # "tasks cancelled"
+        close()
+
+
 # loky's resource tracker is a separate interpreter that writes to our stderr after we exit. When an
 # interrupt kills the workers mid-task it unlinks their semaphores (its job) and warns about each "leak",
 # which would print after the CLI's one-line message. It starts with our interpreter's -W flags.
@@ -60,36 +78,85 @@ def quiet_resource_tracker() -> None:
         sys.warnoptions.append(_TRACKER_QUIET)
 
 
-@contextmanager
-def sigterm_as_interrupt() -> Iterator[None]:
-    """Within the block, SIGTERM raises ``Terminated`` in the main thread (restored afterwards)."""
+#: seconds an interrupted command has to clean up before it is ended anyway (its workers die with it)
+INTERRUPT_GRACE_S = 10.0
 
-    def handler(signum: int, frame: Any) -> None:
+
+class _Watchdog:
+    """Ends the process ``grace_s`` after the first SIGINT or SIGTERM if it is still alive then: a
+    clean-up that hangs (a pool's abort joins threads and processes) must not turn Ctrl-C into a hang."""
+
+    def __init__(self, last_words: Callable[[bool], str] | None, grace_s: float) -> None:
+        self.last_words, self.grace_s = last_words, grace_s
+        self.said = False  # set once the CLI has printed its line: the watchdog then only exits
+        self._timer: threading.Timer | None = None
+
+    def arm(self, terminated: bool) -> None:
+        if self._timer is None:
+            self._timer = threading.Timer(self.grace_s, self._fire, (terminated,))
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _fire(self, terminated: bool) -> None:
+        if not self.said and self.last_words is not None:
+            try:
+                sys.stderr.write(self.last_words(terminated) + "\n")
+                sys.stderr.flush()
+            except Exception:  # ending the process matters more than the line
+                pass
+        os._exit(143 if terminated else 130)
+
+
+@contextmanager
+def sigterm_as_interrupt(
+    last_words: Callable[[bool], str] | None = None, grace_s: float = INTERRUPT_GRACE_S
+) -> Iterator[_Watchdog]:
+    """Within the block, SIGTERM raises ``Terminated`` in the main thread, SIGINT ``KeyboardInterrupt``
+    (restored afterwards); either arms a watchdog that ends the process ``grace_s`` later if the
+    clean-up hangs, printing ``last_words(terminated)`` unless ``watchdog.said`` was set."""
+    dog = _Watchdog(last_words, grace_s)
+
+    def on_term(signum: int, frame: Any) -> None:
+        dog.arm(True)
         raise Terminated()
 
+    def on_int(signum: int, frame: Any) -> None:
+        dog.arm(False)
+        raise KeyboardInterrupt()
+
     try:
-        old = signal.signal(signal.SIGTERM, handler)
+        old_term = signal.signal(signal.SIGTERM, on_term)
     except ValueError:  # not the main thread: leave signals alone
-        yield
+        yield dog
         return
+    old_int = (
+        signal.signal(signal.SIGINT, on_int)
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler
+        else None
+    )
     try:
-        yield
+        yield dog
     finally:
-        signal.signal(signal.SIGTERM, old)
+        signal.signal(signal.SIGTERM, old_term)
+        if old_int is not None:
+            signal.signal(signal.SIGINT, old_int)
 
 
 LOCK_NAME = ".dcmotor.lock"
 
 
-def output_folder(out: str | os.PathLike[str]) -> Path:
-    """Create ``out`` (and its parents) before any work, or say in one line why it cannot be."""
+def output_folder(out: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """Create ``out`` (and its parents) before any work, or say in one line, naming ``flag``, why it
+    cannot be."""
+    if not str(out).strip():  # Path("") is the current folder: never what an empty --out meant
+        raise ValueError(f"{flag} {str(out)!r}: must name a folder")
     p = Path(out)
     try:
         p.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
-        raise ValueError(f"--out {p}: a file is in the way (it or a parent is not a folder)") from None
-    except PermissionError as e:
-        raise ValueError(f"--out {p}: cannot create it ({e.strerror})") from None
+        raise ValueError(f"{flag} {p}: a file is in the way (it or a parent is not a folder)") from None
+    except OSError as e:  # no permission, a name too long, a read-only or virtual file system
+        raise ValueError(f"{flag} {p}: cannot create it ({e.strerror or e})") from None
     return p
 
 

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env._io import atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS
 
 SCENARIO_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "duration_s", "name", "scenario_seed")
@@ -52,16 +52,12 @@ def write_records(path: str | os.PathLike[str], records: Sequence[Mapping[str, A
 def read_records(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
     """Records of a results.json; undefined metrics (``null``) come back as ``float("inf")``."""
     with open(path, encoding="utf-8") as f:
-        data = json.load(f, parse_constant=_refuse)
+        data = loads_strict(f.read())
     if not isinstance(data, list) or not all(isinstance(r, dict) and "metrics" in r for r in data):
         raise ValueError(f"{path}: expected a list of records with 'metrics'")
     for r in data:
         r["metrics"] = {k: math.inf if v is None else v for k, v in r["metrics"].items()}
     return data
-
-
-def _refuse(token: str) -> Any:
-    raise ValueError(f"not strict JSON: {token}")
 
 
 def _cell(v: Any) -> str:

@@ -8,6 +8,7 @@ docs/paper.md, "Controller", sharing no code with the kernel.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -51,6 +52,23 @@ def current_capped_voltage(
     target = imax if i_v > imax else -imax
     lo, hi = (-1.0e6, v) if i_v > imax else (v, 1.0e6)
     return float(brentq(lambda u: i_end(u) - target, lo, hi, xtol=1e-12, rtol=1e-14))
+
+
+def options_of(plant: Any) -> dict[str, Any]:
+    """``closed_loop``'s options for a ``PlantConfig`` (its motor and drive): the reference reads the
+    plant's settings, never the kernel's code."""
+    m = plant.motor
+    return {
+        "p": {"ra": m.ra, "la": m.la, "ke": m.ke, "kt": m.kt, "j": m.j, "b": m.b},
+        "dt": plant.dt_s,
+        "vmax": plant.voltage_limit_v,
+        "anti_windup": plant.anti_windup,
+        "imax": plant.current_limit_a,
+        "derivative_on": plant.derivative_on,
+        "tau": plant.derivative_filter_tau_s,
+        "bumpless": plant.bumpless_start,
+        "counts_per_rev": plant.encoder_counts_per_rev,
+    }
 
 
 def closed_loop(

@@ -19,6 +19,7 @@ from agents.fixed import NOMINAL_GAINS
 from dcmotor_env import Scenario
 from dcmotor_env._io import atomic_write_text
 from experiments.records import write_records
+from experiments.summary import ratios
 
 #: the documented fixed gains (agents.fixed: a short GA's optimum on Trial 1), used for every trial
 FIXED_GAINS = NOMINAL_GAINS
@@ -141,6 +142,8 @@ def run(
     from experiments.procs import output_folder
     from experiments.records import write_csv
 
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
+        raise ValueError(f"--workers {workers!r}: must be an int >= 0 (0: all cores)")  # before --out is made
     out = output_folder(out)
     t0 = time.perf_counter()
     plant = get_preset(preset)
@@ -200,7 +203,7 @@ def run(
         for name in names:
             md.append(
                 f"| {name} | "
-                + " | ".join(f"{r.objective / j:.3g}" for r, j in zip(groups[name], ref, strict=True))
+                + " | ".join(f"{x:.3g}" for x in ratios([r.objective for r in groups[name]], ref))
                 + " |"
             )
     bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
@@ -252,6 +255,10 @@ def full(
     closed loop), PPO and SAC, then the trials on those artifacts. Each step is skipped when its output
     exists (labelling resumes by itself). ``scale`` shrinks the steps (tests)."""
     from dataclasses import replace
+
+    from experiments.procs import output_folder
+
+    output_folder(work, "--work")  # named as its flag, not as the --out of the labelling it starts with
 
     from agents.ga import LABELLER
     from dcmotor_env.params import GainBounds

@@ -22,6 +22,7 @@ from dcmotor_env import Scenario, get_preset
 from dcmotor_env._io import atomic_write_text
 from dcmotor_env.metrics import window_error_rpm
 from experiments.harness import evaluate, objectives
+from experiments.procs import output_folder
 
 CASES: dict[str, dict[str, float]] = {
     "nominal": {},
@@ -156,12 +157,13 @@ def run(
 ) -> str:
     specs = parse_specs(controllers)
     plant = get_preset(preset)
+    out_dir = output_folder(out) if out is not None else None  # before any work
     built = [(s.label, s.build(plant)) for s in specs]
     t, sweep = tables(built, preset, progress)
     t = t + "\n\n## Sensor noise\n\n" + sweep
     print(t)
-    if out is not None:
-        atomic_write_text(Path(out) / "robustness.md", "# Robustness\n\n" + t + "\n")
+    if out_dir is not None:
+        atomic_write_text(out_dir / "robustness.md", "# Robustness\n\n" + t + "\n")
     return t
 
 

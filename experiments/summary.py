@@ -20,6 +20,23 @@ from experiments.harness import Run, by_controller, scenario_kind
 
 KINDS = ("up", "down", "profile")
 WITHIN = 1.1
+#: J below this counts as this in a ratio: J = 0 is possible (a response that starts and stays on its
+#: set-point), and J / 0 or 0 / J would put 0 or inf into every geometric mean
+J_FLOOR = 1e-12
+
+
+def ratios(j: Sequence[float] | np.ndarray, j_ref: Sequence[float] | np.ndarray) -> np.ndarray:
+    """``J / J_ref`` per scenario, both floored at ``J_FLOOR`` (0 / 0 is 1, not NaN or 0). Both are 1-D
+    of one length (numpy would broadcast one J_ref over every J) and never NaN or negative."""
+    a, b = np.asarray(j, dtype=np.float64), np.asarray(j_ref, dtype=np.float64)
+    if a.ndim != 1 or a.shape != b.shape:
+        raise ValueError(
+            f"ratios: J of shape {a.shape} and J_ref of shape {b.shape}: must be 1-D, one per scenario"
+        )
+    for name, x in (("J", a), ("J_ref", b)):
+        if np.any(np.isnan(x)) or np.any(x < 0):
+            raise ValueError(f"ratios: {name} holds NaN or a negative objective (eq. 21 is >= 0)")
+    return np.maximum(a, J_FLOOR) / np.maximum(b, J_FLOOR)
 
 
 def geomean(x: Sequence[float] | np.ndarray) -> float:
@@ -35,6 +52,13 @@ def quartiles(x: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     p = np.percentile(a, q) if np.all(np.isfinite(a)) else np.percentile(a, q, method="nearest")
     q1, med, q3 = (float(v) for v in p)
     return med, q1, q3
+
+
+def md_cell(text: str, code: bool = False) -> str:
+    """``text`` as one Markdown table cell (``code``: inside backticks, where only ``\\|`` is read as an
+    escape): a ``|`` in a scenario's name split the row into columns."""
+    t = " ".join(str(text).split())
+    return t.replace("|", "\\|") if code else t.replace("\\", "\\\\").replace("|", "\\|")
 
 
 def describe(sc_dict: Mapping[str, Any], index: int) -> str:
@@ -53,7 +77,7 @@ def ratio_stats(j: np.ndarray, j_ref: np.ndarray, names: Sequence[str]) -> dict[
     med, q1, q3 = quartiles(j)
     out: dict[str, Any] = {"n": int(j.size), "median": med, "q1": q1, "q3": q3}
     if j_ref.size:
-        r = j / np.maximum(j_ref, 1e-300)
+        r = ratios(j, j_ref)
         w = int(np.argmax(r))
         out |= {
             "geomean_ratio": geomean(r),
@@ -128,13 +152,18 @@ def markdown_tables(summary: Mapping[str, Mapping[str, Mapping[str, Any]]], ref_
             if kind not in s:
                 continue
             st = s[kind]
-            cells = [f"`{label}`", kind, str(st["n"]), f"{_g(st['median'])} [{_g(st['q1'])}, {_g(st['q3'])}]"]
+            cells = [
+                f"`{md_cell(label, code=True)}`",
+                kind,
+                str(st["n"]),
+                f"{_g(st['median'])} [{_g(st['q1'])}, {_g(st['q3'])}]",
+            ]
             if "geomean_ratio" in st:
                 cells += [
                     _g(st["geomean_ratio"]),
                     f"{st['within_1.1']:.0%}",
                     _g(st["median_ratio"]),
-                    f"{_g(st['worst_ratio'])} ({st['worst_scenario']})",
+                    f"{_g(st['worst_ratio'])} ({md_cell(st['worst_scenario'])})",
                 ]
             elif has_ref:
                 cells += ["-"] * 4
@@ -150,7 +179,10 @@ def markdown_tables(summary: Mapping[str, Mapping[str, Mapping[str, Any]]], ref_
 def metric_table(runs: Sequence[Run], keys: Sequence[str]) -> str:
     """Median [IQR] of each metric per controller, one row per metric (long; for report.md)."""
     groups = by_controller(runs)
-    lines = ["| metric | " + " | ".join(f"`{n}`" for n in groups) + " |", "|---|" + "---|" * len(groups)]
+    lines = [
+        "| metric | " + " | ".join(f"`{md_cell(n, code=True)}`" for n in groups) + " |",
+        "|---|" + "---|" * len(groups),
+    ]
     for k in keys:
         cells = []
         for rs in groups.values():

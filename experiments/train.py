@@ -16,6 +16,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import numpy as np
 import dcmotor_env
 from agents import checkpoint as ck
 from agents.learned import FEATURE_SPECS
-from agents.models import ModelConfig, build_torch
+from agents.models import KINDS, ModelConfig, build_torch
 from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, GainBounds, get_preset
@@ -79,9 +80,29 @@ class TrainConfig:
     head_skip: bool = False
 
     def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "patience", "eval_every"):
-            if int(getattr(self, name)) < 1:
-                raise ValueError(f"TrainConfig.{name} = {getattr(self, name)!r}: must be >= 1")
+        ints = {"epochs": 1, "batch_size": 1, "patience": 1, "eval_every": 1, "n_eval": 1, "dagger_epochs": 1}
+        ints |= {"seed": 0, "split_seed": 0, "dagger_rounds": 0}
+        for name, lo in ints.items():
+            val = getattr(self, name)
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+                raise ValueError(f"TrainConfig.{name} = {val!r}: must be an int >= {lo}")
+        if self.kind not in KINDS:
+            raise ValueError(f"TrainConfig.kind = {self.kind!r}: must be one of {KINDS}")
+        h = self.hidden
+        if (
+            isinstance(h, (str, bytes))
+            or not isinstance(h, Sequence)
+            or not h
+            or any(isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1 for x in h)
+        ):
+            raise ValueError(f"TrainConfig.hidden = {h!r}: must be one or more layer sizes, each an int >= 1")
+        if not 0 < self.test_fraction < 1:
+            raise ValueError(f"TrainConfig.test_fraction = {self.test_fraction!r}: must be in (0, 1)")
+        if not isinstance(self.closed_loop, ClosedLoopConfig):
+            raise ValueError(f"TrainConfig.closed_loop = {self.closed_loop!r}: must be a ClosedLoopConfig")
+        starts = ("best", "imitation", *CONSTANT_STARTS)
+        if self.closed_loop.start not in starts:  # refused now, not after the imitation phase
+            raise ValueError(f"ClosedLoopConfig.start = {self.closed_loop.start!r}: must be one of {starts}")
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"TrainConfig.lr = {self.lr!r}: must be > 0")
         if self.recipe not in RECIPES:
@@ -324,6 +345,8 @@ def train(
     from experiments.procs import folder_lock
 
     out = Path(out)
+    if not (Path(data) / "manifest.json").is_file():  # refused before --out is created
+        raise ValueError(f"--data {data}: not a `dcmotor label` folder (it holds no manifest.json)")
     with folder_lock(out):
         if (out / "results.json").exists() and not (resume or force):
             raise ValueError(

@@ -137,12 +137,13 @@ def train_sb3(
     conf_file: str | Path | None = None,
     residual_base: str | None = None,
     residual_base_path: str | Path | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
     ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it.
     ``residual_base``: learn a residual around that controller (``agents.registry.RESIDUAL_BASES``; needs
     ``env_kwargs["action_map"] == "residual"``), the table at ``residual_base_path`` (None: the shipped
-    one of the preset)."""
+    one of the preset). A folder that holds a finished model (``model.json``) is refused unless ``force``."""
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
     conf = load_conf(algo, conf_file)
@@ -164,9 +165,14 @@ def train_sb3(
             raise ValueError("--residual-base: not available for recurrentppo")
     elif residual_base_path is not None:
         raise ValueError("--residual-base-table: needs --residual-base")
+    probe_model(algo, hp, ekw, n_envs)
     from experiments.procs import folder_lock
 
     with folder_lock(out):
+        if (Path(out) / "model.json").exists() and not force:
+            raise ValueError(
+                f"--out {out}: holds a finished model; pass --force to overwrite it, or choose another --out"
+            )
         return _train_sb3_locked(
             algo,
             timesteps,
@@ -182,6 +188,31 @@ def train_sb3(
             residual_base,
             None if residual_base_path is None else str(Path(residual_base_path).resolve()),
         )
+
+
+def probe_model(algo: str, hp: dict[str, Any], env_kwargs: dict[str, Any], n_envs: int) -> None:
+    """Build the model once on the training env's spaces, before any folder is made: a value of the
+    wrong type (``learning_rate:"0.1"``) was an AssertionError traceback from deep inside SB3."""
+    from agents.sb3_vec import DCMotorSB3VecEnv
+
+    try:
+        algo_class(algo)(POLICY[algo], DCMotorSB3VecEnv(n_envs, **env_kwargs), device="cpu", **schedules(hp))
+    except (TypeError, ValueError, AssertionError, KeyError, RuntimeError, MemoryError, OverflowError) as e:
+        msg = " ".join(str(e).split())[:300]
+        raise ValueError(
+            f"--hyperparams: {algo.upper()} refuses them, with --n-envs {n_envs} and the conf file's"
+            f" ({type(e).__name__}: {msg})"
+        ) from None
+
+
+def _non_finite(v: Any) -> bool:
+    if isinstance(v, float):
+        return not math.isfinite(v)
+    if isinstance(v, dict):
+        return any(_non_finite(x) for x in v.values())
+    if isinstance(v, (list, tuple)):
+        return any(_non_finite(x) for x in v)
+    return False
 
 
 def check_env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
@@ -212,7 +243,34 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(
                 f"--hyperparams {key}: not a {algo.upper()} argument; accepted: {sorted(accepted)}"
             )
+    for key, val in hp.items():
+        if _non_finite(val):  # JSON's NaN and Infinity: training ran on and produced NaN actions
+            raise ValueError(f"--hyperparams {key}:{json.dumps(val)}: must hold finite numbers only")
+        if isinstance(val, str) and val.startswith("lin_"):
+            if key not in SCHEDULED:
+                raise ValueError(f"--hyperparams {key}:{val}: lin_X is read for {', '.join(SCHEDULED)} only")
+            try:
+                x = float(val[4:])
+            except ValueError:
+                x = math.nan
+            if not (math.isfinite(x) and x > 0):
+                raise ValueError(f"--hyperparams {key}:{val}: lin_X takes a finite number X > 0")
     return dict(hp)
+
+
+#: the hyperparameters RL Zoo reads ``lin_X`` for (``rl_zoo3.exp_manager``)
+SCHEDULED = ("learning_rate", "clip_range", "clip_range_vf", "delta_std")
+
+
+def schedules(hp: dict[str, Any]) -> dict[str, Any]:
+    """RL Zoo's ``lin_X`` values as SB3 schedules: X times the remaining progress (X at the start, 0 at
+    the end); every other value as it is."""
+    out = dict(hp)
+    for key, val in hp.items():
+        if key in SCHEDULED and isinstance(val, str) and val.startswith("lin_"):
+            x = float(val[4:])
+            out[key] = lambda progress_remaining, x=x: progress_remaining * x
+    return out
 
 
 def parse_hyperparams(items: list[str], flag: str = "--hyperparams") -> dict[str, Any]:
@@ -292,7 +350,7 @@ def _train_sb3_locked(
         tensorboard_log=str(out / "tb"),
         device="cpu",
         verbose=0,
-        **hp,
+        **schedules(hp),
     )
 
     best_path = out / ".best.zip"

@@ -290,3 +290,28 @@ def test_the_agent_sees_the_measured_speed_not_the_true_one() -> None:
     # without a sensor model the two are the same number
     _, info = gym.make("DCMotorPID-v0").reset(seed=3)
     assert info["measured_omega_rpm"] == info["omega_rpm"]
+
+
+def test_gains_to_action_in_float64_applies_the_stated_gains_exactly() -> None:
+    """env.gains_to_action returned only float32: Kp = 2.05 became 2.0499998 (9 % of J on the realistic
+    Trial 1) for a user stating gains, though the env maps a float64 action in float64."""
+    from dcmotor_env.vector import DCMotorPIDVectorEnv
+
+    g = np.array([2.05, 10.0, 0.009])
+    for env in (DCMotorPIDEnv(), DCMotorPIDEnv(action_map="residual", action_decades=(1, 1, 1))):
+        a32 = env.gains_to_action(g)
+        assert a32.dtype == np.float32 and env.action_space.contains(a32)  # the space's dtype by default
+        a64 = env.gains_to_action(g, dtype=np.float64)
+        assert a64.dtype == np.float64
+        np.testing.assert_allclose(env.action_to_gains(a64), g, rtol=1e-13)
+        env.reset(seed=0, options={"scenario": "trial1"})
+        _, _, _, _, info = env.step(a64)
+        np.testing.assert_allclose(info["gains"], g, rtol=1e-13)
+        for bad in (int, None, "x"):
+            with pytest.raises(ValueError, match=f"dtype = {bad!r}: must be a floating dtype"):
+                env.gains_to_action(g, dtype=bad)
+    assert (
+        abs(DCMotorPIDEnv().action_to_gains(np.float32(DCMotorPIDEnv().gains_to_action(g)))[0] - 2.05) > 1e-8
+    )
+    venv = DCMotorPIDVectorEnv(2)
+    np.testing.assert_allclose(venv.action_to_gains(venv.gains_to_action(g, dtype=np.float64)), g, rtol=1e-13)

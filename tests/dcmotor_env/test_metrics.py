@@ -219,3 +219,15 @@ def test_window_error_of_short_and_one_sample_segments() -> None:
     assert mt.aggregate(segs)["steady_state_error_window_rpm"] >= 0.0
     with pytest.raises(ValueError, match="sample_dt_s"):
         mt.step_metrics([0.1], [1500.0], 1500.0, 500.0, ess_window_s=0.05)
+
+
+def test_extremes_are_over_the_samples_after_the_start() -> None:
+    # docs/metrics.md: the times count the initial state as a sample, the overshoot does not; a zero step
+    # that sags under its load never gets back to its set-point, so its Mp is below 0 (red-team asked)
+    r = simulate(Scenario(1000.0, 1000.0, 0.1, 0.3), (2.05, 10.0, 0.009))  # every substep
+    m = r.metrics
+    assert isinstance(m, dict)
+    w = np.asarray(r.omega_rpm)  # the samples after the start (the initial state is not in the trace)
+    assert m["settling_time_s"] == 0.0 and m["rise_time_s"] == 0.0  # inside both bands from the start
+    assert m["overshoot_pct"] == pytest.approx((w - 1000.0).max() / 1000.0 * 100.0, rel=1e-9)
+    assert m["overshoot_pct"] < 0.0 and m["peak_time_s"] > 0.0

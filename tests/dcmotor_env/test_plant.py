@@ -11,7 +11,7 @@ from dcmotor_env.batch import MotorBatch
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from dcmotor_env.params import PRESETS
 from dcmotor_env.plant import continuous_matrices, discrete_matrices
-from experiments.reference import RPM, closed_loop
+from experiments.reference import RPM, closed_loop, options_of
 
 
 def test_open_loop_eigenvalues_match_physics_notes() -> None:
@@ -62,15 +62,7 @@ CLIP = PlantConfig(name="clip", voltage_limit_v=24.0, anti_windup=True)
 
 def reference_of(plant: PlantConfig) -> dict:
     """The reference's options for a plant config (the reference shares no code with the kernel)."""
-    return {
-        "vmax": plant.voltage_limit_v,
-        "anti_windup": plant.anti_windup,
-        "imax": plant.current_limit_a,
-        "derivative_on": plant.derivative_on,
-        "tau": plant.derivative_filter_tau_s,
-        "bumpless": plant.bumpless_start,
-        "counts_per_rev": plant.encoder_counts_per_rev,
-    }
+    return options_of(plant)
 
 
 @pytest.mark.parametrize(

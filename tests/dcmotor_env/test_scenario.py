@@ -5,7 +5,9 @@ import json
 import numpy as np
 import pytest
 
+import dcmotor_env
 from dcmotor_env import Scenario
+from dcmotor_env.env import DCMotorPIDEnv
 
 
 def test_trials() -> None:
@@ -149,3 +151,41 @@ def test_a_duration_or_change_off_the_plants_grid_is_refused() -> None:
     ):
         simulate(sc, (2.05, 10.0, 0.009), preset=PlantConfig(dt_s=2e-4))
     assert Scenario.trial(1).grid(PlantConfig(dt_s=1e-3, control_dt_s=0.03)) == (50, 1500)
+
+
+def test_a_seed_that_would_draw_nothing_is_refused() -> None:
+    import gymnasium as gym
+
+    import dcmotor_env  # noqa: F401  # registers the env
+
+    # each was accepted and ignored (red-team): Trials 1-2 have no random part, and a seed key in
+    # reset's options does not seed the draws of the missing keys
+    with pytest.raises(ValueError, match=r"seed = 5: only Trial 3 has a seed"):
+        Scenario.from_dict({"scenario": "trial1", "seed": 5})
+    with pytest.raises(ValueError, match=r"seed = 3 draws nothing here"):
+        gym.make("DCMotorPID-v0").reset(seed=0, options={"seed": 3})
+    with pytest.raises(ValueError, match=r"Scenario.seed = -3: must be an int >= 0"):
+        Scenario(500.0, 1000.0, 0.1, seed=-3)
+    t3 = Scenario.trial(3, seed=4)
+    assert Scenario.from_dict(t3.to_dict()) == t3  # a named trial's record still round-trips
+
+
+def test_speeds_past_the_divergence_limit_and_absurd_loads_are_refused() -> None:
+    """A set-point of 1e308 rpm overflowed the learned controllers' float32 features and a load of 1e300 N m
+    the initial current: both crashed a bench after its first controller had run. Now the load is refused
+    by the Scenario and the speeds by every path into the kernel (env, vector env, simulate), by name."""
+    with pytest.raises(ValueError, match=r"load_torque_nm = 1e\+300: \|T_L\| must be <= 1000"):
+        Scenario(0.0, 100.0, 1e300)
+    with pytest.raises(ValueError, match=r"load_torque_nm = -2000.0"):
+        Scenario(0.0, 100.0, ((0.0, 0.1), (0.5, -2000.0)))
+    assert Scenario(0.0, 100.0, -1000.0).load_torque_nm == -1000.0  # the bound itself is allowed
+    for bad, field in (
+        (Scenario(7e4, 100.0, 0.1), "omega0_rpm"),
+        (Scenario(0.0, -6.1e4, 0.1), "setpoint_rpm"),
+    ):
+        with pytest.raises(ValueError, match=rf"{field} = .*omega_limit_rpm = 60000"):
+            DCMotorPIDEnv().reset(options=bad.to_dict())
+        with pytest.raises(ValueError, match=field):
+            dcmotor_env.simulate(bad, (1.0, 1.0, 0.01))
+    obs, _ = DCMotorPIDEnv(scenario=Scenario(0.0, 6e4, 0.1, duration_s=0.1)).reset()  # at the limit: runs
+    assert np.all(np.isfinite(obs))

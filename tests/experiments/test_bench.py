@@ -3,6 +3,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -22,13 +23,14 @@ class Constant:
     def __init__(self, gains: str = "2.05;10;0.009") -> None:
         from dcmotor_env.actions import ActionMap
 
-        self.action = ActionMap().to_action(np.array([float(x) for x in gains.split(";")]))
+        # float64, as FixedController: the env applies these gains, not their float32 rounding
+        self.action = ActionMap().to_action(np.array([float(x) for x in gains.split(";")]), np.float64)
 
     def reset(self, seed=None):
         pass
 
     def act(self, obs, info):
-        return self.action.astype(np.float32)
+        return self.action.copy()
 
 
 def _strict(text: str) -> object:
@@ -256,6 +258,23 @@ def test_summary_ratios_on_known_values() -> None:
     assert scenario_kind(Scenario.trial(3)) == "profile"
 
 
+def test_a_reference_of_zero_does_not_zero_every_geometric_mean() -> None:
+    # J = 0 (a 0 -> 0 rpm scenario met exactly) once made J / J_ref 0 for every controller on it, and
+    # the geometric mean 0 for a controller 42.6x behind on the other scenario (red-team)
+    j_ref = np.array([0.0, 0.1])
+    s = summary.ratio_stats(np.array([0.0, 4.26]), j_ref, ["#0", "#1"])
+    assert s["geomean_ratio"] == pytest.approx(42.6**0.5) and s["worst_ratio"] == pytest.approx(42.6)
+    assert summary.ratio_stats(np.array([1e-3, 0.1]), j_ref, ["#0", "#1"])["worst_scenario"] == "#0"
+    assert summary.ratios([0.0, 2.0], [0.0, 1.0]).tolist() == [1.0, 2.0]
+    # one J_ref was broadcast over every J, and a NaN reference named #0 the worst (third red-team)
+    for j, ref in (([1.0, 2.0, 3.0], [1.0]), ([1.0, 2.0], [1.0, 2.0, 3.0]), ([[1.0, 2.0]], [[1.0, 2.0]])):
+        with pytest.raises(ValueError, match="one per scenario"):
+            summary.ratios(j, ref)
+    for j, ref in (([1.0, 2.0], [np.nan, 1.0]), ([-1.0, 2.0], [1.0, 1.0])):
+        with pytest.raises(ValueError, match="NaN or a negative"):
+            summary.ratios(j, ref)
+
+
 def test_bench_cli_writes_strict_files_ratios_and_profile(tmp_path: Path) -> None:
     out = tmp_path / "b"
     argv = ["bench", "--controllers", "fixed=2.05,10,0.009", "--controllers", "ga-oracle,lstm"]
@@ -290,6 +309,39 @@ def test_bench_scenario_file_with_reference_objective(tmp_path: Path) -> None:
     f.write_text(json.dumps([{**sc, "reference_objective": -1}]))
     with pytest.raises(ValueError, match="reference_objective"):
         bench.parse_scenarios(str(f))
+
+
+def test_report_tables_keep_their_columns_and_a_reused_out_keeps_no_stale_figures(tmp_path: Path) -> None:
+    """A '|' in a scenario's name split report.md's rows into extra columns, and a second run on fewer
+    scenarios left the first run's scenarioN.png beside a report that no longer showed them."""
+    out = tmp_path / "o"
+    scs = [
+        Scenario(0.0, 100.0, 0.1, duration_s=0.1, name="a|b [x]"),
+        Scenario(50.0, 20.0, 0.0, duration_s=0.1),
+    ]
+    bench.run(["fixed", "ga-oracle"], scs, "paper", out, workers=1, progress=False)
+    assert {p.name for p in out.glob("scenario*.png")} == {"scenario0.png", "scenario1.png"}
+    (out / "scenario7.png").write_bytes(b"an earlier run's")  # the name bench writes
+    (out / "scenario-notes.png").write_bytes(b"a user's")
+    (out / "scenario\u00b2.png").write_bytes(b"a user's")  # isdigit() but not an int
+    (out / "scenario8.png").mkdir()  # not a file bench wrote
+    report = (out / "report.md").read_text()
+    for table in report.split("\n\n"):
+        rows = [r for r in table.splitlines() if r.startswith("|")]
+        if rows:  # every row of a table has the columns of its header
+            widths = {len(re.split(r"(?<!\\)\|", r)) for r in rows}
+            assert len(widths) == 1, table
+    assert "a\\|b" in report and "![a\\|b (x)](scenario0.png)" in report
+    # GFM reads only \| as an escape inside backticks: a label's backslash must stay single there
+    assert summary.md_cell("C:\\r|p", code=True) == "C:\\r\\|p" and summary.md_cell("a\\b") == "a\\\\b"
+    bench.run(["fixed"], scs[1:], "paper", out, workers=1, progress=False)
+    kept = {"scenario0.png", "scenario-notes.png", "scenario\u00b2.png", "scenario8.png"}
+    assert {p.name for p in out.glob("scenario*.png")} == kept
+    fresh = tmp_path / "fresh"  # a folder that never held a report: its files are not ours
+    fresh.mkdir()
+    (fresh / "scenario3.png").write_bytes(b"a user's")
+    bench.run(["fixed"], scs[1:], "paper", fresh, workers=1, progress=False)
+    assert (fresh / "scenario3.png").read_bytes() == b"a user's"
 
 
 @pytest.mark.parametrize(

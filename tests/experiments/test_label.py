@@ -264,6 +264,8 @@ def test_low_setpoint_share_moves_only_the_chosen_set_points(tmp_path: Path) -> 
         ({"low_setpoint_share": True}, r"low_setpoint_share = True"),
         ({"low_setpoint_range_rpm": (30.0, 0.0)}, r"low_setpoint_range_rpm = \(30\.0, 0\.0\): must satisfy"),
         ({"low_setpoint_range_rpm": (0.0,)}, r"low_setpoint_range_rpm = \(0\.0,\): must be two numbers"),
+        # a range the share 0 would leave unused
+        ({"low_setpoint_range_rpm": (0.0, 60.0)}, r"\(0\.0, 60\.0\): needs low_setpoint_share > 0"),
     ],
 )
 def test_bad_low_setpoint_settings_are_named(kw: dict, match: str) -> None:

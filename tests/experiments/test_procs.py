@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -16,11 +17,53 @@ psutil = pytest.importorskip("psutil")
 pytestmark = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux")
 
 
+# the CLI, with every thread's stack printed on SIGUSR1: a run that does not end says where it waits
+_CLI = (
+    "import faulthandler as f, signal, sys; f.register(signal.SIGUSR1)\n"
+    "from experiments.cli import main; sys.exit(main())"
+)
+
+
+def _as_from_a_shell() -> None:
+    """In the child: SIGINT and SIGTERM unblocked, at their default, as a terminal's command starts.
+    Seen in CI, rarely: a child of a test worker never saw the SIGINT it was sent (ignored or blocked
+    from its start; the worker's own state was clean at every test's start and end)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, (signal.SIGINT, signal.SIGTERM))
+
+
+def _popen(cmd: list[str], **kwargs: Any) -> subprocess.Popen:
+    return subprocess.Popen(cmd, text=True, preexec_fn=_as_from_a_shell, **kwargs)
+
+
+def _signal_state(pid: int) -> str:
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return "(no /proc status)"
+    return " ".join(x for x in lines if x.startswith(("SigPnd", "ShdPnd", "SigBlk", "SigIgn", "SigCgt")))
+
+
+def _ended(proc: subprocess.Popen, timeout: float) -> str:
+    """``proc``'s stderr once it ends; if it has not ended within ``timeout``, its stacks, then fail."""
+    try:
+        return proc.communicate(timeout=timeout)[1]
+    except subprocess.TimeoutExpired:
+        state = _signal_state(proc.pid)
+        proc.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        proc.kill()
+        pytest.fail(
+            f"still running {timeout:.0f} s after the signal ({state}); its threads:\n{proc.communicate()[1]}"
+        )
+
+
 def _start_label(out: Path) -> tuple[subprocess.Popen, list]:
     """A real `dcmotor label` with 2 loky workers, once its workers are busy: (process, descendants)."""
-    cmd = [sys.executable, "-m", "experiments.cli", "label", "--n", "400", "--seed", "1", "--out", str(out)]
+    cmd = [sys.executable, "-c", _CLI, "label", "--n", "400", "--seed", "1", "--out", str(out)]
     cmd += ["--workers", "2", "--shard-size", "5", "--audit", "0", "--no-progress"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = _popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     parent = psutil.Process(proc.pid)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -47,7 +90,7 @@ def _alive(procs: list) -> list:
 def test_a_killed_label_run_leaves_no_worker_alive(tmp_path: Path, sig: int) -> None:
     proc, kids = _start_label(tmp_path / "d")
     os.kill(proc.pid, sig)
-    _, err = proc.communicate(timeout=30)
+    err = _ended(proc, 30)
     deadline = time.monotonic() + 10
     while _alive(kids) and time.monotonic() < deadline:
         time.sleep(0.2)
@@ -66,7 +109,7 @@ def test_ctrl_c_prints_one_line_and_keeps_the_finished_shards(tmp_path: Path) ->
     out = tmp_path / "d"
     proc, _ = _start_label(out)
     os.kill(proc.pid, signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    err = _ended(proc, 30)
     assert proc.returncode == 130 and "Traceback" not in err and "resource_tracker" not in err, err
     assert err.strip().splitlines()[-1] == (
         f"dcmotor label: interrupted; finished shards are kept in {out}; rerun the same command to resume"
@@ -121,3 +164,55 @@ def test_the_resource_tracker_cleans_up_without_printing_after_the_cli() -> None
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0 and done.stderr == "", done.stderr
+
+
+def test_an_interrupt_between_shards_stops_the_pool_at_once_and_silently(tmp_path: Path) -> None:
+    """An interrupt that lands in our code (writing a shard) rather than inside joblib's generator left
+    that generator to the garbage collector: its 2 workers kept labelling while the CLI's handler held
+    the traceback, joblib then warned after the one-line message, and at exit its callback thread
+    printed 'cannot schedule new futures after shutdown' tracebacks (the Ctrl-C test's rare hang)."""
+    code = (
+        "import sys, psutil\n"
+        "from experiments import label\n"
+        "def stop(k): raise KeyboardInterrupt\n"
+        "try:\n"
+        f"    label.run({str(tmp_path / 'd')!r}, label.LabelConfig(n=400, seed=1, shard_size=5), workers=2,"
+        " progress=False, on_shard=stop, audit=0)\n"
+        "except KeyboardInterrupt as e:\n"
+        "    held = e  # as the CLI's handler holds it while it prints\n"
+        "    kids = [p for p in psutil.Process().children(recursive=True) if p.status() != 'zombie'\n"
+        "            and 'resource_tracker' not in ' '.join(p.cmdline())]\n"
+        "    print(len(kids))\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "0" and done.stderr == "", (
+        done.stdout,
+        done.stderr,
+    )
+
+
+@pytest.mark.parametrize(
+    ("sig", "code", "word"), [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
+def test_a_clean_up_that_hangs_after_the_signal_is_ended_with_the_one_line(
+    sig: int, code: int, word: str
+) -> None:
+    """A clean-up that hangs (a pool's abort joins its threads and kills its workers) must not turn
+    Ctrl-C into a hang: the watchdog armed by the signal ends the process after its grace period."""
+    script = (
+        "import time\n"
+        "from experiments.procs import sigterm_as_interrupt\n"
+        "words = lambda t: 'cmd: ' + ('terminated' if t else 'interrupted')\n"
+        "with sigterm_as_interrupt(words, grace_s=1.0):\n"
+        "    try:\n"
+        "        print('ready', flush=True); time.sleep(60)\n"
+        "    except KeyboardInterrupt:\n"
+        "        time.sleep(60)  # the clean-up that hangs\n"
+    )
+    proc = _popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+    t0 = time.monotonic()
+    os.kill(proc.pid, sig)
+    err = _ended(proc, 20)
+    assert proc.returncode == code and err.strip() == f"cmd: {word}", err
+    assert time.monotonic() - t0 < 15

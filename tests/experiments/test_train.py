@@ -204,6 +204,22 @@ def test_closed_loop_trains_on_profiles_too(data: Path, tmp_path: Path) -> None:
     assert p == training_profiles(3, 0) and p != training_profiles(3, 1)
 
 
+def test_profile_references_are_the_fixed_gains_or_the_ga_oracle() -> None:
+    from agents.fixed import FixedController
+    from experiments.closed_loop import ClosedLoopConfig, profile_references, training_profiles
+
+    p = training_profiles(4, 3)
+    fixed = profile_references(p, "paper", "fixed", 0)
+    assert fixed.tolist() == [r.objective for r in evaluate([("f", FixedController())], p)]
+    oracle = profile_references(p, "paper", "oracle", 0)
+    assert np.array_equal(oracle, profile_references(p, "paper", "oracle", 0))  # seeded
+    # the GA's constant gains for the whole profile beat the documented fixed gains (J about 10x lower on
+    # these profiles): the reference the worst-10 % term needs to see where profiles stand
+    assert np.all(oracle <= fixed) and np.exp(np.mean(np.log(oracle / fixed))) < 0.5
+    with pytest.raises(ValueError, match=r"profile_reference = 'ga': must be one of \('fixed', 'oracle'\)"):
+        ClosedLoopConfig(profile_reference="ga")
+
+
 def test_operating_profiles_move_the_set_point_by_at_most_the_change() -> None:
     from experiments.closed_loop import ClosedLoopConfig, training_profiles
 
@@ -364,3 +380,26 @@ def test_gain_box_flags_bad_input_is_one_line_and_exit_2(data: Path, tmp_path: P
         err = capsys.readouterr().err.strip()
         assert msg in err and len(err.splitlines()) == 1, err
     assert not (tmp_path / "x" / "model.safetensors").exists()
+
+
+@pytest.mark.parametrize(
+    ("kw", "match"),
+    [
+        # each once accepted (red-team), to fail later or never
+        ({"hidden": (-3,)}, r"hidden = \(-3,\): must be one or more layer sizes"),
+        ({"hidden": ()}, r"hidden = \(\): must be"),
+        ({"kind": "foo"}, r"kind = 'foo': must be one of \('lstm', 'ann'\)"),
+        ({"seed": -1}, r"seed = -1: must be an int >= 0"),
+        ({"dagger_rounds": -1}, r"dagger_rounds = -1: must be an int >= 0"),
+        ({"epochs": 1.5}, r"epochs = 1.5: must be an int >= 1"),
+        ({"test_fraction": 1.0}, r"test_fraction = 1.0: must be in \(0, 1\)"),
+    ],
+)
+def test_bad_train_config_is_named(kw: dict, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**kw)
+    from experiments.closed_loop import ClosedLoopConfig
+
+    # an unknown start is refused before training, not after the imitation phase
+    with pytest.raises(ValueError, match=r"start = 'foo': must be one of"):
+        TrainConfig(closed_loop=ClosedLoopConfig(start="foo"))
