@@ -662,7 +662,19 @@ class GAOracleController:
             config=self.config,
             seed=self.seed_sequence(seed),
         )
-        self._action = task.action_map.to_action(self.result.gains, np.float64)  # the gains tuned
+        self._action = self.action_for(self.result.gains, task.action_map)
+
+    @staticmethod
+    def action_for(gains: np.ndarray, action_map: ActionMap) -> np.ndarray:
+        """The action it holds for tuned ``gains``: float64, which the env maps back in float64, so it
+        applies the gains tuned, not their float32 rounding."""
+        return action_map.to_action(gains, np.float64)
+
+    @staticmethod
+    def applied_gains(gains: np.ndarray, action_map: ActionMap | None = None) -> np.ndarray:
+        """The gains the env applies when it acts for tuned ``gains`` (any leading shape, e.g. (N, 3))."""
+        amap = action_map or ActionMap()
+        return amap.to_gains(GAOracleController.action_for(gains, amap))
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         return self._action.copy()

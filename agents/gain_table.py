@@ -183,12 +183,12 @@ class GainTableController:
         if task is not None:
             self.action_map = task.action_map
             self._kt, self._b = task.plant.motor.kt, task.plant.motor.b
-        bounds = self.action_map.bounds
+        what = f"gain table {self.path or ''}".rstrip()
         for tbl in (self.table.gains, self.table.gains_change):
             if tbl is not None:  # as for fixed=: gains the env would clip are refused, not run as others
                 rows = tbl.reshape(-1, 3)
-                check_in_bounds(rows.min(axis=0), bounds, what=f"gain table {self.path or ''}".rstrip())
-                check_in_bounds(rows.max(axis=0), bounds, what=f"gain table {self.path or ''}".rstrip())
+                for extreme in (rows.min(axis=0), rows.max(axis=0)):
+                    check_in_bounds(extreme, self.action_map.bounds, what=what)
         self._sp, self._action, self._fresh = None, None, None
 
     def restart(self, mask: np.ndarray) -> None:

@@ -47,6 +47,13 @@ def check_speeds(s: Scenario, plant: PlantConfig) -> None:
                 )
 
 
+def accepted_substeps(s: Scenario, plant: PlantConfig) -> int:
+    """What ``MotorBatch.reset`` checks of a scenario (its speeds, :func:`check_speeds`, and its grid on
+    ``plant``, ``Scenario.grid``): its number of simulation steps, or the ``ValueError`` a reset raises."""
+    check_speeds(s, plant)
+    return s.grid(plant)[1]
+
+
 class MotorBatch:
     """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
 
@@ -114,10 +121,8 @@ class MotorBatch:
         ids = np.arange(self.n) if idx is None else np.asarray(idx, dtype=np.int64)
         if len(scenarios) != ids.size:
             raise ValueError(f"got {len(scenarios)} scenarios for {ids.size} motors")
-        substeps = []
-        for s in scenarios:  # before any motor is touched: a refused batch keeps its state
-            check_speeds(s, self.plant)
-            substeps.append(s.grid(self.plant)[1])
+        # before any motor is touched: a refused batch keeps its state
+        substeps = [accepted_substeps(s, self.plant) for s in scenarios]
         dt = self.plant.dt_s
         self._grow(
             max(len(s.setpoint_profile) for s in scenarios), max(len(s.load_profile) for s in scenarios)

@@ -23,7 +23,7 @@ from gymnasium.vector.utils import batch_space
 
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
-from dcmotor_env.batch import MotorBatch, check_speeds
+from dcmotor_env.batch import MotorBatch, accepted_substeps
 from dcmotor_env.env import EnvConfig, check_action, noise_keys, observe, potential
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig
 from dcmotor_env.scenario import Scenario
@@ -159,9 +159,9 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
             per_env = [s.to_dict() if isinstance(s, Scenario) else s for s in per_env]
             for i in np.setdiff1d(np.arange(n), ids):  # not reset, but a bad entry is still a mistake
                 try:  # as the motors check it, drawing any missing key from a generator of its own
-                    sc = self.config.pick_scenario(per_env[i], np.random.default_rng(0))
-                    check_speeds(sc, self.config.plant)
-                    sc.grid(self.config.plant)
+                    accepted_substeps(
+                        self.config.pick_scenario(per_env[i], np.random.default_rng(0)), self.config.plant
+                    )
                 except ValueError as e:
                     raise ValueError(f"options['scenarios'][{i}] (not reset by reset_mask): {e}") from None
         if ids.size == 0:  # nothing to reset (gymnasium's semantics): the current state

@@ -137,15 +137,13 @@ def profile_references(profiles: Sequence[Scenario], preset: str, kind: str, see
         return np.array([r.objective for r in evaluate([("fixed", FixedController())], profiles, preset)])
     import dcmotor_env
     from agents.ga import GAOracleController, tune_many
-    from dcmotor_env.actions import ActionMap
 
     scs = list(profiles)
     if len({s.duration_s for s in scs}) > 1:
         raise ValueError("profile_references: the profiles must share one duration")
     seeds = [np.random.SeedSequence([seed, 13, i]) for i in range(len(scs))]
     res = tune_many(scs, seeds, preset, config=GAOracleController().config)
-    amap = ActionMap()
-    gains = amap.to_gains(amap.to_action(np.array([r.gains for r in res]), np.float64))
+    gains = GAOracleController.applied_gains(np.array([r.gains for r in res]))
     roll = dcmotor_env.simulate(scs, gains, preset=preset, batch=True, record="none", stats="objective")
     return np.asarray(roll.objective)
 

@@ -139,9 +139,7 @@ def oracle_fragility(
         seeds = [oracle.seed_sequence(seed) for _ in idx]
         res = tune_many([scs[i] for i in idx], seeds, preset, config=oracle.config)
         gains[idx] = [r.gains for r in res]
-    # J of the gains it acts with (GAOracleController.act: a float64 action, mapped back in float64)
-    amap = ActionMap()
-    gains = amap.to_gains(amap.to_action(gains, np.float64))
+    gains = oracle.applied_gains(gains)  # J of the gains it acts with
     j = _objectives(scs, gains, preset)
     worse = np.zeros_like(j)
     per = [perturbed(s, load_change) for s in scs]

@@ -228,10 +228,7 @@ def _main(args: argparse.Namespace) -> dict[str, Any]:
     if args.cache:
         from experiments.procs import output_folder
 
-        try:  # a file in the way is one line, before the reference's minutes
-            output_folder(args.cache)
-        except ValueError as e:
-            raise ValueError(str(e).replace("--out", "--cache", 1)) from None
+        output_folder(args.cache, "--cache")  # a file in the way is one line, before the reference's minutes
     stable = args.reference == "stable"
     if args.library:
         _, _, gains = reference(

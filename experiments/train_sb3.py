@@ -264,7 +264,8 @@ SCHEDULED = ("learning_rate", "clip_range", "clip_range_vf", "delta_std")
 
 def schedules(hp: dict[str, Any]) -> dict[str, Any]:
     """RL Zoo's ``lin_X`` values as SB3 schedules: X times the remaining progress (X at the start, 0 at
-    the end); every other value as it is."""
+    the end); every other value as it is. This is ``rl_zoo3.utils.linear_schedule``, written out because
+    rl_zoo3 is only a dev extra here, not a dependency of ``dcmotor train-sb3``."""
     out = dict(hp)
     for key, val in hp.items():
         if key in SCHEDULED and isinstance(val, str) and val.startswith("lin_"):
