@@ -146,6 +146,13 @@ def cmd_train(a: argparse.Namespace) -> int:
             profile_reference=a.closed_loop_profile_reference,
             cvar=a.closed_loop_cvar,
             start=a.closed_loop_start,
+            extra_data=a.closed_loop_extra,
+            extra_share=(
+                a.closed_loop_extra_share
+                if a.closed_loop_extra_share is not None
+                else (0.1 if a.closed_loop_extra else 0.0)
+            ),
+            graded_settling=a.closed_loop_graded_settling,
         ),
         kind=a.model,
         recipe=a.recipe,
@@ -382,6 +389,24 @@ def parser() -> argparse.ArgumentParser:
         default="best",
         choices=["best", "imitation", *CONSTANT_STARTS],
         help="where CMA-ES starts (best: the start head that scores best on validation)",
+    )
+    tr.add_argument(
+        "--closed-loop-extra",
+        default=None,
+        metavar="DIR",
+        help="a second `dcmotor label` folder whose conditions join the closed-loop phase only (not the"
+        " imitation): its first 80 %% train, the rest validate",
+    )
+    tr.add_argument(
+        "--closed-loop-extra-share",
+        type=float,
+        default=None,
+        help="share of every closed-loop minibatch drawn from --closed-loop-extra (default 0.1)",
+    )
+    tr.add_argument(
+        "--closed-loop-graded-settling",
+        action="store_true",
+        help="in the fitness only, a step that never settles costs less the closer it ends to the 2 %% band",
     )
     tr.add_argument(
         "--closed-loop-cvar",

@@ -27,8 +27,9 @@ from typing import Any
 
 import numpy as np
 
+from dcmotor_env.metrics import REF_FLOOR_RPM, SETTLE_BAND, UNDEFINED_TERM_PENALTY
 from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE_RPM, Scenario
-from experiments.harness import evaluate
+from experiments.harness import Run, evaluate
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
@@ -65,6 +66,18 @@ class ClosedLoopConfig:
     #: or the name of another start (``"fixed"``, ``"median-label"`` in training); the kept head is the
     #: best on validation among every start and every generation's mean either way
     start: str = "best"
+    #: a second label dataset (``dcmotor label`` folder) whose conditions join the closed-loop phase only
+    #: (not the imitation): ``extra_share`` of every minibatch is drawn from its first 80 %, and its last
+    #: 20 % join the validation conditions. For rare conditions (low set-points) the imitation should not
+    #: be bent towards, but the closed loop must see.
+    extra_data: str | None = None
+    extra_share: float = 0.0
+    #: in the fitness only, a step that never settles costs ``UNDEFINED_TERM_PENALTY`` x
+    #: ``clip(x / 4, 1/4, 1)`` for its settling term instead of the whole penalty, x = its final error over
+    #: the 2 % band (``training_objective``; only where the label settled): eq. 21 is flat in how far
+    #: from the band such a step ends, and CMA-ES got no slope towards it. Validation and every reported
+    #: figure are plain eq. 21.
+    graded_settling: bool = False
 
     def __post_init__(self) -> None:
         o = "ClosedLoopConfig"
@@ -73,7 +86,12 @@ class ClosedLoopConfig:
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
         width = SETPOINT_RANGE_RPM[1] - SETPOINT_RANGE_RPM[0]
-        for name, hi in (("profile_share", 1.0), ("cvar", 10.0), ("profile_change_rpm", width)):
+        for name, hi in (
+            ("profile_share", 1.0),
+            ("cvar", 10.0),
+            ("profile_change_rpm", width),
+            ("extra_share", 1.0),
+        ):
             val = getattr(self, name)
             if isinstance(val, bool) or not (isinstance(val, (int, float)) and 0.0 <= val <= hi):
                 raise ValueError(f"{o}.{name} = {val!r}: must be a number in [0, {hi:g}]")
@@ -85,13 +103,37 @@ class ClosedLoopConfig:
             raise ValueError(f"{o}.start = {self.start!r}: must be 'best', 'imitation' or a start's name")
         if isinstance(self.n_profiles, bool) or not isinstance(self.n_profiles, int) or self.n_profiles < 0:
             raise ValueError(f"{o}.n_profiles = {self.n_profiles!r}: must be an int >= 0")
+        if self.extra_data is not None and (not isinstance(self.extra_data, str) or not self.extra_data):
+            raise ValueError(f"{o}.extra_data = {self.extra_data!r}: must be None or a dataset folder")
+        if (self.extra_data is None) != (self.extra_share == 0.0):
+            raise ValueError(
+                f"{o}.extra_share = {self.extra_share!r}: must be 0 without extra_data and > 0 with it"
+                f" (extra_data = {self.extra_data!r})"
+            )
+        if self.profile_share + self.extra_share >= 1.0 and self.extra_share > 0:
+            raise ValueError(
+                f"{o}.extra_share = {self.extra_share!r}: with profile_share {self.profile_share!r} it"
+                " leaves no training conditions in a minibatch (their sum must be < 1)"
+            )
+        if not isinstance(self.graded_settling, bool):
+            raise ValueError(f"{o}.graded_settling = {self.graded_settling!r}: must be true or false")
         for name in ("minutes", "sigma", "clip_log_ratio"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise ValueError(f"{o}.{name} = {val!r}: must be a finite number > 0")
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        for name in OPTIONAL_FIELDS:  # recorded when used: older records stay comparable
+            if d[name] == getattr(ClosedLoopConfig, name):
+                del d[name]
+        return d
+
+
+#: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they differ from the default
+OPTIONAL_FIELDS = ("extra_data", "extra_share", "graded_settling")
+#: the share of the extra dataset's conditions that joins validation (``ClosedLoopConfig.extra_data``)
+EXTRA_VAL_FRACTION = 0.2
 
 
 def training_profiles(
@@ -163,6 +205,25 @@ def log_ratios(j: np.ndarray, j_ref: np.ndarray, clip: float) -> np.ndarray:
     return np.clip(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), -clip, clip)
 
 
+def training_objective(run: Run) -> float:
+    """The fitness's J of one run: eq. 21 (``run.objective``), except that with graded settling a step
+    that never settled pays ``UNDEFINED_TERM_PENALTY x clip(x / 4, 1/4, 1)`` for its settling term, x =
+    its final error over the 2 % band, in place of the whole penalty (``ClosedLoopConfig.graded_settling``).
+
+    A step that ends just outside the band (a load error that a larger Ki would remove) then costs a
+    quarter of one that ends far from it; once it settles it costs what eq. 21 says. Assumes the unit
+    weight of the settling term (the presets' and the closed loop's)."""
+    m = run.metrics
+    sc = run.scenario
+    if not sc.is_step or run.diverged or math.isfinite(float(m["settling_time_s"])):
+        return run.objective
+    sp = sc.setpoint_profile[0][1]
+    ref = abs(sp) or abs(sp - sc.omega0_rpm) or REF_FLOOR_RPM  # as metrics.acc_begin
+    err = float(m.get("steady_state_error_window_rpm", m["steady_state_error_rpm"]))
+    grade = min(1.0, max(0.25, err / (SETTLE_BAND * ref) / 4.0))
+    return run.objective - UNDEFINED_TERM_PENALTY * (1.0 - grade)
+
+
 def head_vector(weights: dict[str, np.ndarray]) -> np.ndarray:
     """The output layer of ``weights`` as one flat float64 vector (``HEAD_KEYS`` order)."""
     return np.concatenate([np.asarray(weights[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
@@ -187,14 +248,22 @@ def head_objectives(
     thetas: Sequence[np.ndarray],
     scs: Sequence[Scenario],
     preset: str,
+    graded: Sequence[bool] = (),
 ) -> list[np.ndarray]:
     """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call: the heads share
     its vector envs, each still in blocks of the harness's size, so a head's objectives do not depend
-    on the company)."""
+    on the company); where ``graded[k]`` is true, :func:`training_objective` instead."""
     entries = [(f"candidate-{i}", make_controller(with_head(weights, t))) for i, t in enumerate(thetas)]
     runs = evaluate(entries, scs, preset)
+    mask = list(graded) or [False] * len(scs)
     return [
-        np.array([r.objective for r in runs[i * len(scs) : (i + 1) * len(scs)]]) for i in range(len(thetas))
+        np.array(
+            [
+                training_objective(r) if g else r.objective
+                for r, g in zip(runs[i * len(scs) : (i + 1) * len(scs)], mask, strict=True)
+            ]
+        )
+        for i in range(len(thetas))
     ]
 
 
@@ -211,6 +280,8 @@ def finetune_head(
     log: Callable[[str, float, int], None] | None = None,
     starts: dict[str, dict[str, np.ndarray]] | None = None,
     workers: int = 1,
+    extra_scs: Sequence[Scenario] = (),
+    extra_ref: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
 
@@ -218,7 +289,8 @@ def finetune_head(
     gains; the search starts from whichever of them and the imitation head scores best on validation.
     An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
     stable gains give it a slope to descend. ``workers``: processes that score a generation's candidates
-    (the result does not depend on it)."""
+    (the result does not depend on it). ``extra_scs`` / ``extra_ref``: the conditions and label J of
+    ``cfg.extra_data`` (its first 80 % train, the rest validate)."""
     import cma
     from joblib import delayed
 
@@ -235,6 +307,15 @@ def finetune_head(
                 f"start {name!r}: head of {heads[name].size} numbers, the model's has"
                 f" {heads['imitation'].size}"
             )
+    extra_ref = np.zeros(0) if extra_ref is None else np.asarray(extra_ref, dtype=np.float64)
+    if len(extra_scs) != extra_ref.size or (cfg.extra_share > 0) != (len(extra_scs) > 0):
+        raise ValueError(
+            f"extra conditions: {len(extra_scs)} scenarios and {extra_ref.size} references, with"
+            f" ClosedLoopConfig.extra_share = {cfg.extra_share!r} (both or neither)"
+        )
+    n_extra_val = round(EXTRA_VAL_FRACTION * len(extra_scs))
+    if extra_scs and not 1 <= n_extra_val < len(extra_scs):
+        raise ValueError(f"extra conditions: {len(extra_scs)} are too few to split (need at least 3)")
     if cfg.start != "best" and cfg.start not in heads:
         raise ValueError(f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}")
 
@@ -256,8 +337,10 @@ def finetune_head(
         profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
         prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
         n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
-    val_all = list(val_scs) + profiles[:n_prof_val]
-    val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val]])
+    n_extra_tr = len(extra_scs) - n_extra_val
+    tr_extra, tr_extra_ref = list(extra_scs[:n_extra_tr]), extra_ref[:n_extra_tr]
+    val_all = list(val_scs) + profiles[:n_prof_val] + list(extra_scs[n_extra_tr:])
+    val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val], extra_ref[n_extra_tr:]])
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
     start_scores = {name: val_score(theta) for name, theta in heads.items()}
     best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
@@ -274,18 +357,31 @@ def finetune_head(
     g = 0
     history: list[tuple[int, float]] = [(0, best_val)]
     n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
+    n_extra = min(max(1, round(cfg.extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
     with parallel(workers) as pool:
         while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
             g += 1
-            pick = rng.choice(n_steps, size=min(cfg.batch - n_prof, n_steps), replace=False)
+            pick = rng.choice(n_steps, size=min(cfg.batch - n_prof - n_extra, n_steps), replace=False)
             pick_p = rng.choice(len(tr_profiles), size=min(n_prof, len(tr_profiles)), replace=False)
             scs = [train_scs[i] for i in pick] + [tr_profiles[i] for i in pick_p]
             ref = np.concatenate([train_ref[pick], tr_prof_ref[pick_p]])
+            if n_extra:  # drawn only when used, so the minibatches without extra data are unchanged
+                pick_e = rng.choice(n_extra_tr, size=n_extra, replace=False)
+                scs += [tr_extra[i] for i in pick_e]
+                ref = np.concatenate([ref, tr_extra_ref[pick_e]])
+            # graded only where the label settled: its J is plain eq. 21, and a graded run must not
+            # look better than a reference that pays the whole penalty for the same failure
+            graded = list(ref < UNDEFINED_TERM_PENALTY) if cfg.graded_settling else []
             cands = es.ask()
             groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
             parts = pool(
                 delayed(head_objectives)(
-                    make_controller, weights, [np.asarray(cands[i]) for i in grp], scs, preset
+                    make_controller,
+                    weights,
+                    [np.asarray(cands[i]) for i in grp],
+                    scs,
+                    preset,
+                    graded,
                 )
                 for grp in groups
             )
@@ -317,5 +413,6 @@ def finetune_head(
         "n_train_profiles": len(tr_profiles),
         "n_val_conditions": len(val_scs),
         "n_val_profiles": n_prof_val,
+        **({"n_train_extra": n_extra_tr, "n_val_extra": n_extra_val} if extra_scs else {}),
     }
     return with_head(weights, best_theta), summary

@@ -305,6 +305,17 @@ def _closed_loop_phase(
         name: constant_head(ctrl, weights, gains)
         for name, gains in zip(CONSTANT_STARTS, (NOMINAL_GAINS, median), strict=True)
     }
+    extra_scs: list[Scenario] = []
+    extra_ref = np.zeros(0)
+    if cfg.closed_loop.extra_data is not None:
+        extra = LabelDataset.load(cfg.closed_loop.extra_data)
+        if extra.preset != ds.preset:
+            raise ValueError(
+                f"--closed-loop-extra {cfg.closed_loop.extra_data}: labelled for preset {extra.preset!r},"
+                f" the training data for {ds.preset!r}"
+            )
+        every = np.arange(len(extra))
+        extra_scs, extra_ref = extra.scenarios(every), extra.arrays["objective"][every]
     best, summary = finetune_head(
         lambda w: _controller(cfg.kind, w, meta),
         weights,
@@ -318,7 +329,11 @@ def _closed_loop_phase(
         log=lambda tag, v, step: writer.add_scalar(tag, v, step),
         starts=starts,
         workers=workers,
+        extra_scs=extra_scs,
+        extra_ref=extra_ref,
     )
+    if cfg.closed_loop.extra_data is not None:
+        summary["extra_dataset"] = {"path": cfg.closed_loop.extra_data, "config_hash": extra.config_hash}
     writer.close()
     results = {**meta["results"], "closed_loop": {k: v for k, v in summary.items() if k != "history"}}
     ck.save(out, best, {**meta, "results": results})
@@ -347,6 +362,11 @@ def train(
     out = Path(out)
     if not (Path(data) / "manifest.json").is_file():  # refused before --out is created
         raise ValueError(f"--data {data}: not a `dcmotor label` folder (it holds no manifest.json)")
+    extra = cfg.closed_loop.extra_data
+    if extra is not None and not (Path(extra) / "manifest.json").is_file():
+        raise ValueError(
+            f"--closed-loop-extra {extra}: not a `dcmotor label` folder (it holds no manifest.json)"
+        )
     with folder_lock(out):
         if (out / "results.json").exists() and not (resume or force):
             raise ValueError(

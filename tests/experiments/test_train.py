@@ -403,3 +403,84 @@ def test_bad_train_config_is_named(kw: dict, match: str) -> None:
     # an unknown start is refused before training, not after the imitation phase
     with pytest.raises(ValueError, match=r"start = 'foo': must be one of"):
         TrainConfig(closed_loop=ClosedLoopConfig(start="foo"))
+
+
+def test_graded_settling_grades_a_step_that_never_settles_by_its_final_error() -> None:
+    from agents.fixed import FixedController
+    from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY, eq21
+    from dcmotor_env.scenario import Scenario
+    from experiments.closed_loop import training_objective, training_profiles
+
+    # a downward step to 17 rpm under a large load: P-only with Kp 10 ends 0.37 rpm off, just outside
+    # the 2 % band (0.34 rpm), never settles and pays the whole penalty in eq. 21
+    sc = Scenario(omega0_rpm=708.0, setpoint_rpm=17.0, load_torque_nm=0.44, duration_s=1.5)
+    near, far = evaluate(
+        [("n", FixedController((10.0, 0.0, 0.0085))), ("f", FixedController((2.0, 0.0, 0.0085)))], [sc]
+    )
+    for r in (near, far):
+        assert not np.isfinite(r.metrics["settling_time_s"]) and r.objective > UNDEFINED_TERM_PENALTY
+    m = near.metrics
+    x = m["steady_state_error_rpm"] / (0.02 * 17.0)
+    assert 1.0 < x < 1.1
+    # the settling term is the penalty x max(x / 4, 1/4), the other three terms as eq. 21 has them
+    w = np.ones(4)
+    want = eq21(
+        m["rise_time_s"],
+        UNDEFINED_TERM_PENALTY * max(x / 4, 0.25),
+        m["overshoot_pct"],
+        m["steady_state_error_rpm"],
+        w,
+        False,
+    )
+    assert training_objective(near) == pytest.approx(want, rel=1e-12)
+    assert training_objective(near) < 0.3 * near.objective
+    # far from the band (1.8 rpm off, x > 4) it is eq. 21; a settled step and a profile are eq. 21
+    assert far.metrics["steady_state_error_rpm"] > 4 * 0.34 and training_objective(far) == far.objective
+    up = Scenario(omega0_rpm=0.0, setpoint_rpm=1000.0, load_torque_nm=0.1, duration_s=1.5)
+    prof = training_profiles(1, 0)[0]
+    for r in evaluate([("g", FixedController())], [up, prof]):
+        assert training_objective(r) == r.objective
+    assert np.isfinite(evaluate([("g", FixedController())], [up])[0].metrics["settling_time_s"])
+
+
+def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: Path) -> None:
+    from dataclasses import replace
+
+    from experiments.closed_loop import ClosedLoopConfig
+
+    cl = ClosedLoopConfig(
+        generations=2,
+        batch=8,
+        popsize=4,
+        val_every=1,
+        n_val=4,
+        n_profiles=0,
+        extra_data=str(data),
+        extra_share=0.25,
+        graded_settling=True,
+    )
+    train(data, tmp_path / "x", TrainConfig(recipe="adaptive", closed_loop=cl, **SMALL), progress=False)
+    summ = json.loads((tmp_path / "x" / "closed_loop.json").read_text())
+    # 20 extra conditions: the first 16 train, the last 4 join validation; both recorded
+    assert (summ["n_train_extra"], summ["n_val_extra"]) == (16, 4)
+    assert summ["config"]["extra_share"] == 0.25 and summ["config"]["graded_settling"] is True
+    assert (
+        summ["extra_dataset"]["config_hash"]
+        == json.loads((data / "manifest.json").read_text())["config_hash"]
+    )
+    # without them, the record is the one older checkpoints have
+    assert "extra_data" not in ClosedLoopConfig().to_dict()
+    with pytest.raises(ValueError, match=r"extra_share = 0.1: must be 0 without extra_data and > 0 with it"):
+        ClosedLoopConfig(extra_share=0.1)
+    with pytest.raises(ValueError, match=r"extra_share = 0.7: with profile_share 0.35 it leaves no"):
+        ClosedLoopConfig(extra_data=str(data), extra_share=0.7, profile_share=0.35)
+    with pytest.raises(ValueError, match=r"--closed-loop-extra .*nowhere: not a `dcmotor label` folder"):
+        train(
+            data,
+            tmp_path / "y",
+            TrainConfig(
+                recipe="adaptive", closed_loop=replace(cl, extra_data=str(tmp_path / "nowhere")), **SMALL
+            ),
+            progress=False,
+        )
+    assert not (tmp_path / "y").exists()  # refused before anything was written
