@@ -152,7 +152,7 @@ def cmd_train(a: argparse.Namespace) -> int:
                 if a.closed_loop_extra_share is not None
                 else (0.1 if a.closed_loop_extra else 0.0)
             ),
-            graded_settling=a.closed_loop_graded_settling,
+            settle_horizon_s=a.closed_loop_settle_horizon,
         ),
         kind=a.model,
         recipe=a.recipe,
@@ -404,9 +404,12 @@ def parser() -> argparse.ArgumentParser:
         help="share of every closed-loop minibatch drawn from --closed-loop-extra (default 0.1)",
     )
     tr.add_argument(
-        "--closed-loop-graded-settling",
-        action="store_true",
-        help="in the fitness only, a step that never settles costs less the closer it ends to the 2 %% band",
+        "--closed-loop-settle-horizon",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="in the fitness only, a step not settled at its end is run on to S seconds, and its settling"
+        " term ramps up to the penalty with the time it settles there (0: off; 3-60)",
     )
     tr.add_argument(
         "--closed-loop-cvar",

@@ -18,6 +18,7 @@ block size), so the result does not depend on ``workers``.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -27,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env.metrics import REF_FLOOR_RPM, SETTLE_BAND, UNDEFINED_TERM_PENALTY
+from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY
 from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE_RPM, Scenario
 from experiments.harness import Run, evaluate
 
@@ -72,12 +73,13 @@ class ClosedLoopConfig:
     #: be bent towards, but the closed loop must see.
     extra_data: str | None = None
     extra_share: float = 0.0
-    #: in the fitness only, a step that never settles costs ``UNDEFINED_TERM_PENALTY`` x
-    #: ``clip(x / 4, 1/4, 1)`` for its settling term instead of the whole penalty, x = its final error over
-    #: the 2 % band (``training_objective``; only where the label settled): eq. 21 is flat in how far
-    #: from the band such a step ends, and CMA-ES got no slope towards it. Validation and every reported
-    #: figure are plain eq. 21.
-    graded_settling: bool = False
+    #: > 0: in the fitness only, a step that has not settled at the end of its horizon D is run on to
+    #: ``settle_horizon_s`` (> D), and its settling term ramps from D (settled at D) to
+    #: ``UNDEFINED_TERM_PENALTY`` (not settled by then) with the time it settles there
+    #: (``training_objectives``; only where the label settled). Eq. 21's penalty is flat in how nearly a
+    #: step settles, and CMA-ES got no slope towards it; this one is continuous at both ends.
+    #: Validation and every reported figure are plain eq. 21.
+    settle_horizon_s: float = 0.0
 
     def __post_init__(self) -> None:
         o = "ClosedLoopConfig"
@@ -115,8 +117,11 @@ class ClosedLoopConfig:
                 f"{o}.extra_share = {self.extra_share!r}: with profile_share {self.profile_share!r} it"
                 " leaves no training conditions in a minibatch (their sum must be < 1)"
             )
-        if not isinstance(self.graded_settling, bool):
-            raise ValueError(f"{o}.graded_settling = {self.graded_settling!r}: must be true or false")
+        h = self.settle_horizon_s
+        if isinstance(h, bool) or not (isinstance(h, (int, float)) and (h == 0 or 3.0 <= h <= 60.0)):
+            raise ValueError(
+                f"{o}.settle_horizon_s = {h!r}: must be 0 (off) or a number of seconds in [3, 60]"
+            )
         for name in ("minutes", "sigma", "clip_log_ratio"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
@@ -131,7 +136,7 @@ class ClosedLoopConfig:
 
 
 #: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they differ from the default
-OPTIONAL_FIELDS = ("extra_data", "extra_share", "graded_settling")
+OPTIONAL_FIELDS = ("extra_data", "extra_share", "settle_horizon_s")
 #: the share of the extra dataset's conditions that joins validation (``ClosedLoopConfig.extra_data``)
 EXTRA_VAL_FRACTION = 0.2
 
@@ -205,23 +210,42 @@ def log_ratios(j: np.ndarray, j_ref: np.ndarray, clip: float) -> np.ndarray:
     return np.clip(np.log(np.maximum(j, 1e-300) / np.maximum(j_ref, 1e-300)), -clip, clip)
 
 
-def training_objective(run: Run) -> float:
-    """The fitness's J of one run: eq. 21 (``run.objective``), except that with graded settling a step
-    that never settled pays ``UNDEFINED_TERM_PENALTY x clip(x / 4, 1/4, 1)`` for its settling term, x =
-    its final error over the 2 % band, in place of the whole penalty (``ClosedLoopConfig.graded_settling``).
+def settling_ramp(settle_s: float, duration_s: float, horizon_s: float) -> float:
+    """The fitness's settling term of a step that had not settled at ``duration_s`` and settles at
+    ``settle_s`` when run on to ``horizon_s`` (inf: not by then): from ``duration_s`` up to
+    ``UNDEFINED_TERM_PENALTY``, linear in the settling time."""
+    if not math.isfinite(settle_s):
+        return UNDEFINED_TERM_PENALTY
+    f = min(max((settle_s - duration_s) / (horizon_s - duration_s), 0.0), 1.0)
+    return duration_s + f * (UNDEFINED_TERM_PENALTY - duration_s)
 
-    A step that ends just outside the band (a load error that a larger Ki would remove) then costs a
-    quarter of one that ends far from it; once it settles it costs what eq. 21 says. Assumes the unit
-    weight of the settling term (the presets' and the closed loop's)."""
-    m = run.metrics
-    sc = run.scenario
-    if not sc.is_step or run.diverged or math.isfinite(float(m["settling_time_s"])):
-        return run.objective
-    sp = sc.setpoint_profile[0][1]
-    ref = abs(sp) or abs(sp - sc.omega0_rpm) or REF_FLOOR_RPM  # as metrics.acc_begin
-    err = float(m.get("steady_state_error_window_rpm", m["steady_state_error_rpm"]))
-    grade = min(1.0, max(0.25, err / (SETTLE_BAND * ref) / 4.0))
-    return run.objective - UNDEFINED_TERM_PENALTY * (1.0 - grade)
+
+def training_objectives(
+    ctrl: Any, runs: Sequence[Run], shape: Sequence[bool], horizon_s: float, preset: str = "paper"
+) -> np.ndarray:
+    """The fitness's J of ``ctrl``'s ``runs``: eq. 21, except that each step run with ``shape[k]`` that has
+    not settled is run on to ``horizon_s`` and pays :func:`settling_ramp` of the time it settles there
+    for its settling term (the other three terms are the run's own). Assumes the unit weight of the
+    settling term (the presets' and the closed loop's)."""
+    j = np.array([r.objective for r in runs])
+    late = [
+        k
+        for k, r in enumerate(runs)
+        if shape[k]
+        and r.scenario.is_step
+        and not r.diverged
+        and not math.isfinite(r.metrics["settling_time_s"])
+    ]
+    if not late or horizon_s <= 0:
+        return j
+    longer = [dataclasses.replace(runs[k].scenario, duration_s=horizon_s) for k in late]
+    for k, r in zip(late, evaluate([("late", ctrl)], longer, preset), strict=True):
+        if r.diverged:
+            continue
+        d = runs[k].scenario.duration_s
+        ramp = settling_ramp(float(r.metrics["settling_time_s"]), d, horizon_s)
+        j[k] += ramp - UNDEFINED_TERM_PENALTY
+    return j
 
 
 def head_vector(weights: dict[str, np.ndarray]) -> np.ndarray:
@@ -248,22 +272,20 @@ def head_objectives(
     thetas: Sequence[np.ndarray],
     scs: Sequence[Scenario],
     preset: str,
-    graded: Sequence[bool] = (),
+    shape: Sequence[bool] = (),
+    horizon_s: float = 0.0,
 ) -> list[np.ndarray]:
     """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call: the heads share
     its vector envs, each still in blocks of the harness's size, so a head's objectives do not depend
-    on the company); where ``graded[k]`` is true, :func:`training_objective` instead."""
+    on the company); with ``horizon_s`` > 0, :func:`training_objectives` where ``shape[k]``."""
     entries = [(f"candidate-{i}", make_controller(with_head(weights, t))) for i, t in enumerate(thetas)]
     runs = evaluate(entries, scs, preset)
-    mask = list(graded) or [False] * len(scs)
+    n = len(scs)
+    if horizon_s <= 0:
+        return [np.array([r.objective for r in runs[i * n : (i + 1) * n]]) for i in range(len(thetas))]
     return [
-        np.array(
-            [
-                training_objective(r) if g else r.objective
-                for r, g in zip(runs[i * len(scs) : (i + 1) * len(scs)], mask, strict=True)
-            ]
-        )
-        for i in range(len(thetas))
+        training_objectives(c, runs[i * n : (i + 1) * n], shape, horizon_s, preset)
+        for i, (_, c) in enumerate(entries)
     ]
 
 
@@ -369,9 +391,9 @@ def finetune_head(
                 pick_e = rng.choice(n_extra_tr, size=n_extra, replace=False)
                 scs += [tr_extra[i] for i in pick_e]
                 ref = np.concatenate([ref, tr_extra_ref[pick_e]])
-            # graded only where the label settled: its J is plain eq. 21, and a graded run must not
+            # shaped only where the label settled: its J is plain eq. 21, and a shaped run must not
             # look better than a reference that pays the whole penalty for the same failure
-            graded = list(ref < UNDEFINED_TERM_PENALTY) if cfg.graded_settling else []
+            shape = list(ref < UNDEFINED_TERM_PENALTY)
             cands = es.ask()
             groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
             parts = pool(
@@ -381,7 +403,8 @@ def finetune_head(
                     [np.asarray(cands[i]) for i in grp],
                     scs,
                     preset,
-                    graded,
+                    shape,
+                    cfg.settle_horizon_s,
                 )
                 for grp in groups
             )

@@ -578,3 +578,20 @@ def test_vector_reset_without_a_seed_continues_as_gymnasiums_sync_vector_env() -
     for seed in (5, None, None):
         want = sync.reset(seed=seed)[1]["setpoint_rpm"]
         np.testing.assert_array_equal(ours.reset(seed=seed)[1]["setpoint_rpm"], want)
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--closed-loop-extra", "nowhere"], "--closed-loop-extra nowhere: not a `dcmotor label` folder"),
+        (["--closed-loop-extra-share", "0.2"], "extra_share = 0.2: must be 0 without extra_data"),
+        (["--closed-loop-settle-horizon", "1"], "settle_horizon_s = 1.0: must be 0 (off) or a number"),
+    ],
+)
+def test_train_closed_loop_options_bad_input(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], data: Path, extra: list[str], needle: str
+) -> None:
+    out = tmp_path / "t"
+    argv = ["train", "--model", "lstm", "--recipe", "adaptive", "--data", str(data), "--out", str(out)]
+    one_line_exit_2([*argv, "--closed-loop-generations", "1", *extra], capsys, needle)
+    assert not out.exists()  # refused before the imitation phase

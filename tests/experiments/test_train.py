@@ -405,42 +405,55 @@ def test_bad_train_config_is_named(kw: dict, match: str) -> None:
         TrainConfig(closed_loop=ClosedLoopConfig(start="foo"))
 
 
-def test_graded_settling_grades_a_step_that_never_settles_by_its_final_error() -> None:
+def test_settle_horizon_ramps_the_penalty_of_a_step_that_settles_late() -> None:
+    import dataclasses
+
     from agents.fixed import FixedController
     from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY, eq21
     from dcmotor_env.scenario import Scenario
-    from experiments.closed_loop import training_objective, training_profiles
+    from experiments.closed_loop import settling_ramp, training_objectives, training_profiles
 
-    # a downward step to 17 rpm under a large load: P-only with Kp 10 ends 0.37 rpm off, just outside
-    # the 2 % band (0.34 rpm), never settles and pays the whole penalty in eq. 21
+    # a downward step to 17 rpm under a large load: the integral, wound down by the braking, recovers
+    # the slower the smaller Ki, and with Ki 0 (P only, 0.37 rpm off, the band 0.34) it never settles.
+    # In 1.5 s none of these settles, so eq. 21 gives each the penalty: flat in Ki
     sc = Scenario(omega0_rpm=708.0, setpoint_rpm=17.0, load_torque_nm=0.44, duration_s=1.5)
-    near, far = evaluate(
-        [("n", FixedController((10.0, 0.0, 0.0085))), ("f", FixedController((2.0, 0.0, 0.0085)))], [sc]
-    )
-    for r in (near, far):
+    ctrls = [FixedController((10.0, ki, 0.0083)) for ki in (0.0, 0.55, 1.5)]
+    got, settle = [], []
+    for c in ctrls:
+        (r,) = evaluate([("c", c)], [sc])
         assert not np.isfinite(r.metrics["settling_time_s"]) and r.objective > UNDEFINED_TERM_PENALTY
-    m = near.metrics
-    x = m["steady_state_error_rpm"] / (0.02 * 17.0)
-    assert 1.0 < x < 1.1
-    # the settling term is the penalty x max(x / 4, 1/4), the other three terms as eq. 21 has them
-    w = np.ones(4)
-    want = eq21(
-        m["rise_time_s"],
-        UNDEFINED_TERM_PENALTY * max(x / 4, 0.25),
-        m["overshoot_pct"],
-        m["steady_state_error_rpm"],
-        w,
-        False,
+        got.append(float(training_objectives(c, [r], [True], 6.0)[0]))
+        # the closed form: the run on to 6 s settles at t_s; the settling term is the ramp at t_s,
+        # the other three terms the 1.5-s run's own
+        (long,) = evaluate([("c", c)], [dataclasses.replace(sc, duration_s=6.0)])
+        t_s = long.metrics["settling_time_s"]
+        settle.append(t_s)
+        m = r.metrics
+        want = eq21(
+            m["rise_time_s"],
+            settling_ramp(t_s, 1.5, 6.0),
+            m["overshoot_pct"],
+            m["steady_state_error_rpm"],
+            np.ones(4),
+            False,
+        )
+        assert got[-1] == pytest.approx(want, rel=1e-12)
+        assert float(training_objectives(c, [r], [False], 6.0)[0]) == r.objective  # not shaped: eq. 21
+    assert not np.isfinite(settle[0]) and 1.5 < settle[2] < settle[1] < 6.0
+    # P only pays the whole penalty; a larger Ki settles sooner and costs less: a slope for CMA-ES
+    assert (
+        got[0] == pytest.approx(evaluate([("c", ctrls[0])], [sc])[0].objective) and got[0] > got[1] > got[2]
     )
-    assert training_objective(near) == pytest.approx(want, rel=1e-12)
-    assert training_objective(near) < 0.3 * near.objective
-    # far from the band (1.8 rpm off, x > 4) it is eq. 21; a settled step and a profile are eq. 21
-    assert far.metrics["steady_state_error_rpm"] > 4 * 0.34 and training_objective(far) == far.objective
+    # the ramp is continuous at both ends
+    assert settling_ramp(1.5, 1.5, 6.0) == 1.5 and settling_ramp(6.0, 1.5, 6.0) == UNDEFINED_TERM_PENALTY
+    assert settling_ramp(float("inf"), 1.5, 6.0) == UNDEFINED_TERM_PENALTY
+    # a settled step and a profile are eq. 21
     up = Scenario(omega0_rpm=0.0, setpoint_rpm=1000.0, load_torque_nm=0.1, duration_s=1.5)
-    prof = training_profiles(1, 0)[0]
-    for r in evaluate([("g", FixedController())], [up, prof]):
-        assert training_objective(r) == r.objective
-    assert np.isfinite(evaluate([("g", FixedController())], [up])[0].metrics["settling_time_s"])
+    runs = evaluate([("g", FixedController())], [up, training_profiles(1, 0)[0]])
+    assert np.isfinite(runs[0].metrics["settling_time_s"])
+    assert training_objectives(FixedController(), runs, [True, True], 6.0).tolist() == [
+        r.objective for r in runs
+    ]
 
 
 def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: Path) -> None:
@@ -457,19 +470,23 @@ def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: P
         n_profiles=0,
         extra_data=str(data),
         extra_share=0.25,
-        graded_settling=True,
+        settle_horizon_s=3.0,
     )
     train(data, tmp_path / "x", TrainConfig(recipe="adaptive", closed_loop=cl, **SMALL), progress=False)
     summ = json.loads((tmp_path / "x" / "closed_loop.json").read_text())
     # 20 extra conditions: the first 16 train, the last 4 join validation; both recorded
     assert (summ["n_train_extra"], summ["n_val_extra"]) == (16, 4)
-    assert summ["config"]["extra_share"] == 0.25 and summ["config"]["graded_settling"] is True
+    assert summ["config"]["extra_share"] == 0.25 and summ["config"]["settle_horizon_s"] == 3.0
     assert (
         summ["extra_dataset"]["config_hash"]
         == json.loads((data / "manifest.json").read_text())["config_hash"]
     )
     # without them, the record is the one older checkpoints have
     assert "extra_data" not in ClosedLoopConfig().to_dict()
+    with pytest.raises(
+        ValueError, match=r"settle_horizon_s = 2.0: must be 0 \(off\) or a number of seconds in \[3, 60\]"
+    ):
+        ClosedLoopConfig(settle_horizon_s=2.0)
     with pytest.raises(ValueError, match=r"extra_share = 0.1: must be 0 without extra_data and > 0 with it"):
         ClosedLoopConfig(extra_share=0.1)
     with pytest.raises(ValueError, match=r"extra_share = 0.7: with profile_share 0.35 it leaves no"):
