@@ -228,6 +228,8 @@ def training_objectives(
     for its settling term (the other three terms are the run's own). Assumes the unit weight of the
     settling term (the presets' and the closed loop's)."""
     j = np.array([r.objective for r in runs])
+    if horizon_s <= 0:
+        return j
     late = [
         k
         for k, r in enumerate(runs)
@@ -236,7 +238,7 @@ def training_objectives(
         and not r.diverged
         and not math.isfinite(r.metrics["settling_time_s"])
     ]
-    if not late or horizon_s <= 0:
+    if not late:
         return j
     longer = [dataclasses.replace(runs[k].scenario, duration_s=horizon_s) for k in late]
     for k, r in zip(late, evaluate([("late", ctrl)], longer, preset), strict=True):

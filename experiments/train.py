@@ -279,10 +279,25 @@ def constant_head(ctrl: Any, weights: dict[str, np.ndarray], gains: Any) -> dict
     return {"head.weight": w, "head.bias": b.astype(weights["head.bias"].dtype)}
 
 
+def _extra_dataset(cfg: TrainConfig, ds: LabelDataset) -> LabelDataset | None:
+    """The closed-loop phase's second dataset (``ClosedLoopConfig.extra_data``), loaded and checked
+    against the training data's preset before the imitation phase spends its minutes."""
+    if cfg.closed_loop.extra_data is None:
+        return None
+    extra = LabelDataset.load(cfg.closed_loop.extra_data)
+    if extra.preset != ds.preset:
+        raise ValueError(
+            f"--closed-loop-extra {cfg.closed_loop.extra_data}: labelled for preset {extra.preset!r},"
+            f" the training data for {ds.preset!r}"
+        )
+    return extra
+
+
 def _closed_loop_phase(
     cfg: TrainConfig,
     out: Path,
     ds: LabelDataset,
+    extra: LabelDataset | None,
     fit_idx: np.ndarray,
     val_idx: np.ndarray,
     writer_dir: Path,
@@ -305,17 +320,8 @@ def _closed_loop_phase(
         name: constant_head(ctrl, weights, gains)
         for name, gains in zip(CONSTANT_STARTS, (NOMINAL_GAINS, median), strict=True)
     }
-    extra_scs: list[Scenario] = []
-    extra_ref = np.zeros(0)
-    if cfg.closed_loop.extra_data is not None:
-        extra = LabelDataset.load(cfg.closed_loop.extra_data)
-        if extra.preset != ds.preset:
-            raise ValueError(
-                f"--closed-loop-extra {cfg.closed_loop.extra_data}: labelled for preset {extra.preset!r},"
-                f" the training data for {ds.preset!r}"
-            )
-        every = np.arange(len(extra))
-        extra_scs, extra_ref = extra.scenarios(every), extra.arrays["objective"][every]
+    extra_scs: list[Scenario] = [] if extra is None else extra.scenarios(range(len(extra)))
+    extra_ref = np.zeros(0) if extra is None else extra.arrays["objective"]
     best, summary = finetune_head(
         lambda w: _controller(cfg.kind, w, meta),
         weights,
@@ -332,7 +338,7 @@ def _closed_loop_phase(
         extra_scs=extra_scs,
         extra_ref=extra_ref,
     )
-    if cfg.closed_loop.extra_data is not None:
+    if extra is not None:
         summary["extra_dataset"] = {"path": cfg.closed_loop.extra_data, "config_hash": extra.config_hash}
     writer.close()
     results = {**meta["results"], "closed_loop": {k: v for k, v in summary.items() if k != "history"}}
@@ -360,13 +366,9 @@ def train(
     from experiments.procs import folder_lock
 
     out = Path(out)
-    if not (Path(data) / "manifest.json").is_file():  # refused before --out is created
-        raise ValueError(f"--data {data}: not a `dcmotor label` folder (it holds no manifest.json)")
-    extra = cfg.closed_loop.extra_data
-    if extra is not None and not (Path(extra) / "manifest.json").is_file():
-        raise ValueError(
-            f"--closed-loop-extra {extra}: not a `dcmotor label` folder (it holds no manifest.json)"
-        )
+    for flag, folder in (("--data", data), ("--closed-loop-extra", cfg.closed_loop.extra_data)):
+        if folder is not None and not (Path(folder) / "manifest.json").is_file():  # before --out exists
+            raise ValueError(f"{flag} {folder}: not a `dcmotor label` folder (it holds no manifest.json)")
     with folder_lock(out):
         if (out / "results.json").exists() and not (resume or force):
             raise ValueError(
@@ -396,6 +398,7 @@ def _train_locked(
     torch.manual_seed(cfg.seed)
     torch.use_deterministic_algorithms(True)
     ds = LabelDataset.load(data)
+    extra = _extra_dataset(cfg, ds)
     split = ds.split(cfg.split_seed, cfg.test_fraction)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 1]))
     tr_idx = rng.permutation(split.train)
@@ -592,7 +595,7 @@ def _train_locked(
             writer_dir=out / "tb",
         )
     if cfg.closed_loop.generations and not (out / "closed_loop.json").exists():
-        _closed_loop_phase(cfg, out, ds, fit_idx, val_idx, out / "tb", workers)
+        _closed_loop_phase(cfg, out, ds, extra, fit_idx, val_idx, out / "tb", workers)
     # test-set figures of the selected weights
     weights, meta = ck.load(out)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})

@@ -501,3 +501,19 @@ def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: P
             progress=False,
         )
     assert not (tmp_path / "y").exists()  # refused before anything was written
+    # labelled for another plant: refused before the imitation phase, not after its minutes
+    other = tmp_path / "realistic"
+    label.run(
+        other,
+        label.LabelConfig(n=3, seed=1, preset="realistic", ga=GAConfig(population=8, generations=2)),
+        workers=1,
+        progress=False,
+    )
+    with pytest.raises(ValueError, match=r"labelled for preset 'realistic', the training data for 'paper'"):
+        train(
+            data,
+            tmp_path / "z",
+            TrainConfig(recipe="adaptive", closed_loop=replace(cl, extra_data=str(other)), **SMALL),
+            progress=False,
+        )
+    assert not (tmp_path / "z" / "checkpoint.json").exists()
