@@ -173,8 +173,26 @@ class Fitness:
         self.weights = np.asarray(mt.check_weights(weights))
         self.plant = plant
         self.stable_only = stable_only and limits_free(plant)
-        self._batches: dict[int, tuple[MotorBatch, list[Scenario]]] = {}
+        self._batches: dict[int, MotorBatch] = {}
+        self._start: MotorBatch | None = None
         self.evaluations = 0
+
+    def _run(self, cond: np.ndarray, gains: np.ndarray) -> MotorBatch:
+        """A batch with motor i on condition ``cond[i]``, run with ``gains[i]`` over the horizon."""
+        n = cond.size
+        if n not in self._batches:  # pygad re-evaluates only the non-elite: sizes vary
+            self._batches[n] = MotorBatch(self.plant, n, stats="objective")
+        mb = self._batches[n]
+        if mb.noisy:  # reset keys the sensor noise by the motor index
+            mb.reset([self.scenarios[int(c)] for c in cond])
+        else:
+            if self._start is None:
+                self._start = MotorBatch(self.plant, len(self.scenarios), stats="objective")
+                self._start.reset(self.scenarios)
+            mb.restart_from(self._start, cond)
+        mb.advance(gains, self.n_sub)
+        self.evaluations += n
+        return mb
 
     def _score(self, mb: MotorBatch, gains: np.ndarray) -> np.ndarray:
         j = mb.objective(self.weights)
@@ -184,29 +202,18 @@ class Fitness:
 
     def __call__(self, u: np.ndarray) -> np.ndarray:
         """``u`` (C * k, 3) action coordinates, k per condition -> objective (C * k,)."""
-        n = u.shape[0]
-        if n not in self._batches:  # pygad re-evaluates only the non-elite: sizes vary
-            per, rem = divmod(n, len(self.scenarios))
-            if rem:
-                raise ValueError(f"{n} solutions do not split evenly over {len(self.scenarios)} conditions")
-            scs = [s for s in self.scenarios for _ in range(per)]
-            self._batches[n] = (MotorBatch(self.plant, n, stats="objective"), scs)
-        mb, scs = self._batches[n]
-        mb.reset(scs)
+        per, rem = divmod(u.shape[0], len(self.scenarios))
+        if rem:
+            raise ValueError(
+                f"{u.shape[0]} solutions do not split evenly over {len(self.scenarios)} conditions"
+            )
         gains = self.action_map.to_gains(u)
-        mb.advance(gains, self.n_sub)
-        self.evaluations += n
-        return self._score(mb, gains)
+        return self._score(self._run(np.repeat(np.arange(len(self.scenarios)), per), gains), gains)
 
     def pairs(self, cond: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Objective of point ``u[i]`` on condition ``cond[i]`` (any number of points per condition)."""
-        n = u.shape[0]
-        mb = MotorBatch(self.plant, n, stats="objective")
-        mb.reset([self.scenarios[int(c)] for c in cond])
         gains = self.action_map.to_gains(np.clip(u, -1.0, 1.0))
-        mb.advance(gains, self.n_sub)
-        self.evaluations += n
-        return self._score(mb, gains)
+        return self._score(self._run(np.asarray(cond, dtype=np.int64), gains), gains)
 
 
 #: The paper preset's basins of eq. 21 (Kp, Ki, Kd): the 6 k-means centres, in action coordinates, of the

@@ -181,6 +181,31 @@ class MotorBatch:
             kn.init_accumulators(acc, self.sp_v[ids], w0, self.ewm_c)
             self.acc[ids] = acc
 
+    def restart_from(self, start: MotorBatch, rows: np.ndarray | Sequence[int]) -> None:
+        """Restart every motor as a copy of motor ``rows[i]`` of ``start``, a batch of the same plant and
+        ``stats`` that was reset and not advanced since: what ``reset`` on those motors' scenarios gives,
+        without reading the scenarios again (the GA restarts the same conditions thousands of times, and
+        reading a scenario costs more than simulating a motor's short run). Not for a plant with sensor
+        noise, whose default noise keys depend on the motor's index (``reset``)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        if rows.shape != (self.n,):
+            raise ValueError(f"got {rows.shape} rows for a batch of {self.n} motors")
+        if start.plant != self.plant or start.level != self.level:
+            raise ValueError("start must be a batch of the same plant and stats")
+        if self.noisy:
+            raise ValueError("restart_from cannot keep reset's noise keys, which follow the motor index")
+        if np.any(start.ks[:, kn.K_STEP] != 0):
+            raise ValueError("start has been advanced since its reset")
+        self.x = start.x[rows]
+        self.ks = start.ks[rows]
+        self.coef = start.coef[rows]
+        self.kt, self.b, self.ra, self.ke = start.kt[rows], start.b[rows], start.ra[rows], start.ke[rows]
+        self.sp_t, self.sp_v = start.sp_t[rows], start.sp_v[rows]
+        self.tl_t, self.tl_v = start.tl_t[rows], start.tl_v[rows]
+        self.acc = start.acc[rows]
+        self.n_segments, self.n_substeps = start.n_segments[rows], start.n_substeps[rows]
+        self.gains[:] = 0.0
+
     def advance(
         self, gains: np.ndarray, n_sub: int, rec: np.ndarray | None = None, rec_every: int = 1
     ) -> None:

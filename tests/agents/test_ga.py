@@ -9,7 +9,8 @@ from scipy.optimize import differential_evolution
 from agents.ga import Fitness, GAConfig, tune, tune_many
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import get_preset
+from dcmotor_env.batch import MotorBatch
+from dcmotor_env.params import PlantConfig, get_preset
 
 
 def de_reference(sc: Scenario) -> float:
@@ -79,6 +80,30 @@ def test_vectorized_results_do_not_depend_on_grouping() -> None:
     alone = [tune_many([s], [ss], config=cfg)[0] for s, ss in zip(scs, seeds, strict=True)]
     for x, y in zip(together, alone, strict=True):
         assert np.array_equal(x.gains, y.gains) and x.objective == y.objective
+
+
+@pytest.mark.parametrize("noise_rpm", [0.0, 5.0])
+def test_fitness_scores_each_point_as_its_own_simulation(noise_rpm: float) -> None:
+    # Fitness reuses its batches (and, without sensor noise, copies one reset instead of resetting): a
+    # point's objective is still the simulation of its condition, in any call and any order.
+    plant = (
+        get_preset("paper") if noise_rpm == 0.0 else PlantConfig(name="noisy", speed_noise_std_rpm=noise_rpm)
+    )
+    scs = [*Scenario.heldout(3, 8), Scenario.trial(1)]
+    amap = ActionMap()
+    fit = Fitness(scs, plant, amap, (1, 1, 1, 1), 2)
+    rng = np.random.default_rng(0)
+    for cond in ([0, 1, 2, 3], [3, 3, 0, 2], [1, 0, 3, 2]):
+        u = rng.uniform(-1, 1, (4, 3))
+        mb = MotorBatch(plant, 4, stats="objective")
+        mb.reset([scs[c] for c in cond])
+        mb.advance(amap.to_gains(u), fit.n_sub)
+        np.testing.assert_array_equal(fit.pairs(np.array(cond), u), mb.objective())
+    u = rng.uniform(-1, 1, (8, 3))
+    mb = MotorBatch(plant, 8, stats="objective")
+    mb.reset([s for s in scs for _ in range(2)])
+    mb.advance(amap.to_gains(u), fit.n_sub)
+    np.testing.assert_array_equal(fit(u), mb.objective())
 
 
 @pytest.mark.parametrize(

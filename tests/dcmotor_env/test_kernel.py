@@ -12,7 +12,7 @@ import pytest
 
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.batch import MotorBatch
-from dcmotor_env.params import PRESETS
+from dcmotor_env.params import PRESETS, PlantConfig
 
 CHILD = """
 import json, sys, numpy as np
@@ -83,6 +83,40 @@ def test_split_calls_equal_one_call() -> None:
         many.advance(np.array([[2.0, 9.0, 0.01]]), chunk)
     np.testing.assert_array_equal(one.x, many.x)
     np.testing.assert_array_equal(one.acc, many.acc)
+
+
+def test_restart_from_equals_reset() -> None:
+    # The GA restarts its conditions by copying a batch reset once (Fitness): every motor must then run
+    # bit for bit as one reset on its scenario, whatever the other motors' profile widths.
+    plant = PRESETS["paper"]
+    scs = [*Scenario.heldout(3, 5), Scenario.trial(3, seed=1), Scenario.trial(1)]
+    start = MotorBatch(plant, len(scs), stats="objective")
+    start.reset(scs)
+    rows = np.array([4, 0, 3, 3, 1, 2, 0])
+    gains = np.tile([[2.0, 9.0, 0.01], [0.5, 3.0, 0.002]], (4, 1))[: rows.size]
+    fast = MotorBatch(plant, rows.size, stats="objective")
+    fast.reset([scs[0]] * rows.size)
+    fast.advance(gains, 500)  # a used batch: nothing of its last run may leak into the restart
+    fast.restart_from(start, rows)
+    slow = MotorBatch(plant, rows.size, stats="objective")
+    slow.reset([scs[int(r)] for r in rows])
+    n_sub = max(s.n_substeps for s in scs)
+    fast.advance(gains, n_sub)
+    slow.advance(gains, n_sub)
+    np.testing.assert_array_equal(fast.x, slow.x)
+    np.testing.assert_array_equal(fast.objective(), slow.objective())
+    with pytest.raises(ValueError, match="rows"):
+        fast.restart_from(start, rows[:3])
+    with pytest.raises(ValueError, match="same plant"):
+        MotorBatch(PRESETS["realistic"], 1, stats="objective").restart_from(start, np.array([0]))
+    with pytest.raises(ValueError, match="same plant"):
+        MotorBatch(plant, 1, stats="full").restart_from(start, np.array([0]))
+    noisy = PlantConfig(name="noisy", speed_noise_std_rpm=10.0)
+    with pytest.raises(ValueError, match="noise"):
+        MotorBatch(noisy, 1, stats="objective").restart_from(MotorBatch(noisy, 1, stats="objective"), [0])
+    start.advance(gains[:5], 1)
+    with pytest.raises(ValueError, match="advanced"):
+        slow.restart_from(start, rows)
 
 
 def test_batch_contract() -> None:
