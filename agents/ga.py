@@ -177,16 +177,20 @@ class Fitness:
         self._start: MotorBatch | None = None
         self.evaluations = 0
 
-    def _run(self, cond: np.ndarray, gains: np.ndarray) -> MotorBatch:
-        """A batch with motor i on condition ``cond[i]``, run with ``gains[i]`` over the horizon."""
+    def _run(self, cond: np.ndarray, gains: np.ndarray, keep: bool) -> MotorBatch:
+        """A batch with motor i on condition ``cond[i]``, run with ``gains[i]`` over the horizon; ``keep``
+        caches it for the next call of its size (the GA's few sizes; the local search's shrinking
+        batches come in hundreds of sizes, and building a batch costs far less than running it)."""
         n = cond.size
-        if n not in self._batches:  # pygad re-evaluates only the non-elite: sizes vary
-            self._batches[n] = MotorBatch(self.plant, n, stats="objective")
-        mb = self._batches[n]
+        mb = self._batches.get(n)
+        if mb is None:
+            mb = MotorBatch(self.plant, n, stats="objective")
+            if keep:
+                self._batches[n] = mb
         if mb.noisy:  # reset keys the sensor noise by the motor index
             mb.reset([self.scenarios[int(c)] for c in cond])
         else:
-            if self._start is None:
+            if self._start is None:  # reset once: reading the scenarios costs more than a short run
                 self._start = MotorBatch(self.plant, len(self.scenarios), stats="objective")
                 self._start.reset(self.scenarios)
             mb.restart_from(self._start, cond)
@@ -208,12 +212,12 @@ class Fitness:
                 f"{u.shape[0]} solutions do not split evenly over {len(self.scenarios)} conditions"
             )
         gains = self.action_map.to_gains(u)
-        return self._score(self._run(np.repeat(np.arange(len(self.scenarios)), per), gains), gains)
+        return self._score(self._run(np.repeat(np.arange(len(self.scenarios)), per), gains, True), gains)
 
     def pairs(self, cond: np.ndarray, u: np.ndarray) -> np.ndarray:
         """Objective of point ``u[i]`` on condition ``cond[i]`` (any number of points per condition)."""
         gains = self.action_map.to_gains(np.clip(u, -1.0, 1.0))
-        return self._score(self._run(np.asarray(cond, dtype=np.int64), gains), gains)
+        return self._score(self._run(np.asarray(cond, dtype=np.int64), gains, False), gains)
 
 
 #: The paper preset's basins of eq. 21 (Kp, Ki, Kd): the 6 k-means centres, in action coordinates, of the

@@ -87,6 +87,7 @@ class MotorBatch:
         self.noisy = plant.speed_noise_std_rpm > 0.0
         self.noise_std = np.full(n, plant.speed_noise_std_rpm * RAD_S_PER_RPM)
         self.noise_key = np.zeros(n, dtype=np.uint64)
+        self._fresh = False  # every motor reset and none advanced since: a start for restart_from
 
     def _alloc_profiles(self, p: int, q: int) -> None:
         n = self.n
@@ -180,6 +181,8 @@ class MotorBatch:
             acc = np.zeros((ids.size, self.acc.shape[1], mt.NACC))
             kn.init_accumulators(acc, self.sp_v[ids], w0, self.ewm_c)
             self.acc[ids] = acc
+        # every motor at its reset state: a partial reset keeps a fresh batch fresh
+        self._fresh = self._fresh or np.unique(ids).size == self.n
 
     def restart_from(self, start: MotorBatch, rows: np.ndarray | Sequence[int]) -> None:
         """Restart every motor as a copy of motor ``rows[i]`` of ``start``, a batch of the same plant and
@@ -194,8 +197,8 @@ class MotorBatch:
             raise ValueError("start must be a batch of the same plant and stats")
         if self.noisy:
             raise ValueError("restart_from cannot keep reset's noise keys, which follow the motor index")
-        if np.any(start.ks[:, kn.K_STEP] != 0):
-            raise ValueError("start has been advanced since its reset")
+        if not start._fresh:
+            raise ValueError("start must be a batch reset on all its motors and not advanced since")
         self.x = start.x[rows]
         self.ks = start.ks[rows]
         self.coef = start.coef[rows]
@@ -205,12 +208,14 @@ class MotorBatch:
         self.acc = start.acc[rows]
         self.n_segments, self.n_substeps = start.n_segments[rows], start.n_substeps[rows]
         self.gains[:] = 0.0
+        self._fresh = True
 
     def advance(
         self, gains: np.ndarray, n_sub: int, rec: np.ndarray | None = None, rec_every: int = 1
     ) -> None:
         """Hold ``gains`` (n, 3) for ``n_sub`` substeps; optionally record into ``rec`` (3, n, R)."""
         self.gains[:] = gains
+        self._fresh = False
         p = self.plant
         kn.advance(
             self.x,

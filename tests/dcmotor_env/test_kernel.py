@@ -6,6 +6,7 @@ import json
 import os
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -85,38 +86,74 @@ def test_split_calls_equal_one_call() -> None:
     np.testing.assert_array_equal(one.acc, many.acc)
 
 
-def test_restart_from_equals_reset() -> None:
-    # The GA restarts its conditions by copying a batch reset once (Fitness): every motor must then run
-    # bit for bit as one reset on its scenario, whatever the other motors' profile widths.
-    plant = PRESETS["paper"]
+@pytest.mark.parametrize("preset", ["paper", "realistic"])
+@pytest.mark.parametrize("stats", ["objective", "full"])
+def test_restart_from_equals_reset(preset: str, stats: str) -> None:
+    # The GA restarts its conditions by copying a batch reset once (Fitness): every motor must then be,
+    # and run, bit for bit as one reset on its scenario and motor, whatever the other motors' profiles.
+    plant = PRESETS[preset]
     scs = [*Scenario.heldout(3, 5), Scenario.trial(3, seed=1), Scenario.trial(1)]
-    start = MotorBatch(plant, len(scs), stats="objective")
-    start.reset(scs)
+    mps = [
+        replace(plant.motor, ra=plant.motor.ra * (1.0 + 0.05 * k), j=plant.motor.j * (1.0 - 0.03 * k))
+        for k in range(5)
+    ]
+    start = MotorBatch(plant, len(scs), stats=stats)
+    start.reset(scs, motor_params=mps)
+    before = {k: v.copy() for k, v in vars(start).items() if isinstance(v, np.ndarray)}
     rows = np.array([4, 0, 3, 3, 1, 2, 0])
     gains = np.tile([[2.0, 9.0, 0.01], [0.5, 3.0, 0.002]], (4, 1))[: rows.size]
-    fast = MotorBatch(plant, rows.size, stats="objective")
+    fast = MotorBatch(plant, rows.size, stats=stats)
     fast.reset([scs[0]] * rows.size)
     fast.advance(gains, 500)  # a used batch: nothing of its last run may leak into the restart
     fast.restart_from(start, rows)
-    slow = MotorBatch(plant, rows.size, stats="objective")
-    slow.reset([scs[int(r)] for r in rows])
+    slow = MotorBatch(plant, rows.size, stats=stats)
+    slow.reset([scs[int(r)] for r in rows], motor_params=[mps[int(r)] for r in rows])
+    for name in ("x", "ks", "coef", "kt", "b", "ra", "ke", "n_segments", "n_substeps", "gains", "noise_key"):
+        np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    for name in ("sp_t", "sp_v", "tl_t", "tl_v", "acc"):  # slow's arrays may be narrower (its own widest)
+        w = getattr(slow, name).shape[1]
+        np.testing.assert_array_equal(getattr(fast, name)[:, :w], getattr(slow, name), err_msg=name)
     n_sub = max(s.n_substeps for s in scs)
     fast.advance(gains, n_sub)
     slow.advance(gains, n_sub)
     np.testing.assert_array_equal(fast.x, slow.x)
+    np.testing.assert_array_equal(fast.ks, slow.ks)
     np.testing.assert_array_equal(fast.objective(), slow.objective())
+    if stats == "full":
+        for m in range(rows.size):
+            assert fast.segment_metrics(m) == slow.segment_metrics(m)
+    for k, v in before.items():  # the copies never write into start
+        np.testing.assert_array_equal(getattr(start, k), v, err_msg=k)
+
+
+def test_restart_from_refusals() -> None:
+    plant = PRESETS["paper"]
+    scs = Scenario.heldout(3, 5)
+    start = MotorBatch(plant, 3, stats="objective")
+    with pytest.raises(ValueError, match="not advanced"):  # built, never reset
+        MotorBatch(plant, 2, stats="objective").restart_from(start, [0, 1])
+    start.reset(scs)
+    mb = MotorBatch(plant, 2, stats="objective")
+    mb.restart_from(start, [2, 0])
     with pytest.raises(ValueError, match="rows"):
-        fast.restart_from(start, rows[:3])
+        mb.restart_from(start, [0, 1, 2])
     with pytest.raises(ValueError, match="same plant"):
-        MotorBatch(PRESETS["realistic"], 1, stats="objective").restart_from(start, np.array([0]))
+        MotorBatch(PRESETS["realistic"], 1, stats="objective").restart_from(start, [0])
     with pytest.raises(ValueError, match="same plant"):
-        MotorBatch(plant, 1, stats="full").restart_from(start, np.array([0]))
+        MotorBatch(plant, 1, stats="full").restart_from(start, [0])
     noisy = PlantConfig(name="noisy", speed_noise_std_rpm=10.0)
     with pytest.raises(ValueError, match="noise"):
         MotorBatch(noisy, 1, stats="objective").restart_from(MotorBatch(noisy, 1, stats="objective"), [0])
-    start.advance(gains[:5], 1)
-    with pytest.raises(ValueError, match="advanced"):
-        slow.restart_from(start, rows)
+    start.reset(scs[:1], idx=[1])  # a partial reset of a fresh batch leaves it fresh
+    mb.restart_from(start, [1, 1])
+    start.advance(np.zeros((3, 3)), 1)
+    with pytest.raises(ValueError, match="not advanced"):
+        mb.restart_from(start, [0, 1])
+    start.reset(scs[:1], idx=[0])  # a partial reset does not undo the others' run
+    with pytest.raises(ValueError, match="not advanced"):
+        mb.restart_from(start, [0, 1])
+    start.reset(scs)
+    mb.restart_from(start, [0, 1])
 
 
 def test_batch_contract() -> None:
