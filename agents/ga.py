@@ -625,17 +625,30 @@ def _search(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequen
 def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequence]) -> list[GAResult]:
     """``cfg.restarts`` independent runs per condition (restart r seeded by the condition's seed, or its
     r-th spawn when restarting); the best result of each condition (ties: the earlier run)."""
+    runs = [
+        seeds
+        if cfg.restarts == 1
+        else [np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, r)) for s in seeds]
+        for r in range(cfg.restarts)
+    ]
+    if cfg.engine == "pygad":
+        per_run = [[_tune_pygad(f, cfg, x) for f, x in zip(fits, ss, strict=True)] for ss in runs]
+    else:
+        # all restarts in one search over the conditions repeated: a condition's result does not depend
+        # on the company, and twice the motors per kernel call run faster per motor
+        f0, c = fits[0], len(seeds)
+        together = f0
+        if cfg.restarts > 1:
+            scs = f0.scenarios * cfg.restarts
+            together = Fitness(
+                scs, f0.plant, f0.action_map, f0.weights.tolist(), cfg.population, f0.stable_only
+            )
+        flat = _tune_vectorized(together, cfg, [x for ss in runs for x in ss])
+        per_run = [flat[r * c : (r + 1) * c] for r in range(cfg.restarts)]
+        if together is not f0:
+            f0.evaluations += together.evaluations
     best: list[GAResult] = []
-    for r in range(cfg.restarts):
-        ss = (
-            seeds
-            if cfg.restarts == 1
-            else [np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, r)) for s in seeds]
-        )
-        if cfg.engine == "pygad":
-            res = [_tune_pygad(f, cfg, x) for f, x in zip(fits, ss, strict=True)]
-        else:
-            res = _tune_vectorized(fits[0], cfg, ss)
+    for res in per_run:
         if not best:
             best = res
             continue

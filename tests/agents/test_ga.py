@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import random
 
 import numpy as np
@@ -80,6 +81,28 @@ def test_vectorized_results_do_not_depend_on_grouping() -> None:
     alone = [tune_many([s], [ss], config=cfg)[0] for s, ss in zip(scs, seeds, strict=True)]
     for x, y in zip(together, alone, strict=True):
         assert np.array_equal(x.gains, y.gains) and x.objective == y.objective
+
+
+@pytest.mark.parametrize("engine", ["vectorized", "pygad"])
+def test_restarts_are_the_best_of_independent_runs(engine: str) -> None:
+    # The vectorized engine runs all restarts in one search over the conditions repeated; the result
+    # must still be, per condition, the better of the runs from the r-th spawned seeds (ties: the first).
+    scs = Scenario.heldout(3, 4)
+    seeds = [np.random.SeedSequence(11, spawn_key=(i,)) for i in range(3)]
+    two = GAConfig(population=8, generations=2, engine=engine, polish=2, polish_iterations=5, restarts=2)
+    one = dataclasses.replace(two, restarts=1)
+    got = tune_many(scs, seeds, config=two)
+    runs = [
+        tune_many(
+            scs, [np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, r)) for s in seeds], config=one
+        )
+        for r in range(2)
+    ]
+    for i, g in enumerate(got):
+        want = runs[1][i] if runs[1][i].objective < runs[0][i].objective else runs[0][i]
+        assert np.array_equal(g.gains, want.gains) and g.objective == want.objective
+        # evaluations are a per-condition mean, rounded down in each call
+        assert 0 <= g.evaluations - (runs[0][i].evaluations + runs[1][i].evaluations) <= 1
 
 
 @pytest.mark.parametrize("noise_rpm", [0.0, 5.0])
