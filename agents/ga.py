@@ -190,7 +190,7 @@ class Fitness:
         if mb.noisy:  # reset keys the sensor noise by the motor index
             mb.reset([self.scenarios[int(c)] for c in cond])
         else:
-            if self._start is None:  # reset once: reading the scenarios costs more than a short run
+            if self._start is None:  # reset once: reading the scenarios was a third of the labeller's time
                 self._start = MotorBatch(self.plant, len(self.scenarios), stats="objective")
                 self._start.reset(self.scenarios)
             mb.restart_from(self._start, cond)

@@ -187,9 +187,9 @@ class MotorBatch:
     def restart_from(self, start: MotorBatch, rows: np.ndarray | Sequence[int]) -> None:
         """Restart every motor as a copy of motor ``rows[i]`` of ``start``, a batch of the same plant and
         ``stats`` that was reset and not advanced since: what ``reset`` on those motors' scenarios gives,
-        without reading the scenarios again (the GA restarts the same conditions thousands of times, and
-        reading a scenario costs more than simulating a motor's short run). Not for a plant with sensor
-        noise, whose default noise keys depend on the motor's index (``reset``)."""
+        without reading the scenarios again (the GA restarts the same conditions thousands of times;
+        reading them was about a third of the labeller's time). Not for a plant with sensor noise, whose
+        default noise keys depend on the motor's index (``reset``)."""
         rows = np.asarray(rows, dtype=np.int64)
         if rows.shape != (self.n,):
             raise ValueError(f"got {rows.shape} rows for a batch of {self.n} motors")
