@@ -279,12 +279,10 @@ def head_objectives(
 ) -> list[np.ndarray]:
     """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call: the heads share
     its vector envs, each still in blocks of the harness's size, so a head's objectives do not depend
-    on the company); with ``horizon_s`` > 0, :func:`training_objectives` where ``shape[k]``."""
+    on the company): :func:`training_objectives`, plain eq. 21 unless ``horizon_s`` > 0."""
     entries = [(f"candidate-{i}", make_controller(with_head(weights, t))) for i, t in enumerate(thetas)]
     runs = evaluate(entries, scs, preset)
     n = len(scs)
-    if horizon_s <= 0:
-        return [np.array([r.objective for r in runs[i * n : (i + 1) * n]]) for i in range(len(thetas))]
     return [
         training_objectives(c, runs[i * n : (i + 1) * n], shape, horizon_s, preset)
         for i, (_, c) in enumerate(entries)
