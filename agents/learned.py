@@ -17,6 +17,7 @@ import numpy as np
 
 from agents import checkpoint as ck
 from agents.base import Task
+from agents.guard import GuardState, IntegralGuard
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, StackedNets, numpy_model
 from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
@@ -146,6 +147,13 @@ class LearnedGainController:
             raise ck.CheckpointError(
                 f"{path}: field target_space.action_map = {am!r}: must hold low, high, kind, decades ({e})"
             ) from None
+        try:
+            self.guard = (
+                IntegralGuard.from_dict(ts["guard"]) if isinstance(ts, dict) and "guard" in ts else None
+            )
+        except (TypeError, ValueError) as e:
+            raise ck.CheckpointError(f"{path}: field target_space.guard = {ts['guard']!r}: {e}") from None
+        self._guard = GuardState(self.guard) if self.guard else None
         self.action_map = ActionMap()
         self._batch = 0
 
@@ -176,6 +184,8 @@ class LearnedGainController:
         if task is not None:
             self.action_map = task.action_map
         self._batch = 0
+        if self._guard:
+            self._guard.reset()
 
     def gains(self, features: np.ndarray) -> np.ndarray:
         """(B, n_features) raw inputs -> (B, 3) gains, advancing the state."""
@@ -192,7 +202,8 @@ class LearnedGainController:
         return out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        a = self.action_map.to_action(self.gains(feature_rows(info, self.spec)))
+        g = self.gains(feature_rows(info, self.spec))
+        a = self.action_map.to_action(self._guard.apply(g, info) if self._guard else g)
         return a if np.asarray(info["features"]).ndim == 2 else a[0]
 
     @classmethod
@@ -203,8 +214,8 @@ class LearnedGainController:
         c0 = ctrls[0]
         same = all(
             type(c) is type(c0)
-            and (c.model_config, c.spec, c.target_map, c.action_map)
-            == (c0.model_config, c0.spec, c0.target_map, c0.action_map)
+            and (c.model_config, c.spec, c.target_map, c.action_map, c.guard)
+            == (c0.model_config, c0.spec, c0.target_map, c0.action_map, c0.guard)
             for c in ctrls
         )
         # a subclass that changes how a decision is made is not what the stack computes
@@ -230,9 +241,12 @@ class StackedGainControllers:
         self.mean = np.stack([c.mean for c in ctrls])[:, None, :]
         self.std = np.stack([c.std for c in ctrls])[:, None, :]
         self._batch = 0
+        self._guard = GuardState(c0.guard) if c0.guard else None
 
     def reset(self, seed: int | None = None) -> None:
         self._batch = 0
+        if self._guard:
+            self._guard.reset()
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         n = self.model_config.n_features
@@ -243,4 +257,5 @@ class StackedGainControllers:
             self._batch = b
         # as LearnedGainController.gains and act, per share
         out = self.net.step((f.reshape(self.k, b, n) - self.mean) / self.std).reshape(self.k * b, -1)
-        return self.c0.action_map.to_action(self.c0._head_gains(out))
+        g = self.c0._head_gains(out)
+        return self.c0.action_map.to_action(self._guard.apply(g, info) if self._guard else g)

@@ -245,6 +245,16 @@ def cmd_gain_table(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_guard(a: argparse.Namespace) -> int:
+    from agents.guard import IntegralGuard, attach
+
+    g = IntegralGuard(
+        ki=a.ki, kp=a.kp, ki_off=a.ki_off, width=a.width, horizon_s=a.horizon, persist=a.persist
+    )
+    print(f"wrote {attach(a.checkpoint, a.out, None if a.remove else g)}")
+    return 0
+
+
 def cmd_perf(a: argparse.Namespace) -> int:
     from experiments.perf import main as perf_main
 
@@ -534,6 +544,24 @@ def parser() -> argparse.ArgumentParser:
         "--no-library", action="store_true", help="the labeller without its library of eq. 21's basins"
     )
     _allow_unstable(gt)
+
+    gd = add(
+        "guard",
+        "add integral recovery (agents/guard.py) to a learned checkpoint: the same weights, a new folder",
+        cmd_guard,
+    )
+    gd.add_argument("--checkpoint", required=True, help="an LSTM or ANN checkpoint folder")
+    gd.add_argument("--out", required=True, help="folder for the guarded checkpoint (may be --checkpoint)")
+    from agents.guard import IntegralGuard
+
+    gdef = IntegralGuard()
+    gd.add_argument("--ki", type=float, default=gdef.ki, help="Ki while recovering")
+    gd.add_argument("--kp", type=float, default=gdef.kp, help="the largest Kp while recovering")
+    gd.add_argument("--ki-off", type=float, default=gdef.ki_off, help="the network's Ki that counts as off")
+    gd.add_argument("--width", type=float, default=gdef.width, help="fires within this many 2 %% bands")
+    gd.add_argument("--horizon", type=float, default=gdef.horizon_s, help="not reaching the band within [s]")
+    gd.add_argument("--persist", type=int, default=gdef.persist, help="decisions in a row that look stuck")
+    gd.add_argument("--remove", action="store_true", help="write the checkpoint without a guard instead")
 
     pf = add("perf", "simulator speed and memory benchmark", cmd_perf)
     pf.add_argument("--quick", action="store_true", help="fewer repetitions")

@@ -94,6 +94,8 @@ SHIPPED_LABEL_LIBRARY: dict[str, bool] = {"paper": False, "realistic": False}
 #: whether they were made by the labeller that refuses unstable closed loops (``--allow-unstable`` when
 #: not): all of them predate it
 SHIPPED_LABEL_STABLE: dict[str, bool] = {"paper": False, "realistic": False}
+#: the shipped learned models that carry integral recovery (``dcmotor guard``, agents/guard.py, defaults)
+SHIPPED_GUARD: dict[str, tuple[str, ...]] = {"paper": ("lstm",), "realistic": ()}
 #: environment steps of the shipped RL models per preset (None: the hyperparameter file's n_timesteps)
 SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
     "paper": {"ppo": None, "sac": None},
@@ -260,7 +262,9 @@ def full(
 
     output_folder(work, "--work")  # named as its flag, not as the --out of the labelling it starts with
 
+    from agents import checkpoint as ck
     from agents.ga import LABELLER
+    from agents.guard import IntegralGuard, attach
     from dcmotor_env.params import GainBounds
     from experiments import label
     from experiments.closed_loop import ClosedLoopConfig
@@ -322,6 +326,9 @@ def full(
                 gain_bounds=GainBounds(*box) if box else GainBounds(),
             )
             train(data, work / kind, cfg)
+        # also after a run stopped between training and this
+        if kind in SHIPPED_GUARD[preset] and ck.load(work / kind)[1]["target_space"].get("guard") is None:
+            attach(work / kind, work / kind, IntegralGuard())
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
     for algo in ("ppo", "sac"):
         if not (work / algo / "model.json").exists():

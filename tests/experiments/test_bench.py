@@ -101,7 +101,13 @@ def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone
     rng = np.random.default_rng(3)
     heads = [th, th + 0.05 * rng.standard_normal(th.size), th + 3.0 * rng.standard_normal(th.size)]
     entries = [(f"h{i}", LSTMController(with_head(w, t), meta)) for i, t in enumerate(heads)]
-    scs = [Scenario.trial(3), *Scenario.heldout(6, 5), Scenario(2000, 2000, 0.0)]  # lengths differ
+    # lengths differ; the last makes the shipped LSTM's integral recovery fire (tests/agents/test_guard.py)
+    scs = [
+        Scenario.trial(3),
+        *Scenario.heldout(6, 5),
+        Scenario(2000, 2000, 0.0),
+        Scenario(708.25, 17.17, 0.4437),
+    ]
     wa, meta_a = ck.load("agents/checkpoints/ann")
     ta = head_vector(wa)
     ann = [ANNController(with_head(wa, ta + s * rng.standard_normal(ta.size)), meta_a) for s in (0.0, 0.3)]
@@ -421,6 +427,13 @@ def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
     names = {r["controller"] for r in recs}
     assert names == {"fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac"} and len(recs) == 21
     assert (tmp_path / "results" / "report.md").exists() and (tmp_path / "data" / "labels.csv").exists()
+    from agents.guard import IntegralGuard
+    from agents.lstm import LSTMController
+    from agents.mlp import ANNController
+
+    # as shipped (SHIPPED_GUARD): the LSTM with integral recovery, the ANN without
+    assert LSTMController.load(tmp_path / "lstm").guard == IntegralGuard()
+    assert ANNController.load(tmp_path / "ann").guard is None
     before = (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns
     full(tmp_path, scale=scale)  # every step's output exists: nothing is retrained
     assert (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns == before
@@ -430,7 +443,8 @@ def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
     """`reproduce --full` must remake what is shipped: its closed-loop settings are those recorded in the
     shipped LSTM's and ANN's checkpoints (it once used 800 generations, then 1,200 for a 1,800 LSTM)."""
     from agents import checkpoint as ck
-    from experiments.reproduce import SHIPPED_CLOSED_LOOP
+    from agents.guard import IntegralGuard
+    from experiments.reproduce import SHIPPED_CLOSED_LOOP, SHIPPED_GUARD
 
     root = Path(__file__).resolve().parents[2] / "agents" / "checkpoints"
     for preset, kinds in SHIPPED_CLOSED_LOOP.items():
@@ -443,6 +457,12 @@ def test_reproduce_full_trains_with_the_shipped_closed_loop_settings() -> None:
             box = meta["train_config"].get("gain_bounds", {"low": [0.0] * 3, "high": [10.0] * 3})
             low, high = want.get("gain_bounds", ((0.0,) * 3, (10.0,) * 3))
             assert (list(box["low"]), list(box["high"])) == (list(low), list(high)), (preset, kind)
+            # integral recovery where it is shipped, with the defaults `reproduce --full` attaches
+            guard = meta["target_space"].get("guard")
+            assert guard == (IntegralGuard().to_dict() if kind in SHIPPED_GUARD[preset] else None), (
+                preset,
+                kind,
+            )
 
 
 def test_reproduce_full_trains_the_rl_models_with_their_shipped_recipes() -> None:
