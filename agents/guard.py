@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._validate import finite, non_negative, positive, reject_unknown
+from dcmotor_env._validate import finite, positive, reject_unknown
 from dcmotor_env.metrics import SETTLE_BAND
 from dcmotor_env.params import RAD_S_PER_RPM
 
@@ -57,7 +57,6 @@ class IntegralGuard:
         if isinstance(p, bool) or not isinstance(p, (int, np.integer)) or p < 1:
             raise ValueError(f"{own}.persist = {p!r}: must be an int >= 1 (decisions)")
         object.__setattr__(self, "persist", int(p))
-        non_negative(own, "ki_off", self.ki_off)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -114,12 +113,17 @@ class GuardState:
 def attach(source: str | os.PathLike[str], out: str | os.PathLike[str], guard: IntegralGuard | None) -> Path:
     """Write to ``out`` the learned checkpoint ``source`` with ``guard`` in its ``target_space.guard``
     (None: without one, the network alone): the same weights, re-saved so that the field is hashed as
-    the rest. ``out`` may be ``source`` itself."""
+    the rest. ``out`` must be ``source`` itself or a folder without a checkpoint."""
     from agents import checkpoint as ck
+    from experiments.procs import output_folder
 
     weights, meta = ck.load(source)
     if meta["model_kind"] not in ("lstm", "ann"):
         raise ck.CheckpointError(f"{source}: holds a {meta['model_kind']!r} model, not a learned scheduler")
+    dst = output_folder(out)
+    if (dst / ck.META).exists() and dst.resolve() != Path(source).resolve():
+        # its results.json and closed_loop.json would stay beside weights they do not describe
+        raise ValueError(f"--out {dst}: holds another checkpoint; use an empty folder or --checkpoint itself")
     ts = {k: v for k, v in meta["target_space"].items() if k != "guard"}
     if guard is not None:
         ts["guard"] = guard.to_dict()

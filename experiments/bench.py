@@ -140,6 +140,8 @@ def artifact(ctrl: Any) -> dict[str, Any]:
         out["gains"] = [float(g) for g in ctrl.gains]
     if hasattr(ctrl, "config") and hasattr(ctrl.config, "to_dict"):
         out["config"] = ctrl.config.to_dict()
+    if getattr(ctrl, "guard", None) is not None:  # the same weights decide otherwise with it
+        out["guard"] = ctrl.guard.to_dict()
     return out
 
 

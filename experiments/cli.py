@@ -246,12 +246,18 @@ def cmd_gain_table(a: argparse.Namespace) -> int:
 
 
 def cmd_guard(a: argparse.Namespace) -> int:
+    from agents import checkpoint as ck
     from agents.guard import IntegralGuard, attach
+    from experiments.procs import folder_lock
 
-    g = IntegralGuard(
-        ki=a.ki, kp=a.kp, ki_off=a.ki_off, width=a.width, horizon_s=a.horizon, persist=a.persist
-    )
-    print(f"wrote {attach(a.checkpoint, a.out, None if a.remove else g)}")
+    g = None
+    if not a.remove:
+        g = IntegralGuard(
+            ki=a.ki, kp=a.kp, ki_off=a.ki_off, width=a.width, horizon_s=a.horizon, persist=a.persist
+        )
+    ck.load(a.checkpoint)  # a bad --checkpoint creates no --out folder
+    with folder_lock(a.out):
+        print(f"wrote {attach(a.checkpoint, a.out, g)}")
     return 0
 
 

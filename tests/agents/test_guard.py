@@ -125,6 +125,11 @@ def test_the_shipped_lstm_settles_the_fragile_step_only_with_its_guard() -> None
     # the harness stacks learned controllers only when they decide alike: the guard is part of that
     assert LSTMController.stacked([shipped, LSTMController(w, meta)]) is not None
     assert LSTMController.stacked([shipped, LSTMController(w, bare)]) is None
+    # and the report's provenance tells them apart (their weights' sha256 is the same)
+    from experiments.bench import artifact
+
+    assert artifact(shipped)["guard"] == IntegralGuard().to_dict()
+    assert "guard" not in artifact(LSTMController(w, bare))
 
 
 def test_attach_writes_a_hashed_field_and_refuses_edits(tmp_path: Path) -> None:
@@ -139,7 +144,11 @@ def test_attach_writes_a_hashed_field_and_refuses_edits(tmp_path: Path) -> None:
     with pytest.raises(ck.CheckpointError, match=r"target_space\.guard\.kp = 9\.0 was edited"):
         LSTMController.load(out)
     assert LSTMController.load(attach(src, tmp_path / "bare", None)).guard is None
-    assert cli(["guard", "--checkpoint", str(src), "--out", str(tmp_path / "b2"), "--remove"]) == 0
+    # --remove ignores the rule's settings
+    assert (
+        cli(["guard", "--checkpoint", str(src), "--out", str(tmp_path / "b2"), "--remove", "--persist", "0"])
+        == 0
+    )
     assert LSTMController.load(tmp_path / "b2").guard is None
 
 
@@ -152,3 +161,16 @@ def test_guard_cli_bad_input_is_one_line_and_exit_2(
     assert cli(["guard", "--checkpoint", "agents/checkpoints/gain-table", "--out", str(tmp_path / "y")]) == 2
     assert "checkpoint.json: missing" in capsys.readouterr().err
     assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+    (tmp_path / "file").write_text("")
+    other = tmp_path / "other"
+    shutil.copytree("agents/checkpoints/ann", other)
+    before = (other / "checkpoint.json").read_bytes()
+    for out, says in (
+        ("", "must name a folder"),
+        (tmp_path / "file", "a file is in the way"),
+        (other, "holds another checkpoint"),
+    ):
+        assert cli(["guard", "--checkpoint", str(SHIPPED), "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and says in err, err
+    assert (other / "checkpoint.json").read_bytes() == before
