@@ -122,6 +122,12 @@ def test_the_shipped_lstm_settles_the_fragile_step_only_with_its_guard() -> None
     assert j["guarded"] < 4 * 5.13
     g = runs[0].gains
     assert g[0, 1] < 1.0 and np.all(g[-50:, 1] == 10.0) and np.all(g[-50:, 0] <= 3.0)
+    # the single env (info entries as scalars and 1-D features) gives the vector env's run, twice
+    from tests.agents.test_controllers import run_episode
+
+    options = {k: v for k, v in FRAGILE.to_dict().items() if v is not None}
+    for _ in range(2):
+        assert run_episode(shipped, options)["objective"] == pytest.approx(j["guarded"], rel=1e-4)
     # the harness stacks learned controllers only when they decide alike: the guard is part of that
     assert LSTMController.stacked([shipped, LSTMController(w, meta)]) is not None
     assert LSTMController.stacked([shipped, LSTMController(w, bare)]) is None
