@@ -1,17 +1,21 @@
-# The two set-up commands of the README are `make reproduce` (main job) and `make test` (tests).
-# Both build .venv at the repo root when it is absent; every pip call passes constraints.txt.
+# The two set-up commands of the README are `make reproduce` (main job) and `make test` (tests);
+# `make install` only builds the environment. Each builds .venv at the repo root when it is absent;
+# every pip call passes constraints.txt (it pins the CPU build of torch).
 PYTHON ?= python3.11
 VENV := .venv
 BIN := $(VENV)/bin
 PIP := $(BIN)/python -m pip
+SRC := dcmotor_env agents experiments benchmarks studies tests
 
-.PHONY: reproduce test lint type bench format clean
+.PHONY: install reproduce test lint type bench format clean
 
 $(BIN)/dcmotor: pyproject.toml constraints.txt
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip -c constraints.txt
-	$(PIP) install --quiet -c constraints.txt -e '.[dev]'
+	$(PIP) install --quiet -c constraints.txt -e '.[all,dev]'
 	touch $(BIN)/dcmotor
+
+install: $(BIN)/dcmotor
 
 reproduce: $(BIN)/dcmotor
 	$(BIN)/dcmotor reproduce --out results
@@ -21,22 +25,23 @@ test: $(BIN)/dcmotor
 	$(BIN)/python -m pytest -n 2 -q
 
 lint: $(BIN)/dcmotor
-	$(BIN)/ruff check dcmotor_env agents experiments tests
-	$(BIN)/ruff format --check dcmotor_env agents experiments tests
+	$(BIN)/ruff check $(SRC)
+	$(BIN)/ruff format --check $(SRC)
 
 format: $(BIN)/dcmotor
-	$(BIN)/ruff format dcmotor_env agents experiments tests
-	$(BIN)/ruff check --fix dcmotor_env agents experiments tests
+	$(BIN)/ruff format $(SRC)
+	$(BIN)/ruff check --fix $(SRC)
 
 type: $(BIN)/dcmotor
-	$(BIN)/mypy dcmotor_env agents experiments
+	$(BIN)/mypy dcmotor_env agents experiments benchmarks studies
 
+# benchmarks and studies are not installed: they run from the repo root
 bench: $(BIN)/dcmotor
-	$(BIN)/python -m experiments.perf
-	$(BIN)/python -m experiments.perf_ga
-	$(BIN)/python -m experiments.perf_lstm
-	$(BIN)/python -m experiments.perf_sb3
-	$(BIN)/python -m experiments.accuracy
+	$(BIN)/python -m benchmarks.perf
+	$(BIN)/python -m benchmarks.perf_ga
+	$(BIN)/python -m benchmarks.perf_lstm
+	$(BIN)/python -m benchmarks.perf_sb3
+	$(BIN)/python -m benchmarks.accuracy
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

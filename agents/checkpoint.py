@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_bytes, loads_strict
+from dcmotor_env.files import atomic_write_bytes, loads_strict
 
 FORMAT = "dcmotor-pid-checkpoint/2"
 #: the format before the per-field hashes; ``upgrade`` re-saves it

@@ -6,8 +6,8 @@ from typing import Any
 
 import numpy as np
 
-from agents.base import Task
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.controller import Task
 from dcmotor_env.params import NOMINAL_GAINS, GainBounds
 
 __all__ = ["NOMINAL_GAINS", "FixedController"]

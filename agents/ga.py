@@ -224,7 +224,7 @@ class Fitness:
 #: optima differential evolution found on 100 conditions of a ``--seed 780`` dataset, a calibration set no
 #: benchmark or dataset of the repo uses, over any gains of the box (the last one is just past the stability
 #: edge; ``stable_only`` searches drop it). Made by
-#: ``python -m experiments.label_quality --n 100 --seed 780 --library 6 --reference any``.
+#: ``python -m benchmarks.label_quality --n 100 --seed 780 --library 6 --reference any``.
 LABELLER_LIBRARY: tuple[tuple[float, float, float], ...] = (
     (4.206, 10.0, 0.00578),
     (1.598, 10.0, 0.003068),
@@ -237,7 +237,7 @@ LABELLER_LIBRARY: tuple[tuple[float, float, float], ...] = (
 #: The labeller (``dcmotor label``, ``ga-oracle``, ``gain-table``): a short vectorised GA from a Sobol start
 #: that includes the library, Nelder-Mead from its 6 best distinct points, a compass search with bound
 #: moves, twice from independent seeds; only gains with a stable closed loop (``stable_only``).
-#: ``python -m experiments.label_quality`` measures it against differential evolution.
+#: ``python -m benchmarks.label_quality`` measures it against differential evolution.
 LABELLER = GAConfig(
     population=32,
     generations=3,
@@ -405,7 +405,7 @@ def _seed_sequence(seed: int | np.random.SeedSequence | None) -> np.random.SeedS
 
 
 @contextmanager
-def _global_rng_untouched() -> Iterator[None]:
+def global_rng_untouched() -> Iterator[None]:
     np_state = np.random.get_state()  # noqa: NPY002 (saved to prove nothing touched it)
     py_state = random.getstate()
     try:
@@ -460,7 +460,7 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
         step = cfg.step_at(len(history))  # the step the next generation's mutation uses
         ga.random_mutation_min_val, ga.random_mutation_max_val = -step, step
 
-    with _PYGAD_LOCK, _global_rng_untouched():
+    with _PYGAD_LOCK, global_rng_untouched():
         ga = pygad.GA(
             **pygad_settings(cfg),
             fitness_func=fitness,
@@ -672,7 +672,7 @@ class GAOracleController:
         self._action = np.zeros(3, dtype=np.float64)
 
     def seed_sequence(self, seed: int | None = None) -> np.random.SeedSequence:
-        """The GA's seed for an episode reset with ``seed`` (``experiments.fragility`` tunes with it too)."""
+        """The GA's seed for an episode reset with ``seed`` (``studies.fragility`` tunes with it too)."""
         return np.random.SeedSequence([self.seed] if seed is None else [self.seed, seed])
 
     def reset(self, seed: int | None = None, task: Any = None) -> None:

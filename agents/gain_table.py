@@ -26,13 +26,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from agents.base import Task
+from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from agents.fixed import check_in_bounds
 from agents.learned import measured_speed_rpm
-from agents.registry import SHIPPED_ROOT, shipped_artifact
-from agents.sb3 import sha256_file
-from dcmotor_env._io import loads_strict
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.controller import Task
+from dcmotor_env.files import loads_strict, sha256_file
 from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
 
 SHIPPED = SHIPPED_ROOT / "gain-table"

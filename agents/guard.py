@@ -25,9 +25,9 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._validate import finite, positive, reject_unknown
 from dcmotor_env.metrics import SETTLE_BAND
 from dcmotor_env.params import RAD_S_PER_RPM
+from dcmotor_env.validate import finite, positive, reject_unknown
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,7 @@ def attach(source: str | os.PathLike[str], out: str | os.PathLike[str], guard: I
     (None: without one, the network alone): the same weights, re-saved so that the field is hashed as
     the rest. ``out`` must be ``source`` itself or a folder without a checkpoint."""
     from agents import checkpoint as ck
-    from experiments.procs import output_folder
+    from dcmotor_env.files import output_folder
 
     weights, meta = ck.load(source)
     if meta["model_kind"] not in ("lstm", "ann"):

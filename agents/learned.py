@@ -16,11 +16,11 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents import checkpoint as ck
-from agents.base import Task
+from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from agents.guard import GuardState, IntegralGuard
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, StackedNets, numpy_model
-from agents.registry import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.controller import Task
 from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
 
 #: Inputs a checkpoint may be trained on. "paper": the paper's three PID features. "extended": those plus

@@ -23,11 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from agents.artifacts import base_preset
+
 NAMES = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac", "td3", "a2c", "recurrentppo")
 SB3_NAMES = ("ppo", "sac", "td3", "a2c", "recurrentppo")
-#: controllers an SB3 policy can learn a residual around (``train-sb3 --residual-base``): the action 0 is
-#: their gains, and each action coordinate moves its gain by the env's ``action_decades`` either way
-RESIDUAL_BASES = ("gain-table",)
 _LABEL = re.compile(r"^[^\s=|`]+$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
 
@@ -38,7 +37,8 @@ def _is_name(field: str) -> bool:
 
 @dataclass(frozen=True)
 class ControllerSpec:
-    """One controller of a run: its label (unique in the run), registry name and optional argument."""
+    """One controller of a run: its label (unique in the run), registry name and optional argument; built in
+    the worker that runs it (``dcmotor_env.controller.ControllerFactory``)."""
 
     label: str
     name: str
@@ -71,8 +71,20 @@ class ControllerSpec:
         """``NAME[=ARG]`` (without the label), as ``make_controller`` takes it."""
         return self.name if self.arg is None else f"{self.name}={self.arg}"
 
+    @property
+    def user(self) -> bool:
+        """A user's own ``module:Class``: its errors are reported as the user's, with its label."""
+        return ":" in self.name
+
     def build(self, preset: Any = "paper") -> Any:
         return make_controller(self.spec, preset)
+
+    def batched(self) -> bool:
+        """Whether it acts on a vector env's batch: the registry's controllers other than the GA oracle;
+        a user's class says so itself (``batched = True``)."""
+        if self.name in NAMES:
+            return self.name != "ga-oracle"
+        return bool(getattr(user_class(self.name), "batched", False))
 
     @classmethod
     def parse(cls, text: str) -> ControllerSpec:
@@ -181,7 +193,7 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
     if name == "gain-table":
         from agents.gain_table import GainTableController
 
-        return GainTableController.load(arg, preset=_base_preset(preset_name))
+        return GainTableController.load(arg, preset=base_preset(preset_name))
     if name == "ga-oracle":
         from agents.ga import GAOracleController
 
@@ -191,15 +203,15 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
     if name == "lstm":
         from agents.lstm import LSTMController
 
-        return LSTMController.load(arg, preset=_base_preset(preset_name))
+        return LSTMController.load(arg, preset=base_preset(preset_name))
     if name == "ann":
         from agents.mlp import ANNController
 
-        return ANNController.load(arg, preset=_base_preset(preset_name))
+        return ANNController.load(arg, preset=base_preset(preset_name))
     if name in SB3_NAMES:
         from agents.sb3 import SB3Controller
 
-        return SB3Controller.load(arg, algo=name, preset=_base_preset(preset_name))
+        return SB3Controller.load(arg, algo=name, preset=base_preset(preset_name))
     if ":" in name:
         cls = name.partition(":")[2]
         obj = user_class(name)
@@ -229,21 +241,3 @@ def user_class(name: str) -> type:
     if not isinstance(obj, type):
         raise ValueError(f"controller {name!r}: {cls} is not a class")
     return obj
-
-
-#: where the shipped artifacts live (agents/checkpoints/README.md)
-SHIPPED_ROOT = Path(__file__).resolve().parent / "checkpoints"
-
-
-def shipped_artifact(name: str, preset: str | None) -> str | None:
-    """Where the shipped artifact of ``name`` for ``preset`` lives: ``agents/checkpoints/NAME`` for the
-    paper preset (None: the loader's default), ``agents/checkpoints/PRESET/NAME`` for another. The
-    loaders call it when given no path, so ``load(preset=...)`` picks the preset's own artifact."""
-    if preset in (None, "paper"):
-        return None
-    return str(SHIPPED_ROOT / str(preset) / name)
-
-
-def _base_preset(name: str | None) -> str | None:
-    """Variants of a preset made by the robustness suite (``paper:J +20%``) use its artifacts."""
-    return None if name is None else name.split(":", 1)[0]

@@ -12,7 +12,6 @@ the policy from trusted parts only: the algorithm's policy class (``MlpPolicy``;
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -24,14 +23,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from agents.registry import RESIDUAL_BASES, SHIPPED_ROOT, shipped_artifact
-from dcmotor_env._io import loads_strict
+from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.files import loads_strict, sha256_file
 from dcmotor_env.params import PRESETS, plant_mismatch
 
 if TYPE_CHECKING:
-    from agents.base import Task
     from agents.gain_table import GainTableController
+    from dcmotor_env.controller import Task
 
 ALGOS = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 #: the policy each algorithm trains here (RecurrentPPO: an LSTM policy, from sb3-contrib)
@@ -43,6 +42,9 @@ POLICY = {
     "recurrentppo": "MlpLstmPolicy",
 }
 SHIPPED = SHIPPED_ROOT
+#: controllers an SB3 policy can learn a residual around (``train-sb3 --residual-base``): the action 0 is
+#: their gains, and each action coordinate moves its gain by the env's ``action_decades`` either way
+RESIDUAL_BASES = ("gain-table",)
 
 
 class SB3LoadError(RuntimeError):
@@ -144,14 +146,6 @@ def residual_gains(
     ``base_task``). The one definition, used while training (``agents.sb3_vec``) and while acting
     (``SB3Controller``)."""
     return own_map.to_gains(action, center=base.action_map.to_gains(base.act(obs, info)))
-
-
-def sha256_file(path: str | os.PathLike[str]) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def algo_class(algo: str) -> Any:

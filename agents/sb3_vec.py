@@ -60,8 +60,8 @@ class DCMotorSB3VecEnv(VecEnv):
     ) -> None:
         self.base: GainTableController | None = None
         if residual_base is not None:
-            from agents.base import Task
             from agents.sb3 import base_task, load_base, residual_problem
+            from dcmotor_env.controller import Task
 
             problem = residual_problem(residual_base, env_kwargs.get("action_map", "log"))
             if problem:

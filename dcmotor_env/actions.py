@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from dcmotor_env._validate import triple
 from dcmotor_env.params import NOMINAL_GAINS, GainBounds
+from dcmotor_env.validate import triple
 
 ACTION_MAPS = ("log", "linear", "residual")
 #: decades a map may span per gain: beyond about 300 10^d overflows float64 and every gain is NaN; 15 is

@@ -10,9 +10,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from dcmotor_env import _validate as v
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
+from dcmotor_env import validate as v
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch, feature_rows
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig, get_preset

@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from dcmotor_env import _validate as v
+from dcmotor_env import validate as v
 
 #: rad/s -> rpm
 RPM_PER_RAD_S = 60.0 / (2.0 * math.pi)

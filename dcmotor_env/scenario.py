@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env import _validate as v
+from dcmotor_env import validate as v
 from dcmotor_env.params import CONTROL_DT_S, SIM_DT_S, PlantConfig
 
 Profile = tuple[tuple[float, float], ...]

@@ -25,14 +25,13 @@ import numpy as np
 
 import dcmotor_env
 from agents.registry import ControllerSpec, parse_specs
-from dcmotor_env._io import atomic_write_text, loads_strict
 from dcmotor_env.batch import check_speeds
+from dcmotor_env.evaluation import Run, by_controller, evaluate
+from dcmotor_env.files import atomic_write_text, loads_strict, output_folder
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario
 from experiments import summary as sm
-from experiments.harness import Run, by_controller, evaluate
-from experiments.procs import output_folder
 from experiments.records import dumps, write_csv, write_records
 
 MAX_FIGURES = 5

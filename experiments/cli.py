@@ -12,7 +12,8 @@ import sys
 from collections.abc import Callable
 from typing import Any, NoReturn
 
-from agents.registry import RESIDUAL_BASES, SB3_NAMES
+from agents.registry import SB3_NAMES
+from agents.sb3 import RESIDUAL_BASES
 
 PRESETS = ["paper", "realistic"]
 
@@ -35,11 +36,11 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
         return h
 
 
-def _user_errors() -> tuple[type[BaseException], ...]:
+def user_errors() -> tuple[type[BaseException], ...]:
     from agents.checkpoint import CheckpointError
     from agents.sb3 import SB3LoadError
+    from dcmotor_env.files import FolderBusy
     from experiments.label import DatasetError
-    from experiments.procs import FolderBusy
 
     # GainTableError is a ValueError
     return (ValueError, CheckpointError, SB3LoadError, DatasetError, FolderBusy)
@@ -248,7 +249,7 @@ def cmd_gain_table(a: argparse.Namespace) -> int:
 def cmd_guard(a: argparse.Namespace) -> int:
     from agents import checkpoint as ck
     from agents.guard import IntegralGuard, attach
-    from experiments.procs import folder_lock
+    from dcmotor_env.files import folder_lock
 
     g = None
     if not a.remove:
@@ -262,7 +263,7 @@ def cmd_guard(a: argparse.Namespace) -> int:
 
 
 def cmd_perf(a: argparse.Namespace) -> int:
-    from experiments.perf import main as perf_main
+    from benchmarks.perf import main as perf_main
 
     perf_main(["--quick"] if a.quick else [])
     return 0
@@ -597,7 +598,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{args.command}: --controllers is required")
         args.controllers = DEFAULT_CONTROLLERS[args.command]
     fn: Callable[[argparse.Namespace], int] = args.fn
-    from experiments.procs import Terminated, sigterm_as_interrupt
+    from dcmotor_env.procs import Terminated, sigterm_as_interrupt
 
     def last_words(terminated: bool) -> str:
         what = "terminated" if terminated else "interrupted"
@@ -607,7 +608,7 @@ def main(argv: list[str] | None = None) -> int:
     with sigterm_as_interrupt(last_words) as watchdog:
         try:
             return fn(args)
-        except _user_errors() as e:
+        except user_errors() as e:
             print(f"dcmotor {args.command}: {e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)

@@ -28,9 +28,9 @@ from typing import Any
 
 import numpy as np
 
+from dcmotor_env.evaluation import Run, evaluate
 from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY
 from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE_RPM, Scenario
-from experiments.harness import Run, evaluate
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
@@ -316,7 +316,7 @@ def finetune_head(
     import cma
     from joblib import delayed
 
-    from experiments.procs import parallel
+    from dcmotor_env.procs import parallel
 
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: must be an int >= 1")

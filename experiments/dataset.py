@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_text, loads_strict
+from dcmotor_env.files import atomic_write_text, loads_strict
 from dcmotor_env.scenario import Scenario
 from experiments.label import (
     FEATURE_NAMES,

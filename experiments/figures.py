@@ -6,7 +6,7 @@ the set-point over the whole run, a zoom on the transient after every set-point 
 axis robust to derivative kicks), the load torque, and the three gains as the steps they were.
 
 Figures are drawn on matplotlib's Agg canvas (no pyplot, no global backend change) and written
-atomically (``dcmotor_env._io.atomic_write``).
+atomically (``dcmotor_env.files.atomic_write``).
 
 ``performance_profile`` (Dolan & Moré, *Benchmarking optimization software with performance profiles*,
 Math. Program. 91, 2002) summarises many scenarios at once: rho_c(tau) is the share of scenarios on
@@ -25,7 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from dcmotor_env import render as rd
-from dcmotor_env._io import atomic_write
+from dcmotor_env.files import atomic_write
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from dcmotor_env.simulate import SimResult, simulate

@@ -21,7 +21,7 @@ import numpy as np
 import dcmotor_env
 from agents.ga import GAConfig, tune_many
 from agents.gain_table import GainTable
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env.files import atomic_write_text
 from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import DEFAULT_DURATION_S, Scenario
 from experiments.label import LabelConfig
@@ -88,7 +88,7 @@ def run(
     ``stable=False``: unstable closed loops accepted (``--allow-unstable``)."""
     from dataclasses import replace
 
-    from experiments.procs import output_folder
+    from dcmotor_env.files import output_folder
 
     lab = LabelConfig(n=1, seed=seed).ga  # a bad seed is refused here, before --out is created
     out = output_folder(out)

@@ -19,14 +19,13 @@ import numpy as np
 
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import simulate
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env.evaluation import Run, evaluate
+from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from dcmotor_env.params import get_preset
 from experiments import summary as sm
 from experiments.dataset import LabelDataset
-from experiments.harness import Run, evaluate
 from experiments.label import METRIC_NAMES, DatasetError
-from experiments.procs import output_folder
 from experiments.records import dumps
 
 

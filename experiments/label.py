@@ -35,13 +35,12 @@ import numpy as np
 
 import dcmotor_env
 from agents.ga import LABELLER, GAConfig, tune_many
-from dcmotor_env._io import atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.files import LOCK_NAME, atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario, check_setpoint_range
-from experiments.procs import LOCK_NAME
 
 FORMAT_VERSION = 1
 METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
@@ -367,7 +366,7 @@ def _run_loky(
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     from joblib import delayed
 
-    from experiments.procs import parallel
+    from dcmotor_env.procs import parallel
 
     threads = max(1, (os.cpu_count() or 1) // workers)
     if workers == 1:
@@ -402,7 +401,7 @@ def _run_dask(
             n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
         )
         client = Client(cluster)
-        from experiments.procs import die_with_parent
+        from dcmotor_env.procs import die_with_parent
 
         client.run(die_with_parent)  # our own workers die with us; a remote cluster's are not ours
         threads = max(1, (os.cpu_count() or 1) // workers)
@@ -438,10 +437,11 @@ def assemble_csv(out: Path, cfg: LabelConfig) -> Path:
 
 def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Path:
     """``DIR/quality.json``: the label-quality figures of the dataset. ``n_audit`` conditions spread over
-    the dataset are re-optimised by an independent optimiser (``experiments.label_quality``:
+    the dataset are re-optimised by an independent optimiser (``agents.de``:
     differential evolution + Nelder-Mead) and their J_label / J_best summarised; plus the labels' own
     statistics. Kept while the dataset's config hash is the same (a rerun does not redo it)."""
-    from experiments.label_quality import DE_SETTINGS, _reference_many, ratio_figures
+    from agents.de import DE_SETTINGS, reference_many
+    from experiments.summary import ratio_figures
 
     path = out / "quality.json"
     plant = get_preset(cfg.preset)
@@ -481,7 +481,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
     }
     if idx.size:
         scs = [cfg.condition(int(i))[0] for i in idx]
-        ref = np.array([r[0] for r in _reference_many(scs, plant, workers)])
+        ref = np.array([r[0] for r in reference_many(scs, plant, workers)])
         body["audit"] = {
             "indices": idx.tolist(),
             "reference": {
@@ -520,7 +520,7 @@ def run(
     if isinstance(audit, bool) or not isinstance(audit, (int, np.integer)) or audit < 0:
         # checked before labelling: the audit runs last
         raise ValueError(f"audit = {audit!r}: must be an int >= 0 (conditions to audit)")
-    from experiments.procs import folder_lock
+    from dcmotor_env.files import folder_lock
 
     with folder_lock(out):  # one writer: no run ever deletes another's temp shard
         return _run_locked(out, cfg, w, backend, scheduler, progress, on_shard, audit)
@@ -536,7 +536,7 @@ def _run_locked(
     on_shard: Callable[[int], None] | None,
     audit: int,
 ) -> Path:
-    from experiments.procs import close_quietly
+    from dcmotor_env.procs import close_quietly
 
     prepare(out, cfg)
     todo = pending_shards(out, cfg)

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from dcmotor_env._io import atomic_write_text, loads_strict
+from dcmotor_env.files import atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS
 
 SCENARIO_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "duration_s", "name", "scenario_seed")

@@ -1,7 +1,7 @@
 """``dcmotor reproduce``: the paper's three trials, our Table 1 beside the paper's, figures, a report.
 
 Controllers: the documented fixed gains, the GA oracle (tuned on each trial), and the shipped LSTM, ANN,
-PPO and SAC checkpoints, all through the evaluation harness (``experiments.harness``) with seed 0: the
+PPO and SAC checkpoints, all through the evaluation harness (``dcmotor_env.evaluation``) with seed 0: the
 records equal ``dcmotor bench --scenarios trials``'s.
 """
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from agents.fixed import NOMINAL_GAINS
 from dcmotor_env import Scenario
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env.files import atomic_write_text
 from experiments.records import write_records
 from experiments.summary import ratios
 
@@ -138,10 +138,10 @@ def run(
     from agents.registry import parse_specs
     from agents.sb3 import SB3LoadError
     from dcmotor_env import get_preset
+    from dcmotor_env.evaluation import by_controller, evaluate
+    from dcmotor_env.files import output_folder
     from experiments.bench import provenance
     from experiments.figures import scenario_figure
-    from experiments.harness import by_controller, evaluate
-    from experiments.procs import output_folder
     from experiments.records import write_csv
 
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
@@ -258,7 +258,7 @@ def full(
     exists (labelling resumes by itself). ``scale`` shrinks the steps (tests)."""
     from dataclasses import replace
 
-    from experiments.procs import output_folder
+    from dcmotor_env.files import output_folder
 
     output_folder(work, "--work")  # named as its flag, not as the --out of the labelling it starts with
 

@@ -19,10 +19,9 @@ import numpy as np
 
 from agents.registry import parse_specs
 from dcmotor_env import Scenario, get_preset
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env.evaluation import evaluate, objectives
+from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import window_error_rpm
-from experiments.harness import evaluate, objectives
-from experiments.procs import output_folder
 
 CASES: dict[str, dict[str, float]] = {
     "nominal": {},

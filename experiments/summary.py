@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from experiments.harness import Run, by_controller, scenario_kind
+from dcmotor_env.evaluation import Run, by_controller, scenario_kind
 
 KINDS = ("up", "down", "profile")
 WITHIN = 1.1
@@ -190,3 +190,21 @@ def metric_table(runs: Sequence[Run], keys: Sequence[str]) -> str:
             cells.append(f"{_g(med)} [{_g(q1)}, {_g(q3)}]")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def ratio_figures(j_label: np.ndarray, j_best: np.ndarray, up: np.ndarray) -> dict[str, Any]:
+    """J_label / J_best over all conditions, upward (``up``) and downward ones: count, geometric mean,
+    share within ``WITHIN``, the worst ratio and its condition."""
+    r = j_label / j_best
+    out: dict[str, Any] = {}
+    for name, m in (("all", np.ones_like(up)), ("up", up), ("down", ~up)):
+        if m.any():
+            w = int(np.argmax(np.where(m, r, -np.inf)))
+            out[name] = {
+                "n": int(m.sum()),
+                "geomean_ratio": geomean(r[m]),
+                "within_1.10": float(np.mean(r[m] <= WITHIN)),
+                "worst_ratio": float(r[w]),
+                "worst_condition": w,
+            }
+    return out

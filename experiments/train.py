@@ -27,8 +27,8 @@ import dcmotor_env
 from agents import checkpoint as ck
 from agents.learned import FEATURE_SPECS
 from agents.models import KINDS, ModelConfig, build_torch
-from dcmotor_env._io import atomic_write, atomic_write_text
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.files import atomic_write, atomic_write_text
 from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, GainBounds, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.closed_loop import ClosedLoopConfig
@@ -130,7 +130,7 @@ def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarr
     """Closed-loop runs of ``ctrl`` on ``scenarios`` through the evaluation harness: the raw inputs it saw
     at each decision (N, T, n) and each run's objective. After a divergence the last inputs are repeated."""
     from agents.learned import INFO_KEYS, feature_rows
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     keys = INFO_KEYS[ctrl.spec]
     runs = evaluate([("train", ctrl)], scenarios, preset, trace_keys=keys)
@@ -148,7 +148,7 @@ def _closed_loop(
     kind: str, weights: dict[str, np.ndarray], meta: dict[str, Any], scs: list[Scenario]
 ) -> float:
     """Median closed-loop objective of the model with ``weights`` on ``scs``."""
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     runs = evaluate([("validation", _controller(kind, weights, meta))], scs, meta["preset"])
     return float(np.median([r.objective for r in runs]))
@@ -178,7 +178,7 @@ def _key(s: Scenario) -> str:
 def label_rollout_inputs(ds: LabelDataset, spec: str) -> np.ndarray:
     """(N, T, n) inputs of feature spec ``spec`` along each condition's label rollout (harness)."""
     from agents.learned import INFO_KEYS, feature_rows
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     scs = ds.scenarios(np.arange(len(ds)))
     keys = INFO_KEYS[spec]
@@ -363,7 +363,7 @@ def train(
 
     ``stop_after`` ends the run after that many epochs as an interruption would (tests of ``resume``).
     """
-    from experiments.procs import folder_lock
+    from dcmotor_env.files import folder_lock
 
     out = Path(out)
     for flag, folder in (("--data", data), ("--closed-loop-extra", cfg.closed_loop.extra_data)):

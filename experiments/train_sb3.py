@@ -35,9 +35,9 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
-from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem, sha256_file
+from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem
 from agents.sb3_vec import INFO_METRICS
-from dcmotor_env._io import atomic_write_text
+from dcmotor_env.files import atomic_write_text, sha256_file
 from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.summary import geomean
@@ -141,7 +141,7 @@ def train_sb3(
 ) -> dict[str, Any]:
     """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
     ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it.
-    ``residual_base``: learn a residual around that controller (``agents.registry.RESIDUAL_BASES``; needs
+    ``residual_base``: learn a residual around that controller (``agents.sb3.RESIDUAL_BASES``; needs
     ``env_kwargs["action_map"] == "residual"``), the table at ``residual_base_path`` (None: the shipped
     one of the preset). A folder that holds a finished model (``model.json``) is refused unless ``force``."""
     if algo not in ALGOS:
@@ -166,7 +166,7 @@ def train_sb3(
     elif residual_base_path is not None:
         raise ValueError("--residual-base-table: needs --residual-base")
     probe_model(algo, hp, ekw, n_envs)
-    from experiments.procs import folder_lock
+    from dcmotor_env.files import folder_lock
 
     with folder_lock(out):
         if (Path(out) / "model.json").exists() and not force:
@@ -311,7 +311,7 @@ def _train_sb3_locked(
 
     from agents.sb3 import SB3Controller, load_base
     from agents.sb3_vec import DCMotorSB3VecEnv
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     torch.set_num_threads(1)
     preset = env_kwargs["preset"]
@@ -472,8 +472,8 @@ def write_training_curve(folder: str | Path, meta: dict[str, Any], held: Sequenc
     objective against steps, the selected model, and the documented fixed PID's on the same evaluation
     conditions ``held``."""
     from agents.fixed import FixedController
+    from dcmotor_env.evaluation import evaluate
     from experiments.figures import training_curve_figure
-    from experiments.harness import evaluate
 
     fixed_pid = FixedController()
     fixed = _geomean_objective(evaluate([("fixed", fixed_pid)], held, meta["env_kwargs"]["preset"]))

@@ -237,9 +237,9 @@ def test_numbers_given_as_strings_are_refused(make: Any, match: str) -> None:
 def test_fixed_gains_outside_the_env_box_are_refused(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from agents.base import Task
     from agents.fixed import FixedController
     from dcmotor_env.actions import ActionMap
+    from dcmotor_env.controller import Task
     from dcmotor_env.params import get_preset
 
     # Kp = 100 was clipped to 10 by the action map and reported as 100 (red-team): J was Kp = 10's
@@ -455,7 +455,7 @@ def test_rl_zoo_linear_schedules_are_read_or_refused() -> None:
 def test_label_quality_refuses_bad_numbers_and_a_cache_of_other_conditions(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from experiments import label_quality
+    from benchmarks import label_quality
 
     # tracebacks before, and a cache of one condition was stretched over two: "100 % within 1.10x"
     for argv, needle in (
@@ -479,7 +479,7 @@ def test_label_quality_refuses_bad_numbers_and_a_cache_of_other_conditions(
 
 def test_evaluate_takes_scenario_dicts_and_names_misuse() -> None:
     from agents.fixed import FixedController
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     sc = Scenario(0.0, 100.0, 0.1, duration_s=0.1)
     # a dict scenario (simulate takes one) was an AttributeError; the others were cryptic
@@ -501,7 +501,7 @@ def test_evaluate_takes_scenario_dicts_and_names_misuse() -> None:
 def test_reproduce_and_fragility_name_their_flags_before_any_work(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from experiments import fragility
+    from studies import fragility
 
     afile = tmp_path / "afile"
     afile.write_text("keep me")

@@ -4,10 +4,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from agents.base import Controller, Task, reset_controller
 from agents.fixed import NOMINAL_GAINS, FixedController
 from agents.ga import GAConfig, GAOracleController
 from dcmotor_env import Scenario, simulate
+from dcmotor_env.controller import Controller, Task, reset_controller
 
 
 def run_episode(ctrl: Controller, options: dict, preset: str = "paper") -> dict:

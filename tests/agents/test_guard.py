@@ -13,10 +13,10 @@ import pytest
 from agents import checkpoint as ck
 from agents.guard import GuardState, IntegralGuard, attach
 from agents.lstm import LSTMController
+from dcmotor_env.evaluation import evaluate
 from dcmotor_env.params import RAD_S_PER_RPM
 from dcmotor_env.scenario import Scenario
 from experiments.cli import main as cli
-from experiments.harness import evaluate
 
 SHIPPED = Path("agents/checkpoints/lstm")
 #: heldout:1000:99 #395: a step down to 17 rpm under 0.44 N m, where the shipped network's P loop (Ki about

@@ -108,7 +108,7 @@ def test_seed_points_are_validated_and_survive_a_manifest_round_trip() -> None:
 
 
 def test_library_is_the_k_means_centres_of_the_optima_in_action_coordinates() -> None:
-    from experiments.label_quality import library
+    from benchmarks.label_quality import library
 
     amap = ActionMap()
     centres = np.array([[0.5, 1.0, -0.7], [-0.2, 1.0, -0.9], [0.8, 0.3, -0.1]])
@@ -149,7 +149,7 @@ def test_gain_table_interpolates_exactly_and_clamps_to_the_grid() -> None:
 
 
 def test_gain_table_controller_reads_the_condition_at_each_set_point_change(tmp_path: Path) -> None:
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     t = small_table()
     (tmp_path / "table.json").write_text(json.dumps(t.to_dict()))
@@ -180,7 +180,7 @@ def test_gain_table_files_are_validated(tmp_path: Path) -> None:
 
 def test_shipped_gain_table_is_a_bench_controller() -> None:
     from agents.registry import parse_specs
-    from experiments.harness import evaluate
+    from dcmotor_env.evaluation import evaluate
 
     runs = evaluate(parse_specs("gain-table,fixed"), [Scenario.trial(1)])
     assert runs[0].objective < runs[1].objective  # the table beats the one fixed gain set on Trial 1

@@ -33,8 +33,8 @@ def test_names_paths_and_user_classes() -> None:
 def test_each_preset_has_its_own_shipped_artifacts_and_stale_ones_are_refused(tmp_path) -> None:
     import json
 
+    from agents.artifacts import SHIPPED_ROOT, shipped_artifact
     from agents.gain_table import GainTableError, load_table
-    from agents.registry import SHIPPED_ROOT, shipped_artifact
     from dcmotor_env.params import PRESETS
 
     assert shipped_artifact("lstm", "paper") is None  # the loaders' own default
@@ -61,9 +61,9 @@ def test_an_artifact_without_plant_settings_is_refused_except_for_paper() -> Non
 def test_loaders_pick_the_presets_own_artifact_without_a_path() -> None:
     # Regression: the per-preset default was chosen in make_controller only, so a loader called directly
     # with preset="realistic" loaded the paper preset's artifact and refused it.
+    from agents.artifacts import SHIPPED_ROOT
     from agents.gain_table import GainTableController
     from agents.lstm import LSTMController
-    from agents.registry import SHIPPED_ROOT
     from agents.sb3 import SB3Controller
 
     assert LSTMController.load(preset="realistic").path == SHIPPED_ROOT / "realistic" / "lstm"
@@ -79,9 +79,9 @@ def test_every_loader_refuses_a_stale_artifact_even_when_no_preset_is_named(kind
     # the LSTM and SB3 loaders checked the recorded plant only when the caller named a preset; the
     # gain table always did. Now all three check it against the preset the artifact records.
     import dcmotor_env.params as params
+    from agents.artifacts import SHIPPED_ROOT
     from agents.gain_table import GainTableError, load_table
     from agents.lstm import LSTMController
-    from agents.registry import SHIPPED_ROOT
     from agents.sb3 import SB3Controller
 
     real = params.get_preset

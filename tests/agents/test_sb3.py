@@ -9,8 +9,8 @@ import pytest
 
 from agents.sb3 import SB3Controller, SB3LoadError
 from agents.sb3_vec import DCMotorSB3VecEnv
+from dcmotor_env.evaluation import evaluate
 from dcmotor_env.scenario import Scenario
-from experiments.harness import evaluate
 from experiments.train_sb3 import train_sb3
 
 pytest.importorskip("stable_baselines3")
@@ -88,7 +88,7 @@ def _malicious_copy(trained: Path, out: Path, marker: Path, entry: str) -> Path:
     import pickle
     import zipfile
 
-    from agents.sb3 import sha256_file
+    from dcmotor_env.files import sha256_file
 
     out.mkdir()
     src = zipfile.ZipFile(trained / "model.zip")
@@ -147,7 +147,9 @@ def test_metadata_and_zip_contents_are_validated(trained: Path, tmp_path: Path) 
             SB3Controller.load(tmp_path)
     (tmp_path / "model.zip").write_bytes(b"not a zip")
     (tmp_path / "model.json").write_text(
-        json.dumps({**meta, "sha256": __import__("agents.sb3").sb3.sha256_file(tmp_path / "model.zip")})
+        json.dumps(
+            {**meta, "sha256": __import__("dcmotor_env.files").files.sha256_file(tmp_path / "model.zip")}
+        )
     )
     with pytest.raises(SB3LoadError, match="not an SB3 model zip"):
         SB3Controller.load(tmp_path)
@@ -196,8 +198,8 @@ def test_a_model_trained_with_another_action_map_acts_through_its_gains(tmp_path
     the gains they mean (the same gains as in its own env)."""
     import gymnasium as gym
 
-    from agents.base import Task
     from dcmotor_env.actions import ActionMap
+    from dcmotor_env.controller import Task
 
     kw = {"action_map": "residual", "action_decades": [1, 1, 1]}
     meta = train_sb3("ppo", 300, tmp_path, seed=0, n_eval=1, eval_freq=300, n_envs=2,

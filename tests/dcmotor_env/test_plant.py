@@ -11,7 +11,7 @@ from dcmotor_env.batch import MotorBatch
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from dcmotor_env.params import PRESETS
 from dcmotor_env.plant import continuous_matrices, discrete_matrices
-from experiments.reference import RPM, closed_loop, options_of
+from tests.reference import RPM, closed_loop, options_of
 
 
 def test_open_loop_eigenvalues_match_physics_notes() -> None:

@@ -11,9 +11,9 @@ import pytest
 
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import Scenario, simulate
+from dcmotor_env.evaluation import evaluate, scenario_kind
 from experiments import bench, summary
 from experiments.cli import main
-from experiments.harness import evaluate, scenario_kind
 from experiments.records import read_records
 
 
@@ -93,8 +93,8 @@ def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone
     from agents.fixed import FixedController
     from agents.lstm import LSTMController
     from agents.mlp import ANNController
+    from dcmotor_env.evaluation import _actors, _Member
     from experiments.closed_loop import head_vector, with_head
-    from experiments.harness import _actors, _Member
 
     w, meta = ck.load("agents/checkpoints/lstm")
     th = head_vector(w)
@@ -199,7 +199,7 @@ def test_company_cannot_change_a_controller_in_the_ways_a_review_found() -> None
     "spec", ["tests.experiments.test_bench:Batched=fail", "tests.experiments.test_bench:Constant"]
 )
 def test_a_users_controller_error_names_it_also_beside_others(spec: str) -> None:
-    from experiments.harness import ControllerError
+    from dcmotor_env.evaluation import ControllerError
 
     specs = parse_specs(f"fixed,lstm,mine={spec}")
     if spec.endswith("Constant"):  # a bad action from a one-env class
@@ -245,7 +245,7 @@ def test_sb3_artifact_under_another_algorithm_name_is_refused() -> None:
 
 
 def test_summary_ratios_on_known_values() -> None:
-    from experiments.harness import Run
+    from dcmotor_env.evaluation import Run
 
     scs = [Scenario(500, 1500, 0.1), Scenario(2000, 1000, 0.1), Scenario(1000, 2000, 0.2)]
     ref = np.array([0.01, 1.0, 0.02])

@@ -11,8 +11,8 @@ from agents import checkpoint as ck
 from agents.ga import GAConfig
 from agents.lstm import LSTMController
 from agents.mlp import ANNController
+from dcmotor_env.evaluation import evaluate
 from experiments import label
-from experiments.harness import evaluate
 from experiments.train import TrainConfig, train
 
 pytest.importorskip("torch")

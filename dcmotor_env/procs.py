@@ -16,7 +16,6 @@ import sys
 import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from typing import Any
 
 PR_SET_PDEATHSIG = 1
@@ -140,46 +139,3 @@ def sigterm_as_interrupt(
         signal.signal(signal.SIGTERM, old_term)
         if old_int is not None:
             signal.signal(signal.SIGINT, old_int)
-
-
-LOCK_NAME = ".dcmotor.lock"
-
-
-def output_folder(out: str | os.PathLike[str], flag: str = "--out") -> Path:
-    """Create ``out`` (and its parents) before any work, or say in one line, naming ``flag``, why it
-    cannot be."""
-    if not str(out).strip():  # Path("") is the current folder: never what an empty --out meant
-        raise ValueError(f"{flag} {str(out)!r}: must name a folder")
-    p = Path(out)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-    except (FileExistsError, NotADirectoryError):
-        raise ValueError(f"{flag} {p}: a file is in the way (it or a parent is not a folder)") from None
-    except OSError as e:  # no permission, a name too long, a read-only or virtual file system
-        raise ValueError(f"{flag} {p}: cannot create it ({e.strerror or e})") from None
-    return p
-
-
-class FolderBusy(RuntimeError):
-    """Another live process is writing to the folder."""
-
-
-@contextmanager
-def folder_lock(folder: str | os.PathLike[str]) -> Iterator[None]:
-    """One writer per folder: an exclusive lock on ``FOLDER/.dcmotor.lock`` (``filelock``; an OS lock,
-    released when its process ends however it ends). A second writer gets ``FolderBusy`` at once."""
-    from filelock import FileLock, Timeout
-
-    d = output_folder(folder)
-    lock = FileLock(d / LOCK_NAME)
-    try:
-        lock.acquire(timeout=0)
-    except Timeout:
-        raise FolderBusy(
-            f"{d}: another dcmotor process is writing to it (it holds {d / LOCK_NAME}); "
-            "wait for it to finish, or use another --out"
-        ) from None
-    try:
-        yield
-    finally:
-        lock.release()

@@ -1,6 +1,6 @@
 """Latency of one closed-loop decision of the learned controllers (issue: LSTM). Prints; asserts nothing.
 
-    python -m experiments.perf_lstm
+    python -m benchmarks.perf_lstm
 
 Reference: a plain torch ``nn.LSTM`` step (LSTM(128) -> LSTM(64) -> Linear(3), batch 1, one time step,
 state carried) against ``LSTMController.act`` (feature standardisation, the numpy LSTM step, gains ->
@@ -85,6 +85,7 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
 
     from agents import checkpoint as ck
     from agents.lstm import LSTMController
+    from dcmotor_env.evaluation import evaluate
     from dcmotor_env.scenario import Scenario
     from experiments.closed_loop import (
         ClosedLoopConfig,
@@ -94,7 +95,6 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
         training_profiles,
         with_head,
     )
-    from experiments.harness import evaluate
 
     weights, meta = ck.load(ctrl.path)  # type: ignore[attr-defined]
     shipped = ClosedLoopConfig(**meta["results"]["closed_loop"]["config"])

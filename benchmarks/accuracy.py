@@ -1,6 +1,6 @@
-"""Worst error of the kernel against the independent solve_ivp reference (``experiments.reference``).
+"""Worst error of the kernel against the independent solve_ivp reference (``tests.reference``).
 
-    python -m experiments.accuracy
+    python -m benchmarks.accuracy
 
 Closed loop, both presets, several gain sets and conditions, 0.05 s each (500 controller steps, each
 integrated by DOP853 at rtol 1e-10): prints the worst absolute and relative speed/current/voltage error.
@@ -14,7 +14,7 @@ import numpy as np
 
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.params import get_preset
-from experiments.reference import closed_loop, options_of
+from tests.reference import closed_loop, options_of
 
 CASES = [
     ("paper", (2.05, 10.0, 0.009), 500.0, 1500.0, 0.2),

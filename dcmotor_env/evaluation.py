@@ -29,8 +29,7 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env  # noqa: F401  (registers the env)
-from agents.base import Controller, Task, reset_controller
-from agents.registry import ControllerSpec
+from dcmotor_env.controller import Controller, ControllerFactory, Task, reset_controller
 from dcmotor_env.env import check_action
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
@@ -43,8 +42,9 @@ class ControllerError(ValueError):
 #: envs per vector-env block for batched controllers (fixed, so results never depend on the company)
 BLOCK = 64
 
-#: a controller to evaluate: a registry spec (built in the worker) or (label, instance) built by the caller
-Entry = ControllerSpec | tuple[str, Controller]
+#: a controller to evaluate: a factory such as a registry spec (built in the worker), or (label, instance)
+#: built by the caller
+Entry = ControllerFactory | tuple[str, Controller]
 
 
 def scenario_kind(s: Scenario) -> str:
@@ -295,9 +295,9 @@ def _run_task(
     with threadpool_limits(limits=1, user_api="blas"):
         members = []
         for entry in entries:
-            if isinstance(entry, ControllerSpec):
+            if not isinstance(entry, (tuple, list)):
                 label, spec, ctrl = entry.label, entry.spec, entry.build(plant)
-                user = ":" in entry.name
+                user = entry.user
             else:
                 label, ctrl = entry
                 spec, user = getattr(ctrl, "spec", type(ctrl).__name__), False
@@ -329,13 +329,8 @@ def _chunks(n: int, k: int) -> list[range]:
 
 
 def is_batched(entry: Entry, plant: PlantConfig) -> bool:
-    if isinstance(entry, ControllerSpec):
-        from agents.registry import NAMES, user_class
-
-        # registry controllers other than the GA oracle act on batches; a user's class says so itself
-        if entry.name in NAMES:
-            return entry.name != "ga-oracle"
-        return bool(getattr(user_class(entry.name), "batched", False))
+    if not isinstance(entry, (tuple, list)):
+        return entry.batched()
     return bool(getattr(entry[1], "batched", False))
 
 
@@ -352,7 +347,8 @@ def evaluate(
 ) -> list[Run]:
     """Run every controller on every scenario; runs in controller order, then scenario order.
 
-    ``controllers``: ``ControllerSpec``s (built in the worker that runs them) or ``(label, controller)``
+    ``controllers``: ``ControllerFactory``s such as ``agents.registry.ControllerSpec`` (built in the worker
+    that runs them) or ``(label, controller)``
     pairs (run in this process). ``workers``: processes for the spec entries (0 or None: all cores); the
     records do not depend on it. ``trace_keys``: info entries to keep per decision (e.g. ``"features"``).
     """
@@ -372,7 +368,7 @@ def evaluate(
     if not controllers:
         raise ValueError("controllers: none given")
     for e in controllers:
-        if not isinstance(e, ControllerSpec) and not (
+        if not isinstance(e, ControllerFactory) and not (
             isinstance(e, (tuple, list)) and len(e) == 2 and isinstance(e[0], str)
         ):
             raise ValueError(
@@ -383,7 +379,7 @@ def evaluate(
         isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 0
     ):
         raise ValueError(f"workers = {workers!r}: must be an int >= 0 (0 or None: all cores)")
-    labels = [e.label if isinstance(e, ControllerSpec) else e[0] for e in controllers]
+    labels = [e[0] if isinstance(e, (tuple, list)) else e.label for e in controllers]
     dup = sorted({x for x in labels if labels.count(x) > 1})
     if dup:
         raise ValueError(f"controller labels must be distinct: {dup} used more than once")
@@ -395,8 +391,8 @@ def evaluate(
     # form one task, the specs are split into one task per worker. Any other controller is one task
     # per worker's share of the scenarios (a spec) or one task (an instance).
     every = range(len(scs))
-    here = [ci for ci, e in enumerate(controllers) if not isinstance(e, ControllerSpec)]
-    specs = [ci for ci, e in enumerate(controllers) if isinstance(e, ControllerSpec)]
+    here = [ci for ci, e in enumerate(controllers) if isinstance(e, (tuple, list))]
+    specs = [ci for ci, e in enumerate(controllers) if not isinstance(e, (tuple, list))]
     here_b = [ci for ci in here if is_batched(controllers[ci], plant)]
     specs_b = [ci for ci in specs if is_batched(controllers[ci], plant)]
     local: list[tuple[list[int], range]] = [([ci], every) for ci in here if ci not in here_b]
@@ -429,7 +425,7 @@ def evaluate(
     if remote:
         from joblib import delayed
 
-        from experiments.procs import close_quietly, parallel
+        from dcmotor_env.procs import close_quietly, parallel
 
         par = parallel(min(w, len(remote)), return_as="generator")
         gen = par(

@@ -1,4 +1,4 @@
-"""The selection set (``experiments.selection``): its parts, and ratios that are 1 by construction."""
+"""The selection set (``studies.selection``): its parts, and ratios that are 1 by construction."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import pytest
 
 from agents.registry import parse_specs
 from dcmotor_env.scenario import Scenario
-from experiments import selection
 from experiments.closed_loop import training_profiles
+from studies import selection
 
 
 def test_the_selection_set_is_what_the_readme_says() -> None:

@@ -1,6 +1,6 @@
 """The selection set: how a training run is chosen, on conditions that no test table uses.
 
-    python -m experiments.selection --controllers lstm,lstm-b=lstm=runs/lstm-b [--workers 2]
+    python -m studies.selection --controllers lstm,lstm-b=lstm=runs/lstm-b [--workers 2]
 
 Three parts, none of them a training or test condition of any shipped artifact: the 120 steps of
 ``heldout:120:31`` scored against the GA oracle (J / J_oracle), 60 uniform profiles
@@ -23,9 +23,9 @@ import numpy as np
 
 from agents.fixed import FixedController
 from agents.registry import ControllerSpec, parse_specs
+from dcmotor_env.evaluation import evaluate, scenario_kind
 from dcmotor_env.scenario import Scenario
 from experiments.closed_loop import training_profiles
-from experiments.harness import evaluate, scenario_kind
 from experiments.summary import geomean, ratios
 
 COLUMNS = (
@@ -84,7 +84,7 @@ def table(res: dict[str, dict[str, Any]]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(
-        prog="python -m experiments.selection", description=(__doc__ or "").split("\n")[0]
+        prog="python -m studies.selection", description=(__doc__ or "").split("\n")[0]
     )
     p.add_argument("--controllers", default="lstm", help="controller specs, comma-separated")
     p.add_argument("--workers", type=int, default=1, help="processes (the figures do not depend on it)")

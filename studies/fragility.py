@@ -1,7 +1,7 @@
 """Fragile references: the conditions on which the GA oracle's J is a cliff of eq. 21, and how controllers
 fare with and without them (docs/metrics.md, "Fragile references").
 
-    python -m experiments.fragility --scenarios heldout:300:2027 --controllers lstm,gain-table,ann
+    python -m studies.fragility --scenarios heldout:300:2027 --controllers lstm,gain-table,ann
                                     [--load-change 0.01] [--factor 3] [--schedules G] [--preset paper]
                                     [--out DIR]
 
@@ -39,16 +39,15 @@ import numpy as np
 import dcmotor_env
 from agents.ga import GAOracleController, tune_many
 from agents.registry import parse_specs
-from dcmotor_env._io import atomic_write_text
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.evaluation import by_controller, evaluate
+from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import SETTLE_BAND
 from dcmotor_env.params import CONTROL_DT_S, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments import summary as sm
 from experiments.bench import parse_scenarios
-from experiments.cli import _user_errors
-from experiments.harness import by_controller, evaluate
-from experiments.procs import output_folder
+from experiments.cli import user_errors
 
 LOAD_CHANGE = 0.01
 FACTOR = 3.0
@@ -181,7 +180,7 @@ def robust_schedule(
     (``runs``: a horizon that leaves none is not run). ``sc`` must be a step (one set-point)."""
     import cma
 
-    from agents.ga import _global_rng_untouched
+    from agents.ga import global_rng_untouched
 
     check_load_change(load_change)
     if not (
@@ -231,7 +230,7 @@ def robust_schedule(
 
     x0 = np.tile(np.asarray(amap.to_action(g0), dtype=np.float64), k)
     best_x, best = x0, objectives(x0[None])[:, 0]
-    with _global_rng_untouched():  # cma seeds numpy's global generator
+    with global_rng_untouched():  # cma seeds numpy's global generator
         es = cma.CMAEvolutionStrategy(
             x0, 0.05, {"popsize": int(popsize), "seed": int(seed) + 1, "verbose": -9, "bounds": [-1.0, 1.0]}
         )
@@ -400,7 +399,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default=None, help="folder for fragility.json")
     a = ap.parse_args(argv)
     if a.workers is not None and a.workers < 1:  # checked before the oracle's tuning, naming the flag
-        ap.exit(2, f"experiments.fragility: --workers {a.workers}: must be an int >= 1\n")
+        ap.exit(2, f"studies.fragility: --workers {a.workers}: must be an int >= 1\n")
     try:
         res = run(
             a.controllers.split(","),
@@ -412,8 +411,8 @@ def main(argv: list[str] | None = None) -> int:
             out=a.out,
             schedules=a.schedules,
         )
-    except _user_errors() as e:
-        print(f"experiments.fragility: {e}", file=sys.stderr)
+    except user_errors() as e:
+        print(f"studies.fragility: {e}", file=sys.stderr)
         return 2
     print(report(res))
     return 0

@@ -1,6 +1,6 @@
 """GA labelling throughput (issue: GA labelling). Prints figures and ratios; asserts nothing.
 
-    python -m experiments.perf_ga [--n 40] [--labeller-n 200]
+    python -m benchmarks.perf_ga [--n 40] [--labeller-n 200]
 
 Conditions/s of pop 50 x 50 generations through the real pipeline (``experiments.label.run``, shards
 written) on 1 and 2 workers, for both engines, and in the same run pygad with a do-nothing fitness (its

@@ -1,6 +1,6 @@
 """SB3 training throughput: today's 4 Python env copies against the batched VecEnv, side by side.
 
-    python -m experiments.perf_sb3 [--timesteps N] [--n-envs 256]
+    python -m benchmarks.perf_sb3 [--timesteps N] [--n-envs 256]
 
 Prints steps/s of (1) environment stepping alone (a stable constant-gain policy, and random actions,
 which diverge within a step or two and so reset almost every step) and (2) whole PPO training

@@ -158,7 +158,7 @@ def test_the_resource_tracker_cleans_up_without_printing_after_the_cli() -> None
     """loky's tracker outlives the parent and warned about every semaphore an interrupt left behind,
     after the CLI's one-line message (seen in CI). `parallel` starts it with those warnings off."""
     code = (
-        "from experiments.procs import parallel; parallel(2)\n"
+        "from dcmotor_env.procs import parallel; parallel(2)\n"
         "from joblib.externals.loky.backend import resource_tracker as rt\n"
         "rt.ensure_running(); rt.register('/dcmotor-test-leak', 'semlock')\n"
     )
@@ -201,7 +201,7 @@ def test_a_clean_up_that_hangs_after_the_signal_is_ended_with_the_one_line(
     Ctrl-C into a hang: the watchdog armed by the signal ends the process after its grace period."""
     script = (
         "import time\n"
-        "from experiments.procs import sigterm_as_interrupt\n"
+        "from dcmotor_env.procs import sigterm_as_interrupt\n"
         "words = lambda t: 'cmd: ' + ('terminated' if t else 'interrupted')\n"
         "with sigterm_as_interrupt(words, grace_s=1.0):\n"
         "    try:\n"

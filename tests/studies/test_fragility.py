@@ -10,9 +10,9 @@ import pytest
 import dcmotor_env
 from agents.ga import GAOracleController
 from agents.registry import parse_specs
+from dcmotor_env.evaluation import evaluate
 from dcmotor_env.scenario import Scenario
-from experiments.fragility import main, oracle_fragility, robust_schedule, run, scaled_load, shortened
-from experiments.harness import evaluate
+from studies.fragility import main, oracle_fragility, robust_schedule, run, scaled_load, shortened
 
 # a 1942 rpm step down to 17.7 rpm under 0.42 N m: the load-induced error left at 1.5 s is about the
 # width of the 2 % band (0.35 rpm), so J is ~2-50 inside the band and ~1e3 outside (docs/metrics.md)

@@ -1,4 +1,5 @@
-"""The controller interface every agent implements, and the task description a controller may use."""
+"""The controller interface every agent implements, the task description a controller may use, and the
+factory protocol of controllers built by name where they run (``agents.registry.ControllerSpec``)."""
 
 from __future__ import annotations
 
@@ -51,3 +52,23 @@ def reset_controller(ctrl: Controller, seed: int | None, task: Task) -> None:
         ctrl.reset(seed=seed, task=task)  # type: ignore[call-arg]
     else:
         ctrl.reset(seed=seed)
+
+
+@runtime_checkable
+class ControllerFactory(Protocol):
+    """A controller described rather than given: built by ``build`` in the worker process that runs it
+    (so it must pickle). ``label`` names its runs, ``spec`` its description; ``user`` says its errors
+    are a user's (reported with its label); ``batched()`` whether what it builds acts on batches."""
+
+    @property
+    def label(self) -> str: ...
+
+    @property
+    def spec(self) -> str: ...
+
+    @property
+    def user(self) -> bool: ...
+
+    def build(self, preset: Any = "paper") -> Any: ...
+
+    def batched(self) -> bool: ...

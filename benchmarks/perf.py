@@ -1,7 +1,7 @@
 """Speed and memory benchmark of the simulator (issue: core). Prints ratios; asserts nothing.
 
-    python -m experiments.perf            # full run (~1 min on 2 cores)
-    python -m experiments.perf --quick    # smaller sizes
+    python -m benchmarks.perf            # full run (~1 min on 2 cores)
+    python -m benchmarks.perf --quick    # smaller sizes
 
 1. env steps/s through ``gym.make("DCMotorPID-v0")`` against a minimal pure-Python env of the same model
    (same ZOH motor and PID law in a plain loop over local variables, made through ``gym.make`` too, so both

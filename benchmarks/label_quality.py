@@ -1,6 +1,6 @@
 """Label quality: how close the labeller's constant gains come to the optimum of constant gains.
 
-    python -m experiments.label_quality [--n 100] [--seed 777] [--engine vectorized] [--cache DIR]
+    python -m benchmarks.label_quality [--n 100] [--seed 777] [--engine vectorized] [--cache DIR]
                                         [--reference stable|any] [--no-library] [--allow-unstable]
 
 For ``--n`` random paper-range conditions (condition i of a ``dcmotor label --seed SEED`` dataset, with
@@ -21,73 +21,21 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from agents.ga import LABELLER, Fitness, GAConfig, tune_many
-from dcmotor_env._io import atomic_write_text, loads_strict
+from agents.de import reference_many
+from agents.ga import LABELLER, GAConfig, tune_many
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import PlantConfig, get_preset
+from dcmotor_env.files import atomic_write_text, loads_strict
+from dcmotor_env.params import get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario
 from experiments.label import LabelConfig, condition
-from experiments.summary import WITHIN, geomean
-
-#: differential evolution settings of the reference ("generous": about 27,000 evaluations per condition)
-DE_SETTINGS: dict[str, Any] = {
-    "popsize": 30,
-    "maxiter": 300,
-    "tol": 0.0,
-    "polish": False,
-    "init": "sobol",
-    "updating": "deferred",
-    "vectorized": True,
-}
-
-
-def reference_optimum(
-    scenario: Scenario,
-    plant: PlantConfig,
-    seed: int,
-    weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
-    stable_only: bool = True,
-) -> tuple[float, np.ndarray]:
-    """J_best and its gains: differential evolution over the env's action box, then Nelder-Mead; with
-    ``stable_only`` over the gains whose closed loop is stable (``GAConfig.stable_only``)."""
-    from scipy.optimize import differential_evolution, minimize
-
-    amap = ActionMap()
-    fit = Fitness([scenario], plant, amap, weights, 1, stable_only)
-
-    def many(u: np.ndarray) -> np.ndarray:  # scipy passes (3, S)
-        return fit(np.ascontiguousarray(np.atleast_2d(np.asarray(u).T)))
-
-    de = differential_evolution(many, [(-1.0, 1.0)] * 3, seed=seed, **DE_SETTINGS)
-
-    def one(u: np.ndarray) -> float:
-        return float(fit(np.clip(np.asarray(u, dtype=np.float64)[None], -1.0, 1.0))[0])
-
-    simplex = de.x + np.vstack([np.zeros(3), 0.02 * np.eye(3)])
-    nm = minimize(one, de.x, method="Nelder-Mead", options={"initial_simplex": simplex, "xatol": 1e-5})
-    u = np.clip(nm.x, -1.0, 1.0) if nm.fun < de.fun else de.x
-    return float(min(nm.fun, de.fun)), amap.to_gains(u)
-
-
-def _reference_many(
-    scs: Sequence[Scenario], plant: PlantConfig, workers: int, stable_only: bool = True
-) -> list[tuple[float, np.ndarray]]:
-    from joblib import delayed
-
-    from experiments.procs import parallel
-
-    par = parallel(workers)
-    return list(
-        par(delayed(reference_optimum)(s, plant, i, stable_only=stable_only) for i, s in enumerate(scs))
-    )
+from experiments.summary import ratio_figures
 
 
 def reference(
@@ -118,7 +66,7 @@ def reference(
             )
         return scs, j, g
     t1 = time.perf_counter()
-    ref = _reference_many(scs, get_preset(preset), workers, stable_only)
+    ref = reference_many(scs, get_preset(preset), workers, stable_only)
     print(f"reference (differential evolution + Nelder-Mead): {time.perf_counter() - t1:.0f} s")
     j_best, gains = np.array([r[0] for r in ref]), np.array([r[1] for r in ref])
     if cache_file is not None:
@@ -139,22 +87,6 @@ def library(gains: np.ndarray, k: int) -> tuple[tuple[float, float, float], ...]
     out = amap.to_gains(np.clip(centres, -1.0, 1.0))
     r = [[float(f"{g:.4g}") for g in row] for row in out]
     return tuple((a, b, c) for a, b, c in r)
-
-
-def ratio_figures(j_label: np.ndarray, j_best: np.ndarray, up: np.ndarray) -> dict[str, Any]:
-    r = j_label / j_best
-    out: dict[str, Any] = {}
-    for name, m in (("all", np.ones_like(up)), ("up", up), ("down", ~up)):
-        if m.any():
-            w = int(np.argmax(np.where(m, r, -np.inf)))
-            out[name] = {
-                "n": int(m.sum()),
-                "geomean_ratio": geomean(r[m]),
-                "within_1.10": float(np.mean(r[m] <= WITHIN)),
-                "worst_ratio": float(r[w]),
-                "worst_condition": w,
-            }
-    return out
 
 
 def run(
@@ -226,7 +158,7 @@ def _main(args: argparse.Namespace) -> dict[str, Any]:
     if not 0 <= args.library <= args.n:
         raise ValueError(f"--library {args.library}: must be in [0, --n] (k-means centres of the optima)")
     if args.cache:
-        from experiments.procs import output_folder
+        from dcmotor_env.files import output_folder
 
         output_folder(args.cache, "--cache")  # a file in the way is one line, before the reference's minutes
     stable = args.reference == "stable"

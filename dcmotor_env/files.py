@@ -1,12 +1,14 @@
-"""Atomic file writes shared by every artifact writer (datasets, checkpoints, results, figures)."""
+"""Files shared by every artifact writer: atomic writes, strict JSON, output folders and their locks."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -74,3 +76,55 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
 
 def atomic_write_text(path: str | os.PathLike[str], text: str) -> Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+LOCK_NAME = ".dcmotor.lock"
+
+
+def output_folder(out: str | os.PathLike[str], flag: str = "--out") -> Path:
+    """Create ``out`` (and its parents) before any work, or say in one line, naming ``flag``, why it
+    cannot be."""
+    if not str(out).strip():  # Path("") is the current folder: never what an empty --out meant
+        raise ValueError(f"{flag} {str(out)!r}: must name a folder")
+    p = Path(out)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f"{flag} {p}: a file is in the way (it or a parent is not a folder)") from None
+    except OSError as e:  # no permission, a name too long, a read-only or virtual file system
+        raise ValueError(f"{flag} {p}: cannot create it ({e.strerror or e})") from None
+    return p
+
+
+class FolderBusy(RuntimeError):
+    """Another live process is writing to the folder."""
+
+
+@contextmanager
+def folder_lock(folder: str | os.PathLike[str]) -> Iterator[None]:
+    """One writer per folder: an exclusive lock on ``FOLDER/.dcmotor.lock`` (``filelock``; an OS lock,
+    released when its process ends however it ends). A second writer gets ``FolderBusy`` at once."""
+    from filelock import FileLock, Timeout
+
+    d = output_folder(folder)
+    lock = FileLock(d / LOCK_NAME)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise FolderBusy(
+            f"{d}: another dcmotor process is writing to it (it holds {d / LOCK_NAME}); "
+            "wait for it to finish, or use another --out"
+        ) from None
+    try:
+        yield
+    finally:
+        lock.release()
+
+
+def sha256_file(path: str | os.PathLike[str]) -> str:
+    """The sha256 of a file, hex, read in 1 MiB blocks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()

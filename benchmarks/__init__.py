@@ -1,0 +1,1 @@
+"""Benchmarks: speed, memory, accuracy and label quality (``make bench``); not installed."""

@@ -1,0 +1,1 @@
+"""One-off studies (``python -m studies.NAME``); not installed."""
