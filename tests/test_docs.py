@@ -117,12 +117,37 @@ def test_docs_index_lists_every_doc() -> None:
     index = (ROOT / "docs" / "README.md").read_text(encoding="utf-8")
     targets = [m.group(1) for m in LINK.finditer(index)]
     for name in docs:
-        if name == "README.md":
+        # docs/.gitignore is git's, not a document (it keeps docs/results/ from the top-level results/ rule)
+        if name == "README.md" or PurePosixPath(name).name.startswith("."):
             continue
         lines = [ln for ln in index.splitlines() if f"]({name})" in ln]
         assert len(lines) == 1, f"docs/README.md must list docs/{name} on one line (found {len(lines)})"
     for t in targets:
         assert (ROOT / "docs" / t).is_file(), f"docs/README.md links to {t}, which is not in docs/"
+
+
+#: module paths that moved (benchmarks and studies left the package; the oracle went to the tests) and the
+#: CLI subcommand that went away (``make bench``): the README and the docs name only the new ones
+MOVED = re.compile(
+    r"experiments[./](perf|perf_ga|perf_lstm|perf_sb3|accuracy|label_quality|fragility|selection|reference)\b"
+    r"|\bdcmotor perf\b"
+)
+
+
+def test_docs_name_the_new_module_paths() -> None:
+    docs = ["README.md", *(f for f in repo_files() if f.startswith("docs/") and f.endswith(".md"))]
+    hits = [
+        f"{path}:{n}: {m.group(0)}"
+        for path in docs
+        for n, line in enumerate((ROOT / path).read_text(encoding="utf-8").splitlines(), 1)
+        for m in MOVED.finditer(line)
+    ]
+    assert not hits, (
+        "old module paths (now benchmarks.*, studies.*, tests/reference.py, make bench):\n" + "\n".join(hits)
+    )
+    assert MOVED.search("python -m experiments." + "fragility") and not MOVED.search(
+        "python -m studies.fragility"
+    )
 
 
 def test_resolution_rules() -> None:

@@ -1,5 +1,7 @@
-"""The README cannot drift: its Python blocks run as written, and the numbers it quotes from the main job
-(`make reproduce`) are the ones the main job produces; `bench` on the trials gives the same records."""
+"""The README cannot drift: it is a first page (at most 250 lines, the two set-up commands, a quick start
+in its first 80 lines), its Python blocks and the guides' run as written, and the tables quoted from the
+main job (`make reproduce`) are the ones the main job produces: the eq.-21 tables in the README, the Table 1
+layouts in docs/results/trials.md; `bench` on the trials gives the same records."""
 
 from __future__ import annotations
 
@@ -11,6 +13,12 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text()
+#: the main job's Table 1 layouts (paper and realistic presets) live in the results docs
+TRIALS = (ROOT / "docs" / "results" / "trials.md").read_text()
+#: the docs whose Python blocks must run as written too (the guides moved out of the README)
+DOCS_WITH_CODE = sorted(
+    str(f.relative_to(ROOT)) for f in (ROOT / "docs").rglob("*.md") if "```python" in f.read_text()
+)
 
 
 def python_blocks(text: str) -> list[str]:
@@ -47,16 +55,48 @@ def main_job(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
     return {"reproduce": recs, "bench": [r.record() for r in bench_runs], "out": out}
 
 
+def run_blocks(blocks: list[str], name: str, where: Path) -> None:
+    cwd = os.getcwd()
+    os.chdir(where)
+    try:
+        for code in blocks:
+            exec(compile(code, name, "exec"), {"__name__": "__readme__"})
+    finally:
+        os.chdir(cwd)
+
+
 def test_readme_python_blocks_run_as_written(tmp_path: Path) -> None:
     blocks = python_blocks(README)
     assert blocks, "the README has no Python block"
-    cwd = os.getcwd()
-    os.chdir(tmp_path)
-    try:
-        for code in blocks:
-            exec(compile(code, "README.md", "exec"), {"__name__": "__readme__"})
-    finally:
-        os.chdir(cwd)
+    run_blocks(blocks, "README.md", tmp_path)
+
+
+@pytest.mark.parametrize("doc", DOCS_WITH_CODE)
+def test_docs_python_blocks_run_as_written(doc: str, tmp_path: Path) -> None:
+    run_blocks(python_blocks((ROOT / doc).read_text()), doc, tmp_path)
+
+
+def test_docs_with_code_include_the_api_guide() -> None:
+    # the README's former "Using it" block lives in the controllers guide; it must stay checked
+    assert "docs/guide-controllers.md" in DOCS_WITH_CODE
+
+
+def test_readme_is_a_first_page() -> None:
+    lines = README.splitlines()
+    assert len(lines) <= 250, f"the README has {len(lines)} lines; move the rest to docs/"
+    # exactly two set-up commands, and the install-only target beside them
+    setup = README[README.index("## Set-up") :]
+    block = setup[setup.index("```bash\n") + 8 : setup.index("```", setup.index("```bash\n") + 8)]
+    commands = [ln.split("#")[0].strip() for ln in block.splitlines() if ln.split("#")[0].strip()]
+    assert commands == ["make reproduce", "make test"]
+    for target in ("make install", "make lint", "make type", "make bench"):
+        assert f"`{target}`" in README, target
+    # the quick start, within the first 80 lines: a rollout, simulate with the metrics, your own controller
+    first = "\n".join(lines[:80])
+    assert "## Quick start" in first
+    for needle in ('gym.make("DCMotorPID-v0"', "simulate(", "step_metrics", "objective(", "evaluate("):
+        assert needle in first, needle
+    assert re.search(r"dcmotor bench --controllers \S*\w:\w", first), "no module:Class in `dcmotor bench`"
 
 
 def test_bench_and_reproduce_agree_record_for_record(main_job: dict[str, object]) -> None:
@@ -82,7 +122,7 @@ def test_readme_table1_is_the_main_jobs(main_job: dict[str, object]) -> None:
     lstm = [r["metrics"] for r in recs if r["controller"] == "lstm"]
     from experiments.reproduce import LABELS
 
-    rows = table_after(README, "| metric | Trial 1 ours")
+    rows = table_after(TRIALS, "| metric | Trial 1 ours")
     by_label = {v: k for k, v in LABELS.items()}
     assert len(rows) - 1 == len(LABELS)
     for row in rows[1:]:
@@ -109,7 +149,9 @@ def test_readme_realistic_tables_are_the_main_jobs(tmp_path: Path) -> None:
         assert [float(c) for c in cells] == pytest.approx(produced[name], rel=0.02), name
     lstm = [r["metrics"] for r in recs if r["controller"] == "lstm"]
     by_label = {v: k for k, v in reproduce.LABELS.items()}
-    for row in table_after(README, "| metric | Trial 1 realistic")[1:]:
+    rows = table_after(TRIALS, "| metric | Trial 1 realistic")
+    assert len(rows) - 1 == len(reproduce.LABELS)
+    for row in rows[1:]:
         ours = [m[by_label[row[0]]] for m in lstm]
         quoted_row = [float(row[1]), float(row[3]), float(row[5])]
         if row[0].startswith(("Rise", "Settling", "Damping")):
