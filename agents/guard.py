@@ -13,7 +13,7 @@ error is outside the band but within ``width`` bands, and at its present rate of
 reach the band within ``horizon_s``. From then until the set-point changes, the gains are
 ``Kp = min(Kp, kp)`` and ``Ki = max(Ki, ki)`` (Kd unchanged). It reads only what the PID measures (the
 error and its derivative in ``info["features"]``) and the set-point. Its defaults were chosen on training
-conditions (README, "The LSTM gain scheduler"); a checkpoint records it in ``target_space.guard``.
+conditions (docs/results/guard.md); a checkpoint records it in ``target_space.guard``.
 """
 
 from __future__ import annotations

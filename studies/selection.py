@@ -9,7 +9,7 @@ Three parts, none of them a training or test condition of any shipped artifact: 
 each, moving by at most 600 rpm, the shape of Trial 3), both scored
 against the documented fixed gains (J / J_fixed: a per-profile oracle costs a GA run per profile). Prints
 per controller the geometric means of those ratios (steps, upward, downward, uniform profiles, operating
-profiles, all 240), the worst step ratio and the downward steps' median J. The README's selection table
+profiles, all 240), the worst step ratio and the downward steps' median J. The selection table of docs/results/lstm-selection.md
 ("The LSTM gain scheduler") is this output.
 """
 

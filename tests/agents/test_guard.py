@@ -1,5 +1,5 @@
 """Integral recovery (agents/guard.py): its rule on synthetic decisions, its checkpoint field, and the
-closed-loop failure it was made for (README, "The LSTM gain scheduler")."""
+closed-loop failure it was made for (docs/results/guard.md)."""
 
 from __future__ import annotations
 
