@@ -38,9 +38,9 @@ class IntegralGuard:
     kp: float = 3.0
     #: the network's Ki below which the integral counts as switched off
     ki_off: float = 0.1
-    #: fires only while |error| is within this many bands (not during the transient)
+    #: fires only while |error| is within this many 2 % bands (not during the transient)
     width: float = 10.0
-    #: ... and would not reach the band within this time at its present rate [s]
+    #: ... and only if at its present rate the error would not reach the band within this time [s]
     horizon_s: float = 0.1
     #: decisions in a row that the loop must look stuck before the guard fires
     persist: int = 10

@@ -8,13 +8,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from collections.abc import Callable
+from functools import cache
+from pathlib import Path
 from typing import Any, NoReturn
 
-from agents.registry import RESIDUAL_BASES, SB3_NAMES
+from experiments.cliargs import DataclassArgs, field_default, field_help, signature_default
 
 PRESETS = ["paper", "realistic"]
+#: the most lines a command prints when it ends (the full record is a file it names)
+SUMMARY_LINES = 10
 
 
 class _Parser(argparse.ArgumentParser):
@@ -45,6 +50,216 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     return (ValueError, CheckpointError, SB3LoadError, DatasetError, FolderBusy)
 
 
+# The flags generated from config dataclasses (experiments.cliargs): their defaults and help are the
+# fields'. Built once, on first use (they import the modules that define the configs).
+
+
+@cache
+def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
+    from agents.ga import ENGINES, GAConfig
+    from experiments.label import LabelConfig
+
+    label_args = DataclassArgs(
+        LabelConfig,
+        only=("n", "seed", "preset", "shard_size", "low_setpoint_share", "low_setpoint_range_rpm"),
+        rename={"low_setpoint_range_rpm": "low-setpoint-range"},
+    )
+    ga_args = DataclassArgs(  # agents.ga documents no field of these: the help is given here
+        GAConfig,
+        only=("engine", "population", "generations", "polish", "restarts"),
+        base=field_default(LabelConfig, "ga"),  # the labeller, LABELLER
+        metadata={"engine": {"choices": ENGINES}},
+        help={
+            "engine": "GA engine",
+            "population": "GA population",
+            "generations": "GA generations",
+            "polish": "Nelder-Mead starts after the GA (0: none)",
+        },
+    )
+    return label_args, ga_args
+
+
+@cache
+def _train_args() -> tuple[DataclassArgs, DataclassArgs, DataclassArgs]:
+    from dcmotor_env.params import GainBounds
+    from experiments.closed_loop import ClosedLoopConfig
+    from experiments.train import CONSTANT_STARTS, TrainConfig
+
+    train_args = DataclassArgs(
+        TrainConfig,
+        only=(
+            "kind",
+            "recipe",
+            "hidden",
+            "epochs",
+            "batch_size",
+            "lr",
+            "patience",
+            "seed",
+            "dagger_rounds",
+            "dagger_epochs",
+            "head_skip",
+        ),
+        rename={"kind": "model"},
+        required=("kind",),
+    )
+    cl_args = DataclassArgs(
+        ClosedLoopConfig,
+        only=(
+            "generations",
+            "minutes",
+            "profile_share",
+            "profile_change_rpm",
+            "profile_reference",
+            "start",
+            "extra_data",
+            "extra_share",
+            "settle_horizon_s",
+            "cvar",
+        ),
+        prefix="closed-loop-",
+        rename={
+            "profile_share": "closed-loop-profiles",
+            "profile_change_rpm": "closed-loop-profile-change",
+            "extra_data": "closed-loop-extra",
+            "settle_horizon_s": "closed-loop-settle-horizon",
+        },
+        metadata={
+            "start": {"choices": ("best", "imitation", *CONSTANT_STARTS)},
+            "extra_data": {"metavar": "DIR"},
+            "settle_horizon_s": {"metavar": "S"},
+        },
+    )
+    box = field_help(TrainConfig, "gain_bounds")
+    box_args = DataclassArgs(  # TrainConfig.gain_bounds: dcmotor_env's GainBounds, documented there
+        GainBounds,
+        prefix="gain-",
+        base=field_default(TrainConfig, "gain_bounds"),
+        metadata={"low": {"hint": "Kp,Ki,Kd"}, "high": {"hint": "Kp,Ki,Kd"}},
+        help={"low": f"lower corner Kp,Ki,Kd of {box}", "high": f"upper corner Kp,Ki,Kd of {box}"},
+    )
+    return train_args, cl_args, box_args
+
+
+@cache
+def _sb3_args() -> DataclassArgs:
+    from experiments.train_sb3 import SB3Config
+
+    return DataclassArgs(SB3Config, rename={"residual_base_path": "residual-base-table"})
+
+
+@cache
+def _guard_args() -> DataclassArgs:
+    from agents.guard import IntegralGuard
+
+    return DataclassArgs(IntegralGuard, rename={"horizon_s": "horizon"})
+
+
+def _print_summary(lines: list[str]) -> None:
+    """The end of a long command: at most ``SUMMARY_LINES`` lines (the full record is in a file)."""
+    print("\n".join(lines[:SUMMARY_LINES]))
+
+
+def _g(x: Any, fmt: str = ".4g") -> str:
+    return "-" if x is None else format(x, fmt)
+
+
+def train_summary(res: dict[str, Any], out: str | os.PathLike[str]) -> list[str]:
+    """The end of ``dcmotor train``: what was trained and how well; the full results are OUT/results.json."""
+    out = Path(out)
+    if "interrupted_after_epoch" in res:
+        return [
+            f"dcmotor train: stopped after epoch {res['interrupted_after_epoch']}; {out}/resume.pt resumes it"
+        ]
+    err = res.get("test_median_rel_err", {})
+    lines = [
+        f"dcmotor train: checkpoint in {out} ({res.get('train_seconds', 0):.0f} s)",
+        f"  epochs run {res.get('epochs_run')}{' (stopped early)' if res.get('stopped_early') else ''};"
+        f" best epoch {res.get('best_epoch')}, validation loss {_g(res.get('val_loss'))}",
+        f"  test loss {_g(res.get('test_loss'))}; median relative error"
+        + ", ".join(f" {k} {_g(err.get(k.lower()), '.3g')}" for k in ("Kp", "Ki", "Kd")),
+    ]
+    if "dagger_round" in res:
+        lines.append(
+            f"  DAgger: best round {res['dagger_round']},"
+            f" validation closed-loop objective {_g(res.get('val_closed_loop_objective'))}"
+        )
+    cl = res.get("closed_loop")
+    if cl:
+        lines.append(
+            f"  closed loop: {cl.get('generations_run')} generations in {_g(cl.get('seconds'), '.0f')} s from"
+            f" {cl.get('start')}; validation geomean J/J_label {_g(cl.get('val_geomean_ratio_before'))}"
+            f" -> {_g(cl.get('val_geomean_ratio_after'))}"
+        )
+    extra = " and closed_loop.json" if cl else ""
+    lines.append(f"full results: {out / 'results.json'}{extra}; TensorBoard logs: {out / 'tb'}")
+    return lines
+
+
+def sb3_summary(meta: dict[str, Any], out: str | os.PathLike[str]) -> list[str]:
+    """The end of ``dcmotor train-sb3``; the full record is OUT/model.json."""
+    out = Path(out)
+    ev = meta["eval"]
+    return [
+        f"dcmotor train-sb3: {meta['algo'].upper()} in {out / 'model.zip'} ({meta['train_seconds']:.0f} s)",
+        f"  steps {meta['timesteps']} ({meta['timesteps_requested']} requested), {meta['n_envs']} envs,"
+        f" seed {meta['seed']}",
+        f"  kept: the model at step {ev['selected_at_timesteps']}, eval objective geomean"
+        f" {_g(ev['objective_geomean'])}, median {_g(ev['objective_median'])} ({ev['scenarios']})",
+        f"  last: geomean {_g(ev['final_objective_geomean'])}, median {_g(ev['final_objective_median'])}"
+        f" ({out / 'last_model.zip'})",
+        f"  sha256 {meta['sha256']}",
+        f"full record: {out / 'model.json'}; curve: {out / 'training_curve.png'}",
+    ]
+
+
+def label_summary(out: Path, csv_path: Path) -> list[str]:
+    """The end of ``dcmotor label``; the full figures are DIR/quality.json."""
+    q_path = out / "quality.json"
+    lines = [f"wrote {csv_path}"]
+    try:
+        q = json.loads(q_path.read_text())
+    except (OSError, ValueError):
+        return lines
+    lab = q.get("labels", {})
+    lines.append(
+        f"  {lab.get('n')} labels: median J up {_g(lab.get('median_objective_up'))},"
+        f" down {_g(lab.get('median_objective_down'))}; diverged {lab.get('diverged')},"
+        f" unstable {lab.get('unstable')},"
+        f" Ki on its bound {100 * lab.get('share_ki_on_upper_bound', 0):.0f} %"
+    )
+    for name, fig in (q.get("audit") or {}).items():
+        if name in ("all", "up", "down") and isinstance(fig, dict):
+            lines.append(
+                f"  audit {name} ({fig['n']} vs differential evolution): geomean J_label/J_best"
+                f" {_g(fig['geomean_ratio'])}, within 1.10x {100 * fig['within_1.10']:.0f} %,"
+                f" worst {_g(fig['worst_ratio'])}"
+            )
+    lines.append(f"full figures: {q_path}")
+    return lines
+
+
+def kernels_cached() -> bool:
+    """Whether numba's cache holds compiled simulation kernels (``dcmotor_env/kernel.py``), found without
+    importing ``dcmotor_env``: its index files (``kernel.*.nbi``) in ``dcmotor_env/__pycache__``, under
+    ``NUMBA_CACHE_DIR``, or in the user-wide cache numba falls back on when the package is read-only."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("dcmotor_env")
+    if spec is None or spec.origin is None:
+        return True  # nothing to say
+    pkg = Path(spec.origin).parent
+    if any((pkg / "__pycache__").glob("kernel.*.nbi")):
+        return True
+    roots = [Path(os.environ["NUMBA_CACHE_DIR"])] if os.environ.get("NUMBA_CACHE_DIR") else []
+    roots.append(Path.home() / ".cache" / "numba")
+    return any(any(r.glob(f"**/{pkg.name}/kernel.*.nbi")) for r in roots if r.is_dir())
+
+
+#: commands that run no simulation
+_NO_KERNELS = ("guard",)
+
+
 def cmd_reproduce(a: argparse.Namespace) -> int:
     from experiments.reproduce import full, run
 
@@ -65,47 +280,22 @@ def _allow_unstable(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_label(a: argparse.Namespace) -> int:
-    from dataclasses import replace
-
-    from agents.ga import LABELLER
     from experiments import label
 
-    ga = replace(
-        LABELLER,
-        parents_mating=None,  # 40 % of the population given
-        population=a.population,
-        generations=a.generations,
-        engine=a.engine,
-        polish=a.polish,
-        restarts=a.restarts,
-        seed_points=() if a.no_library else LABELLER.seed_points,
-        stable_only=not a.allow_unstable,
-    )
     if a.low_setpoint_range is not None and not a.low_setpoint_share:
         raise ValueError(
             f"--low-setpoint-range {a.low_setpoint_range}: needs --low-setpoint-share > 0 (without it every"
             " set-point is drawn from the paper's range)"
         )
-    try:
-        # None: the default; "" is an error, not the default
-        low_range = (
-            label.LOW_SETPOINT_RANGE_RPM
-            if a.low_setpoint_range is None
-            else tuple(float(x) for x in a.low_setpoint_range.split(","))
-        )
-    except ValueError:
-        raise ValueError(
-            f"--low-setpoint-range {a.low_setpoint_range!r}: must be two comma-separated numbers (rpm)"
-        ) from None
-    cfg = label.LabelConfig(
-        n=a.n,
-        seed=a.seed,
-        preset=a.preset,
-        shard_size=a.shard_size,
-        ga=ga,
-        low_setpoint_share=a.low_setpoint_share,
-        low_setpoint_range_rpm=low_range,  # type: ignore[arg-type]  # LabelConfig checks it is 2 numbers
+    label_args, ga_args = _label_args()
+    base = ga_args.base
+    ga = ga_args.build(
+        a,
+        parents_mating=None,  # 40 % of the population given
+        seed_points=() if a.no_library else base.seed_points,
+        stable_only=not a.allow_unstable,
     )
+    cfg = label_args.build(a, ga=ga)
     path = label.run(
         a.out,
         cfg,
@@ -115,85 +305,29 @@ def cmd_label(a: argparse.Namespace) -> int:
         progress=a.progress,
         audit=a.audit,
     )
-    print(f"wrote {path}")
+    _print_summary(label_summary(path.parent, path))
     return 0
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from dcmotor_env.params import GainBounds
-    from experiments.closed_loop import ClosedLoopConfig
     from experiments.train import TrainConfig, train
 
-    try:
-        hidden = tuple(int(h) for h in a.hidden.split(","))
-    except ValueError:
-        raise ValueError(f"--hidden {a.hidden!r}: must be comma-separated integers, e.g. 128,64") from None
-    box: dict[str, Any] = {}  # GainBounds checks that each has 3 numbers
-    for flag, val in (("--gain-low", a.gain_low), ("--gain-high", a.gain_high)):
-        try:
-            box[flag] = tuple(float(x) for x in val.split(","))
-        except ValueError:
-            raise ValueError(f"{flag} {val!r}: must be 3 comma-separated numbers (Kp,Ki,Kd)") from None
-    cfg = TrainConfig(
-        hidden=hidden,
-        gain_bounds=GainBounds(box["--gain-low"], box["--gain-high"]),
-        head_skip=a.head_skip,
-        closed_loop=ClosedLoopConfig(
-            generations=a.closed_loop_generations,
-            minutes=a.closed_loop_minutes,
-            profile_share=a.closed_loop_profiles,
-            profile_change_rpm=a.closed_loop_profile_change,
-            profile_reference=a.closed_loop_profile_reference,
-            cvar=a.closed_loop_cvar,
-            start=a.closed_loop_start,
-            extra_data=a.closed_loop_extra,
-            extra_share=(
-                a.closed_loop_extra_share
-                if a.closed_loop_extra_share is not None
-                else (0.1 if a.closed_loop_extra else 0.0)
-            ),
-            settle_horizon_s=a.closed_loop_settle_horizon,
-        ),
-        kind=a.model,
-        recipe=a.recipe,
-        epochs=a.epochs,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        patience=a.patience,
-        seed=a.seed,
-        dagger_rounds=a.dagger_rounds,
-        dagger_epochs=a.dagger_epochs,
-    )
+    train_args, cl_args, box_args = _train_args()
+    kw = train_args.values(a)  # --hidden first, then the box, then the closed loop (each checks itself)
+    cfg = TrainConfig(**kw, gain_bounds=box_args.build(a), closed_loop=cl_args.build(a))
     res = train(
         a.data, a.out, cfg, resume=a.resume, progress=a.progress, force=a.force, workers=a.workers or None
     )
-    print(json.dumps(res, indent=1))
+    _print_summary(train_summary(res, a.out))
     return 0
 
 
 def cmd_train_sb3(a: argparse.Namespace) -> int:
-    from experiments.train_sb3 import parse_hyperparams, train_sb3
+    from experiments.train_sb3 import train_sb3
 
-    meta = train_sb3(
-        a.algo,
-        a.timesteps,
-        a.out,
-        preset=a.preset,
-        seed=a.seed,
-        n_eval=a.n_eval,
-        eval_freq=a.eval_freq,
-        progress=a.progress,
-        n_envs=a.n_envs,
-        hyperparams=parse_hyperparams(a.hyperparams),
-        env_kwargs=parse_hyperparams(a.env_kwargs, "--env-kwargs"),
-        conf_file=a.conf_file,
-        residual_base=a.residual_base,
-        residual_base_path=a.residual_base_table,
-        force=a.force,
-    )
-    print(
-        json.dumps({k: meta[k] for k in ("algo", "timesteps", "train_seconds", "eval", "sha256")}, indent=1)
-    )
+    cfg = _sb3_args().build(a)
+    meta = train_sb3(cfg.algo, cfg.timesteps, a.out, progress=a.progress, force=a.force, **cfg.kwargs())
+    _print_summary(sb3_summary(meta, a.out))
     return 0
 
 
@@ -247,24 +381,13 @@ def cmd_gain_table(a: argparse.Namespace) -> int:
 
 def cmd_guard(a: argparse.Namespace) -> int:
     from agents import checkpoint as ck
-    from agents.guard import IntegralGuard, attach
+    from agents.guard import attach
     from experiments.procs import folder_lock
 
-    g = None
-    if not a.remove:
-        g = IntegralGuard(
-            ki=a.ki, kp=a.kp, ki_off=a.ki_off, width=a.width, horizon_s=a.horizon, persist=a.persist
-        )
+    g = None if a.remove else _guard_args().build(a)
     ck.load(a.checkpoint)  # a bad --checkpoint creates no --out folder
     with folder_lock(a.out):
         print(f"wrote {attach(a.checkpoint, a.out, g)}")
-    return 0
-
-
-def cmd_perf(a: argparse.Namespace) -> int:
-    from experiments.perf import main as perf_main
-
-    perf_main(["--quick"] if a.quick else [])
     return 0
 
 
@@ -306,23 +429,28 @@ def parser() -> argparse.ArgumentParser:
     rp.add_argument("--work", default="runs/full", help="with --full: the folder for every artifact")
     _progress(rp, default=False)
 
-    lb = add("label", "GA-optimal gains for N random conditions (a resumable dataset)", cmd_label)
-    lb.add_argument("--n", type=int, required=True, help="number of operating conditions")
-    lb.add_argument("--seed", type=int, required=True, help="dataset seed (condition i depends on it and i)")
-    lb.add_argument("--out", required=True, help="dataset folder (rerun the same command to resume)")
-    lb.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
-    lb.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
-    lb.add_argument("--backend", default="loky", choices=["loky", "dask"], help="parallel backend")
-    lb.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
-    from agents.ga import LABELLER
+    from experiments import label
+    from experiments.train import train
+    from experiments.train_sb3 import train_sb3
 
-    lb.add_argument("--engine", default=LABELLER.engine, choices=["pygad", "vectorized"], help="GA engine")
-    lb.add_argument("--population", type=int, default=LABELLER.population, help="GA population")
-    lb.add_argument("--generations", type=int, default=LABELLER.generations, help="GA generations")
+    lb = add("label", "GA-optimal gains for N random conditions (a resumable dataset)", cmd_label)
+    lb.add_argument("--out", required=True, help="dataset folder (rerun the same command to resume)")
+    label_args, ga_args = _label_args()
+    label_args.add(lb)
+    workers = signature_default(label.run, "workers")
+    lb.add_argument("--workers", type=int, default=workers, help="parallel workers (default: all cores)")
     lb.add_argument(
-        "--polish", type=int, default=LABELLER.polish, help="Nelder-Mead starts after the GA (0: none)"
+        "--backend",
+        default=signature_default(label.run, "backend"),
+        choices=["loky", "dask"],
+        help="parallel backend",
     )
-    lb.add_argument("--restarts", type=int, default=LABELLER.restarts, help="independent GA + polish runs")
+    lb.add_argument(
+        "--scheduler",
+        default=signature_default(label.run, "scheduler"),
+        help="address of an existing Dask scheduler",
+    )
+    ga_args.add(lb)
     lb.add_argument(
         "--no-library",
         action="store_true",
@@ -332,181 +460,31 @@ def parser() -> argparse.ArgumentParser:
     lb.add_argument(
         "--audit",
         type=int,
-        default=10,
+        default=label.CLI_AUDIT,
         help="conditions re-optimised by differential evolution for DIR/quality.json (0: statistics only)",
     )
-    lb.add_argument("--shard-size", type=int, default=25, help="conditions per shard file")
-    from experiments.label import LOW_SETPOINT_RANGE_RPM
-
-    lb.add_argument(
-        "--low-setpoint-share",
-        type=float,
-        default=0.0,
-        metavar="SHARE",
-        help="in [0, 1]: each condition's set-point is drawn from --low-setpoint-range with this probability"
-        " (0: all from the paper's range)",
-    )
-    lb.add_argument(
-        "--low-setpoint-range",
-        default=None,
-        metavar="LO,HI",
-        help="rpm, 0 <= LO < HI <= 3000, with --low-setpoint-share > 0 (default:"
-        f" {','.join(f'{x:g}' for x in LOW_SETPOINT_RANGE_RPM)})",
-    )
-    _progress(lb)
-
-    from experiments.closed_loop import PROFILE_REFERENCES
-    from experiments.train import CONSTANT_STARTS
+    _progress(lb, signature_default(label.run, "progress"))
 
     tr = add("train", "train the LSTM (or ANN) gain predictor on a label dataset", cmd_train)
-    tr.add_argument("--model", required=True, choices=["lstm", "ann"], help="network kind")
     tr.add_argument("--data", required=True, help="a `dcmotor label` folder")
     tr.add_argument("--out", required=True, help="checkpoint folder")
-    tr.add_argument("--epochs", type=int, default=200, help="maximum epochs")
-    tr.add_argument("--batch-size", type=int, default=32, help="sequences per batch")
-    tr.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
-    tr.add_argument("--patience", type=int, default=20, help="early-stopping patience (epochs)")
-    tr.add_argument("--seed", type=int, default=0, help="training seed")
-    tr.add_argument(
-        "--recipe",
-        default="paper",
-        choices=["paper", "extended", "adaptive"],
-        help="paper: 3 PID features, softplus gains; extended: + set-point and speed, log-space loss;"
-        " adaptive: + armature current, then closed-loop CMA-ES (--closed-loop-generations)",
-    )
-    tr.add_argument("--hidden", default="128,64", help="hidden sizes, comma-separated")
-    tr.add_argument(
-        "--closed-loop-generations",
-        type=int,
-        default=0,
-        help="CMA-ES generations on the closed loop (0: off)",
-    )
-    tr.add_argument("--closed-loop-minutes", type=float, default=15.0, help="time budget of the CMA-ES phase")
-    tr.add_argument(
-        "--closed-loop-profiles",
-        type=float,
-        default=0.25,
-        help="share of set-point/load profiles per minibatch",
-    )
-    tr.add_argument(
-        "--closed-loop-profile-change",
-        type=float,
-        default=0.0,
-        help="rpm by which a profile's set-point moves at each change (0: drawn over the whole range)",
-    )
-    tr.add_argument(
-        "--closed-loop-profile-reference",
-        default="fixed",
-        choices=list(PROFILE_REFERENCES),
-        help="a profile's J_ref in the fitness: the fixed gains' J, or the GA oracle's (tuned per profile)",
-    )
-    tr.add_argument(
-        "--closed-loop-start",
-        default="best",
-        choices=["best", "imitation", *CONSTANT_STARTS],
-        help="where CMA-ES starts (best: the start head that scores best on validation)",
-    )
-    tr.add_argument(
-        "--closed-loop-extra",
-        default=None,
-        metavar="DIR",
-        help="a second `dcmotor label` folder whose conditions join the closed-loop phase only (not the"
-        " imitation): its first 80 %% train, the rest validate",
-    )
-    tr.add_argument(
-        "--closed-loop-extra-share",
-        type=float,
-        default=None,
-        help="share of every closed-loop minibatch drawn from --closed-loop-extra (default 0.1)",
-    )
-    tr.add_argument(
-        "--closed-loop-settle-horizon",
-        type=float,
-        default=0.0,
-        metavar="S",
-        help="in the fitness only, a step not settled at its end is run on to S seconds, and its settling"
-        " term ramps up to the penalty with the time it settles there (0: off; 3-60)",
-    )
-    tr.add_argument(
-        "--closed-loop-cvar",
-        type=float,
-        default=0.0,
-        help="weight of the worst 10 %% of log-ratios in the fitness",
-    )
-    tr.add_argument(
-        "--gain-low",
-        default="0,0,0",
-        help="lower bounds Kp,Ki,Kd of the action head's gains (not --recipe paper)",
-    )
-    tr.add_argument(
-        "--gain-high",
-        default="10,10,10",
-        help="upper bounds Kp,Ki,Kd of the action head's gains (not --recipe paper)",
-    )
-    tr.add_argument(
-        "--head-skip",
-        action="store_true",
-        help="the output layer also sees tanh of the standardised inputs (a skip connection)",
-    )
+    for group in _train_args():
+        group.add(tr)
     tr.add_argument(
         "--workers",
         type=int,
-        default=None,
+        default=signature_default(train, "workers"),
         help="processes of the closed-loop phase (default: all cores; the weights do not depend on it)",
     )
-    tr.add_argument("--dagger-rounds", type=int, default=0, help="DAgger rounds after supervised training")
-    tr.add_argument("--dagger-epochs", type=int, default=25, help="epochs per DAgger round")
     tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tr.add_argument("--force", action="store_true", help="overwrite a finished checkpoint in --out")
-    _progress(tr)
+    _progress(tr, signature_default(train, "progress"))
 
     rl = add("train-sb3", "train a Stable-Baselines3 agent on DCMotorPID-v0", cmd_train_sb3)
-    rl.add_argument("--algo", required=True, choices=SB3_NAMES, help="SB3 algorithm")
-    rl.add_argument(
-        "--timesteps", type=int, default=None, help="environment steps (default: the file's n_timesteps)"
-    )
-    rl.add_argument(
-        "--conf-file", default=None, help="RL Zoo hyperparameter file (default: agents/hyperparams/ALGO.yml)"
-    )
     rl.add_argument("--out", required=True, help="output folder (model.zip, model.json, tb/, monitor/)")
     rl.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
-    rl.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
-    rl.add_argument("--seed", type=int, default=0, help="training seed")
-    rl.add_argument("--eval-freq", type=int, default=15_000, help="evaluate every this many steps")
-    rl.add_argument("--n-eval", type=int, default=10, help="held-out evaluation conditions")
-    rl.add_argument(
-        "--n-envs",
-        type=int,
-        default=None,
-        help="motors in the batched VecEnv (default: the file's n_envs)",
-    )
-    rl.add_argument(
-        "--hyperparams",
-        nargs="*",
-        default=[],
-        metavar="KEY:VALUE",
-        help="override the file's hyperparameters (RL Zoo syntax)",
-    )
-    rl.add_argument(
-        "--env-kwargs",
-        nargs="*",
-        default=[],
-        metavar="KEY:VALUE",
-        help="env options, e.g. action_map:residual action_decades:[1,1,1]",
-    )
-    rl.add_argument(
-        "--residual-base",
-        default=None,
-        choices=RESIDUAL_BASES,
-        help="learn a residual around this controller's gains (needs --env-kwargs action_map:residual)",
-    )
-    rl.add_argument(
-        "--residual-base-table",
-        default=None,
-        metavar="PATH",
-        help="the gain table for --residual-base (default: the shipped one of --preset)",
-    )
-    _progress(rl, default=False)
+    _sb3_args().add(rl)
+    _progress(rl, signature_default(train_sb3, "progress"))
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
     _controllers(bn, None)
@@ -558,19 +536,8 @@ def parser() -> argparse.ArgumentParser:
     )
     gd.add_argument("--checkpoint", required=True, help="an LSTM or ANN checkpoint folder")
     gd.add_argument("--out", required=True, help="folder for the guarded checkpoint (may be --checkpoint)")
-    from agents.guard import IntegralGuard
-
-    gdef = IntegralGuard()
-    gd.add_argument("--ki", type=float, default=gdef.ki, help="Ki while recovering")
-    gd.add_argument("--kp", type=float, default=gdef.kp, help="the largest Kp while recovering")
-    gd.add_argument("--ki-off", type=float, default=gdef.ki_off, help="the network's Ki that counts as off")
-    gd.add_argument("--width", type=float, default=gdef.width, help="fires within this many 2 %% bands")
-    gd.add_argument("--horizon", type=float, default=gdef.horizon_s, help="not reaching the band within [s]")
-    gd.add_argument("--persist", type=int, default=gdef.persist, help="decisions in a row that look stuck")
+    _guard_args().add(gd)
     gd.add_argument("--remove", action="store_true", help="write the checkpoint without a guard instead")
-
-    pf = add("perf", "simulator speed and memory benchmark", cmd_perf)
-    pf.add_argument("--quick", action="store_true", help="fewer repetitions")
     return ap
 
 
@@ -597,6 +564,8 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{args.command}: --controllers is required")
         args.controllers = DEFAULT_CONTROLLERS[args.command]
     fn: Callable[[argparse.Namespace], int] = args.fn
+    if args.command not in _NO_KERNELS and not kernels_cached():
+        print("compiling the simulation kernels (once; cached afterwards)...", file=sys.stderr, flush=True)
     from experiments.procs import Terminated, sigterm_as_interrupt
 
     def last_words(terminated: bool) -> str:

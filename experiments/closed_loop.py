@@ -23,7 +23,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,13 +34,17 @@ from experiments.harness import Run, evaluate
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
+#: the share of every minibatch drawn from ``ClosedLoopConfig.extra_data`` unless ``extra_share`` says
+EXTRA_SHARE = 0.1
 
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
     """CMA-ES settings of the closed-loop phase (``generations = 0``: no closed-loop phase)."""
 
+    #: CMA-ES generations on the closed loop (0: off)
     generations: int = 0
+    #: time budget of the CMA-ES phase [min]
     minutes: float = 15.0
     batch: int = 64
     popsize: int = 16
@@ -48,41 +52,47 @@ class ClosedLoopConfig:
     val_every: int = 10
     n_val: int = 128
     clip_log_ratio: float = math.log(1000.0)
-    #: share of every minibatch (and of the validation set) that is a random set-point/load profile
+    #: share of set-point/load profiles in every minibatch (and in the validation set): random profiles
     #: (``training_profiles``), so that the scheduler also learns set-point changes during operation
     profile_share: float = 0.25
     n_profiles: int = 400
-    #: 0: each profile's set-points drawn independently over the paper's range (mostly large jumps);
-    #: > 0: after the first, each set-point moves from the last by up to this many rpm (the moderate
-    #: changes of a drive in operation, with the integrator charged by the load)
+    #: rpm by which a profile's set-point moves at each change (0: each drawn over the paper's whole
+    #: range, mostly large jumps; > 0: the moderate changes of a drive in operation, with the integrator
+    #: charged by the load)
     profile_change_rpm: float = 0.0
-    #: what a profile's J is compared with: ``"fixed"``, the documented fixed gains' J; ``"oracle"``, the
-    #: GA's best constant gains for the whole profile (as the bench's ``ga-oracle``, tuned once per
-    #: profile). The mean log-ratio does not depend on it, but the worst 10 % (``cvar``) does: against the
-    #: fixed gains profiles look easy and that term never sees them
-    profile_reference: str = "fixed"
-    #: fitness = mean log-ratio + ``cvar`` x the mean of the worst 10 % (weights the failures)
+    #: a profile's J_ref in the fitness: fixed, the documented fixed gains' J; oracle, the GA's best
+    #: constant gains for the whole profile (as the bench's ga-oracle, tuned once per profile). The mean
+    #: log-ratio does not depend on it, but the worst 10 % (``cvar``) does: against the fixed gains
+    #: profiles look easy and that term never sees them
+    profile_reference: str = field(default="fixed", metadata={"choices": PROFILE_REFERENCES})
+    #: weight of the worst 10 % of log-ratios in the fitness (mean log-ratio + cvar x their mean)
     cvar: float = 0.0
-    #: where CMA-ES starts: ``"best"`` (the start head that scores best on validation), ``"imitation"``,
-    #: or the name of another start (``"fixed"``, ``"median-label"`` in training); the kept head is the
-    #: best on validation among every start and every generation's mean either way
+    #: where CMA-ES starts: best (the start head that scores best on validation), imitation, or the name
+    #: of another start (fixed, median-label in training); the kept head is the best on validation among
+    #: every start and every generation's mean either way
     start: str = "best"
-    #: a second label dataset (``dcmotor label`` folder) whose conditions join the closed-loop phase only
-    #: (not the imitation): ``extra_share`` of every minibatch is drawn from its first 80 %, and its last
-    #: 20 % join the validation conditions. For rare conditions (low set-points) the imitation should not
-    #: be bent towards, but the closed loop must see.
+    #: a second label dataset (a ``dcmotor label`` folder) whose conditions join the closed-loop phase
+    #: only (not the imitation): its first 80 % train, the rest validate. For rare conditions (low
+    #: set-points) the imitation should not be bent towards, but the closed loop must see
     extra_data: str | None = None
-    extra_share: float = 0.0
-    #: > 0: in the fitness only, a step that has not settled at the end of its horizon D is run on to
-    #: ``settle_horizon_s`` (> D), and its settling term ramps from D (settled at D) to
-    #: ``UNDEFINED_TERM_PENALTY`` (not settled by then) with the time it settles there
-    #: (``training_objectives``; only where the label settled). Eq. 21's penalty is flat in how nearly a
-    #: step settles, and CMA-ES got no slope towards it; this one is continuous at both ends.
-    #: Validation and every reported figure are plain eq. 21.
+    extra_share: float | None = field(
+        default=None,
+        metadata={
+            "help": f"share of every closed-loop minibatch drawn from extra_data (None: {EXTRA_SHARE:g} with"
+            " extra_data, 0 without)"
+        },
+    )
+    #: in the fitness only, a step not settled at the end of its horizon D is run on to this many seconds
+    #: (> D), and its settling term ramps from D up to the penalty with the time it settles there
+    #: (0: off; 3-60; ``training_objectives``, only where the label settled)
     settle_horizon_s: float = 0.0
+    # Eq. 21's penalty is flat in how nearly a step settles, and CMA-ES got no slope towards it; the
+    # ramp is continuous at both ends. Validation and every reported figure are plain eq. 21.
 
     def __post_init__(self) -> None:
         o = "ClosedLoopConfig"
+        if self.extra_share is None:  # the default: EXTRA_SHARE of the minibatch when there is extra data
+            object.__setattr__(self, "extra_share", 0.0 if self.extra_data is None else EXTRA_SHARE)
         for name, lo in (("generations", 0), ("batch", 1), ("popsize", 2), ("val_every", 1), ("n_val", 1)):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
@@ -112,6 +122,7 @@ class ClosedLoopConfig:
                 f"{o}.extra_share = {self.extra_share!r}: must be 0 without extra_data and > 0 with it"
                 f" (extra_data = {self.extra_data!r})"
             )
+        assert self.extra_share is not None
         if self.profile_share + self.extra_share >= 1.0 and self.extra_share > 0:
             raise ValueError(
                 f"{o}.extra_share = {self.extra_share!r}: with profile_share {self.profile_share!r} it"
@@ -129,14 +140,14 @@ class ClosedLoopConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for name in OPTIONAL_FIELDS:  # recorded when used: older records stay comparable
-            if d[name] == getattr(ClosedLoopConfig, name):
+        for name, off in OPTIONAL_FIELDS.items():  # recorded when used: older records stay comparable
+            if d[name] == off:
                 del d[name]
         return d
 
 
-#: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they differ from the default
-OPTIONAL_FIELDS = ("extra_data", "extra_share", "settle_horizon_s")
+#: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they are used (not this value)
+OPTIONAL_FIELDS: dict[str, Any] = {"extra_data": None, "extra_share": 0.0, "settle_horizon_s": 0.0}
 #: the share of the extra dataset's conditions that joins validation (``ClosedLoopConfig.extra_data``)
 EXTRA_VAL_FRACTION = 0.2
 
@@ -330,7 +341,8 @@ def finetune_head(
                 f" {heads['imitation'].size}"
             )
     extra_ref = np.zeros(0) if extra_ref is None else np.asarray(extra_ref, dtype=np.float64)
-    if len(extra_scs) != extra_ref.size or (cfg.extra_share > 0) != (len(extra_scs) > 0):
+    extra_share = cfg.extra_share or 0.0  # never None after __post_init__
+    if len(extra_scs) != extra_ref.size or (extra_share > 0) != (len(extra_scs) > 0):
         raise ValueError(
             f"extra conditions: {len(extra_scs)} scenarios and {extra_ref.size} references, with"
             f" ClosedLoopConfig.extra_share = {cfg.extra_share!r} (both or neither)"
@@ -379,7 +391,7 @@ def finetune_head(
     g = 0
     history: list[tuple[int, float]] = [(0, best_val)]
     n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
-    n_extra = min(max(1, round(cfg.extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
+    n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
     with parallel(workers) as pool:
         while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
             g += 1

@@ -27,7 +27,7 @@ import numbers
 import os
 import zipfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +38,7 @@ from agents.ga import LABELLER, GAConfig, tune_many
 from dcmotor_env._io import atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
-from dcmotor_env.params import GainBounds, get_preset
+from dcmotor_env.params import PRESETS, GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario, check_setpoint_range
 from experiments.procs import LOCK_NAME
@@ -48,6 +48,9 @@ METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
 FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
 #: the default ``LabelConfig.low_setpoint_range_rpm`` (and ``dcmotor label --low-setpoint-range``)
 LOW_SETPOINT_RANGE_RPM = (0.0, 30.0)
+#: conditions ``dcmotor label`` re-optimises by differential evolution for DIR/quality.json unless
+#: ``--audit`` says (``run``'s ``audit``; 0: the labels' statistics only)
+CLI_AUDIT = 10
 CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
 
 
@@ -59,18 +62,26 @@ class DatasetError(RuntimeError):
 class LabelConfig:
     """Everything that determines the labels (and so goes into the config hash)."""
 
+    #: number of operating conditions
     n: int
+    #: dataset seed (condition i depends on it and i)
     seed: int
-    preset: str = "paper"
+    #: plant preset
+    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
+    #: conditions per shard file
     shard_size: int = 25
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     ga: GAConfig = LABELLER
     duration_s: float = 1.5
-    #: share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm`` instead of the
-    #: paper's whole range (the same omega0 and load draws): below about 20 rpm under a large load, where
-    #: constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of its conditions
-    low_setpoint_share: float = 0.0
-    low_setpoint_range_rpm: tuple[float, float] = LOW_SETPOINT_RANGE_RPM
+    #: in [0, 1]: the share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm``
+    #: instead of the paper's whole range (the same omega0 and load draws): below about 20 rpm under a
+    #: large load, where constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of
+    #: its conditions (0: all from the paper's range)
+    low_setpoint_share: float = field(default=0.0, metadata={"metavar": "SHARE"})
+    #: rpm, 0 <= LO < HI <= 3000, with ``low_setpoint_share`` > 0
+    low_setpoint_range_rpm: tuple[float, float] = field(
+        default=LOW_SETPOINT_RANGE_RPM, metadata={"metavar": "LO,HI", "hint": "rpm"}
+    )
 
     def __post_init__(self) -> None:
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:

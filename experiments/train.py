@@ -52,31 +52,42 @@ class TrainConfig:
     inputs recorded from closed-loop rollouts of the labels through the harness, then (with
     ``closed_loop.generations > 0``) CMA-ES on the closed-loop objective."""
 
-    kind: str = "lstm"
-    recipe: str = "paper"
+    #: network kind
+    kind: str = field(default="lstm", metadata={"choices": KINDS})
+    #: paper: 3 PID features, softplus gains; extended: + set-point and speed, log-space loss;
+    #: adaptive: + armature current, then closed-loop CMA-ES (``--closed-loop-generations``)
+    recipe: str = field(default="paper", metadata={"choices": RECIPES})
+    #: hidden sizes, comma-separated
     hidden: tuple[int, ...] = (128, 64)
+    #: maximum epochs
     epochs: int = 200
+    #: sequences per batch
     batch_size: int = 32
+    #: Adam learning rate
     lr: float = 1e-3
+    #: early-stopping patience (epochs)
     patience: int = 20
+    #: training seed
     seed: int = 0
     split_seed: int = 0
     test_fraction: float = 0.2
     val_fraction: float = 0.1
     eval_every: int = 10
     n_eval: int = 8
-    #: DAgger-style rounds after the supervised phase: roll the current model out on the training
-    #: conditions, add the states it visits (labelled with the condition's GA gains), train on.
+    #: DAgger rounds after supervised training: roll the current model out on the training conditions,
+    #: add the states it visits (labelled with the condition's GA gains), train on
     dagger_rounds: int = 0
+    #: epochs per DAgger round
     dagger_epochs: int = 25
     #: CMA-ES on the closed-loop objective after imitation (``experiments.closed_loop``; 0 generations: off)
     closed_loop: ClosedLoopConfig = field(default_factory=ClosedLoopConfig)
-    #: the box the action head's gains live in (recipes ``extended`` and ``adaptive``; labels outside it
-    #: are clipped onto it). The default is the env's (0, 10)^3; a box of gains that are each stable,
+    #: the box the action head's gains live in (recipes extended and adaptive, not paper; labels outside
+    #: it are clipped onto it). The default is the env's (0, 10)^3; a box of gains that are each stable,
     #: such as Kd in [1e-3, 0.05] (docs/model.md, "A box of stable gains"), keeps a scheduler from diverging
     gain_bounds: GainBounds = field(default_factory=GainBounds)
-    #: the output layer also sees tanh of the standardised inputs (``ModelConfig.skip``): the closed-loop
-    #: phase, which tunes that layer alone, can then act on the error, integral and current directly
+    #: the output layer also sees tanh of the standardised inputs (a skip connection, ``ModelConfig.skip``):
+    #: the closed-loop phase, which tunes that layer alone, can then act on the error, integral and
+    #: current directly
     head_skip: bool = False
 
     def __post_init__(self) -> None:
