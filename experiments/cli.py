@@ -176,8 +176,8 @@ def train_summary(res: dict[str, Any], out: str | os.PathLike[str]) -> list[str]
         f"dcmotor train: checkpoint in {out} ({res.get('train_seconds', 0):.0f} s)",
         f"  epochs run {res.get('epochs_run')}{' (stopped early)' if res.get('stopped_early') else ''};"
         f" best epoch {res.get('best_epoch')}, validation loss {_g(res.get('val_loss'))}",
-        f"  test loss {_g(res.get('test_loss'))}; median relative error"
-        + ", ".join(f" {k} {_g(err.get(k.lower()), '.3g')}" for k in ("Kp", "Ki", "Kd")),
+        f"  test loss {_g(res.get('test_loss'))}; median relative error "
+        + ", ".join(f"{k} {_g(err.get(k.lower()), '.3g')}" for k in ("Kp", "Ki", "Kd")),
     ]
     if "dagger_round" in res:
         lines.append(
@@ -241,19 +241,23 @@ def label_summary(out: Path, csv_path: Path) -> list[str]:
 
 def kernels_cached() -> bool:
     """Whether numba's cache holds compiled simulation kernels (``dcmotor_env/kernel.py``), found without
-    importing ``dcmotor_env``: its index files (``kernel.*.nbi``) in ``dcmotor_env/__pycache__``, under
-    ``NUMBA_CACHE_DIR``, or in the user-wide cache numba falls back on when the package is read-only."""
+    importing ``dcmotor_env``: its index files (``kernel.*.nbi``) where numba looks, i.e. under
+    ``NUMBA_CACHE_DIR`` if set, else in ``dcmotor_env/__pycache__`` or the user-wide cache numba falls
+    back on when the package is read-only (``numba.core.caching``'s locators)."""
+    import hashlib
     import importlib.util
 
     spec = importlib.util.find_spec("dcmotor_env")
     if spec is None or spec.origin is None:
         return True  # nothing to say
-    pkg = Path(spec.origin).parent
-    if any((pkg / "__pycache__").glob("kernel.*.nbi")):
-        return True
-    roots = [Path(os.environ["NUMBA_CACHE_DIR"])] if os.environ.get("NUMBA_CACHE_DIR") else []
-    roots.append(Path.home() / ".cache" / "numba")
-    return any(any(r.glob(f"**/{pkg.name}/kernel.*.nbi")) for r in roots if r.is_dir())
+    pkg = os.path.dirname(os.path.abspath(spec.origin))
+    sub = f"{os.path.basename(pkg)}_{hashlib.sha1(pkg.encode()).hexdigest()}"  # numba's cache subpath
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        dirs = [Path(os.environ["NUMBA_CACHE_DIR"]) / sub]
+    else:
+        user = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba" / sub
+        dirs = [Path(pkg) / "__pycache__", user]
+    return any(any(d.glob("kernel.*.nbi")) for d in dirs)
 
 
 #: commands that run no simulation

@@ -315,6 +315,7 @@ def finetune_head(
     workers: int = 1,
     extra_scs: Sequence[Scenario] = (),
     extra_ref: np.ndarray | None = None,
+    progress: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
 
@@ -323,12 +324,8 @@ def finetune_head(
     An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
     stable gains give it a slope to descend. ``workers``: processes that score a generation's candidates
     (the result does not depend on it). ``extra_scs`` / ``extra_ref``: the conditions and label J of
-    ``cfg.extra_data`` (its first 80 % train, the rest validate)."""
-    import cma
-    from joblib import delayed
-
-    from experiments.procs import parallel
-
+    ``cfg.extra_data`` (its first 80 % train, the rest validate). ``progress``: a bar on stderr (the
+    references, the start heads, then one step per generation)."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: must be an int >= 1")
     # the heads CMA-ES may start from, as flat vectors (checked before any rollout)
@@ -353,12 +350,56 @@ def finetune_head(
     if cfg.start != "best" and cfg.start not in heads:
         raise ValueError(f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}")
 
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.generations, unit="gen", desc="closed loop: setting up", smoothing=0.1)
+    try:
+        return _finetune(
+            make_controller, weights, preset, train_scs, train_ref, val_scs, val_ref, cfg, seed, log,
+            heads, workers, extra_scs, extra_ref, bar,
+        )  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _finetune(
+    make_controller: Callable[[dict[str, np.ndarray]], Any],
+    weights: dict[str, np.ndarray],
+    preset: str,
+    train_scs: Sequence[Scenario],
+    train_ref: np.ndarray,
+    val_scs: Sequence[Scenario],
+    val_ref: np.ndarray,
+    cfg: ClosedLoopConfig,
+    seed: int,
+    log: Callable[[str, float, int], None] | None,
+    heads: dict[str, np.ndarray],
+    workers: int,
+    extra_scs: Sequence[Scenario],
+    extra_ref: np.ndarray,
+    bar: Any,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """:func:`finetune_head` after its checks; ``bar``: a tqdm bar of ``cfg.generations`` steps, or None."""
+    import cma
+    from joblib import delayed
+
+    from experiments.procs import parallel
+
+    def stage(text: str) -> None:
+        if bar is not None:
+            bar.set_description_str(f"closed loop: {text}")
+
     def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
         return head_objectives(make_controller, weights, [theta], scs, preset)[0]
 
     def val_score(theta: np.ndarray) -> float:
         return float(np.exp(np.mean(log_ratios(objective(theta, val_all), val_ref_all, cfg.clip_log_ratio))))
 
+    extra_share = cfg.extra_share or 0.0
+    n_extra_val = round(EXTRA_VAL_FRACTION * len(extra_scs))
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     n_steps = len(train_scs)
     profiles: list[Scenario] = []
@@ -369,6 +410,7 @@ def finetune_head(
         # per-scenario constant: it moves the mean term's optimum nowhere, but it decides which
         # log-ratios are the worst 10 % and it scales the reported ratio)
         profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
+        stage(f"J_ref of {len(profiles)} profiles ({cfg.profile_reference} gains)")
         prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
         n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
     n_extra_tr = len(extra_scs) - n_extra_val
@@ -376,6 +418,7 @@ def finetune_head(
     val_all = list(val_scs) + profiles[:n_prof_val] + list(extra_scs[n_extra_tr:])
     val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val], extra_ref[n_extra_tr:]])
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
+    stage(f"scoring {len(heads)} start heads on {len(val_all)} validation conditions")
     start_scores = {name: val_score(theta) for name, theta in heads.items()}
     best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
     best_theta, best_val = heads[best_name].copy(), start_scores[best_name]
@@ -392,6 +435,7 @@ def finetune_head(
     history: list[tuple[int, float]] = [(0, best_val)]
     n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
     n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
+    stage(f"CMA-ES from {start_name} (at most {cfg.minutes:g} min)")
     with parallel(workers) as pool:
         while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
             g += 1
@@ -435,6 +479,9 @@ def finetune_head(
                     log("closed_loop/val_geomean_ratio", v, g)
                 if v < best_val:
                     best_val, best_theta = v, np.asarray(es.mean).copy()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(fitness=f"{np.mean(fit):.3g}", best_val=f"{best_val:.4g}")
     summary = {
         "config": cfg.to_dict(),
         "generations_run": g,

@@ -19,6 +19,7 @@ files, and a rerun computes exactly the missing shards.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -447,11 +448,40 @@ def assemble_csv(out: Path, cfg: LabelConfig) -> Path:
     return path
 
 
-def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Path:
+@contextlib.contextmanager
+def _elapsed_bar(desc: str, enabled: bool) -> Iterator[None]:
+    """A bar on stderr that shows the time spent in a step that reports no progress of its own (the
+    audit's pool returns all its results at once); refreshed every second."""
+    if not enabled:
+        yield
+        return
+    import threading
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, bar_format="{desc}: {elapsed} elapsed")
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(1.0):
+            bar.refresh()
+
+    t = threading.Thread(target=tick, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
+        bar.close()
+
+
+def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progress: bool = False) -> Path:
     """``DIR/quality.json``: the label-quality figures of the dataset. ``n_audit`` conditions spread over
     the dataset are re-optimised by an independent optimiser (``experiments.label_quality``:
     differential evolution + Nelder-Mead) and their J_label / J_best summarised; plus the labels' own
-    statistics. Kept while the dataset's config hash is the same (a rerun does not redo it)."""
+    statistics. Kept while the dataset's config hash is the same (a rerun does not redo it).
+    ``progress``: the audit's elapsed time on stderr."""
     from experiments.label_quality import DE_SETTINGS, _reference_many, ratio_figures
 
     path = out / "quality.json"
@@ -492,7 +522,9 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
     }
     if idx.size:
         scs = [cfg.condition(int(i))[0] for i in idx]
-        ref = np.array([r[0] for r in _reference_many(scs, plant, workers)])
+        desc = f"audit: {idx.size} labels against differential evolution on {min(workers, idx.size)} workers"
+        with _elapsed_bar(desc, progress):
+            ref = np.array([r[0] for r in _reference_many(scs, plant, workers)])
         body["audit"] = {
             "indices": idx.tolist(),
             "reference": {
@@ -577,7 +609,7 @@ def _run_locked(
         if bar is not None:
             bar.close()
     csv_path = assemble_csv(out, cfg)
-    write_quality(out, cfg, audit, w)
+    write_quality(out, cfg, audit, w, progress)
     return csv_path
 
 

@@ -186,14 +186,17 @@ def _key(s: Scenario) -> str:
     return json.dumps(s.to_dict(), sort_keys=True)
 
 
-def label_rollout_inputs(ds: LabelDataset, spec: str) -> np.ndarray:
-    """(N, T, n) inputs of feature spec ``spec`` along each condition's label rollout (harness)."""
+def label_rollout_inputs(ds: LabelDataset, spec: str, progress: bool = False) -> np.ndarray:
+    """(N, T, n) inputs of feature spec ``spec`` along each condition's label rollout (harness;
+    ``progress``: its bar)."""
     from agents.learned import INFO_KEYS, feature_rows
     from experiments.harness import evaluate
 
     scs = ds.scenarios(np.arange(len(ds)))
     keys = INFO_KEYS[spec]
-    runs = evaluate([("labels", LabelSchedule(scs, ds.gains))], scs, ds.preset, trace_keys=keys)
+    runs = evaluate(
+        [("labels", LabelSchedule(scs, ds.gains))], scs, ds.preset, trace_keys=keys, progress=progress
+    )
     t_steps = scs[0].grid(get_preset(ds.preset))[0]
     out = np.empty((len(runs), t_steps, len(FEATURE_SPECS[spec]["names"])))
     for k, r in enumerate(runs):
@@ -234,8 +237,10 @@ def _dagger(
     opt: Any,
     gen: Any,
     writer_dir: Path,
+    progress: bool = False,
 ) -> None:
-    """DAgger rounds; model selection by the closed-loop median objective on the validation conditions."""
+    """DAgger rounds; model selection by the closed-loop median objective on the validation conditions.
+    ``progress``: a bar of the rounds on stderr."""
     import torch
     from torch.utils.tensorboard import SummaryWriter
 
@@ -248,6 +253,11 @@ def _dagger(
     writer.add_scalar("dagger/val_closed_loop_objective", best_j, 0)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
     xs, ys = [x[torch.from_numpy(fit_idx)]], [y[torch.from_numpy(fit_idx)]]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.dagger_rounds, unit="round", desc="DAgger")
     for r in range(1, cfg.dagger_rounds + 1):
         w_now = _weights(model)
         raw, _ = rollout(_controller(cfg.kind, w_now, meta), fit_scs, preset)
@@ -271,6 +281,11 @@ def _dagger(
             best_j, best_round = j, r
             res = {**meta["results"], "dagger_round": r, "val_closed_loop_objective": j}
             ck.save(out, w_now, {**meta, "results": res})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(val_objective=f"{j:.4g}", best_round=best_round)
+    if bar is not None:
+        bar.close()
     writer.close()
     atomic_write_text(
         out / "dagger.json", json.dumps({"best_round": best_round, "val_objective": best_j}) + "\n"
@@ -313,9 +328,11 @@ def _closed_loop_phase(
     val_idx: np.ndarray,
     writer_dir: Path,
     workers: int,
+    progress: bool = False,
 ) -> None:
     """CMA-ES on the head of the selected checkpoint (``experiments.closed_loop``); keeps the best on
-    validation and records the phase in the checkpoint and in ``closed_loop.json``."""
+    validation and records the phase in the checkpoint and in ``closed_loop.json``. ``progress``: a bar
+    of the generations on stderr."""
     from torch.utils.tensorboard import SummaryWriter
 
     from experiments.closed_loop import finetune_head
@@ -348,6 +365,7 @@ def _closed_loop_phase(
         workers=workers,
         extra_scs=extra_scs,
         extra_ref=extra_ref,
+        progress=progress,
     )
     if extra is not None:
         summary["extra_dataset"] = {"path": cfg.closed_loop.extra_data, "config_hash": extra.config_hash}
@@ -425,7 +443,7 @@ def _train_locked(
         sp = np.broadcast_to(ds.conditions[:, 1, None, None] * RAD_S_PER_RPM, raw[..., :1].shape)
         raw = np.concatenate([raw, sp, sp - raw[..., :1]], axis=-1)
     elif cfg.recipe == "adaptive":
-        raw = label_rollout_inputs(ds, "adaptive")
+        raw = label_rollout_inputs(ds, "adaptive", progress)
     flat = raw[split.train].reshape(-1, raw.shape[-1])
     mean, std = flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-12)
     x_all = ((raw - mean) / std).astype(np.float32)
@@ -604,9 +622,10 @@ def _train_locked(
             opt,
             gen,
             writer_dir=out / "tb",
+            progress=progress,
         )
     if cfg.closed_loop.generations and not (out / "closed_loop.json").exists():
-        _closed_loop_phase(cfg, out, ds, extra, fit_idx, val_idx, out / "tb", workers)
+        _closed_loop_phase(cfg, out, ds, extra, fit_idx, val_idx, out / "tb", workers, progress)
     # test-set figures of the selected weights
     weights, meta = ck.load(out)
     model.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
