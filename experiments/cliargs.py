@@ -7,7 +7,8 @@ back into an instance. For each field:
 - its default is the field's (or the attribute of ``base``, an instance whose values are the defaults,
   e.g. ``LabelConfig.ga``'s ``LABELLER``); a field without a default is a required flag;
 - its help is the field's doc: ``field(metadata={"help": ...})``, else the ``#:`` comment above the field
-  in the class's source (``help`` overrides it, for classes whose source is not ours to document);
+  in the class's source (``help`` overrides it, for classes whose source is not ours to document), with
+  the other flagged fields it names written as their flags (:meth:`DataclassArgs.cli_text`);
 - its type follows the annotation: ``int``, ``float``, ``str`` (``X | None`` alike, default None);
   ``bool`` with default False is a ``store_true`` switch, with default True ``--X/--no-X``;
   a ``tuple`` of numbers is one comma-separated value (``128,64``), parsed when the config is built so
@@ -159,6 +160,21 @@ class DataclassArgs:
             f.name: {**f.metadata, **(metadata or {}).get(f.name, {})} for f in dataclasses.fields(cls)
         }
 
+    def flag_of(self, name: str) -> str:
+        """The flag of field ``name``."""
+        return "--" + self._rename.get(name, self._prefix + name.replace("_", "-"))
+
+    def cli_text(self, doc: str, default: Any) -> str:
+        """A field's doc as its flag's help: the other fields it names by identifier (``extra_data``: a
+        name with an underscore, not a word) as their flags, and a leading "(None: X)" of a field whose
+        default is None as "(default: X)" (None is a flag not given)."""
+        for other in self._names:
+            if "_" in other:
+                doc = re.sub(rf"(?<![\w-]){re.escape(other)}(?![\w-])", self.flag_of(other), doc)
+        if default is None:
+            doc = doc.replace("(None: ", "(default: ")
+        return doc
+
     def default(self, name: str) -> Any:
         """The default of field ``name``: ``base``'s value, else the field's."""
         if self.base is not None:
@@ -171,14 +187,14 @@ class DataclassArgs:
         meta = self._meta
         out = []
         for name in self._names:
-            flag = "--" + self._rename.get(name, self._prefix + name.replace("_", "-"))
+            flag = self.flag_of(name)
             default = self.default(name)
             tp, _ = _unoptional(hints[name])
             parse = meta[name].get("parse")
             items = _tuple_items(tp)
             if parse is None and items is not None:
                 parse = _tuple_parser(*items, example=default, hint=meta[name].get("hint"))
-            text = self._help.get(name) or field_help(self.cls, name)
+            text = self._help.get(name) or self.cli_text(field_help(self.cls, name), default)
             out.append(
                 Flag(
                     field=name,

@@ -146,7 +146,7 @@ class SB3Config:
     eval_freq: int = 15_000
     #: held-out evaluation conditions
     n_eval: int = 10
-    #: motors in the batched VecEnv (None: the file's n_envs)
+    #: motors in the batched VecEnv (None: as many as the hyperparameter file says)
     n_envs: int | None = None
     #: override the file's hyperparameters (RL Zoo syntax, KEY:VALUE with VALUE read as JSON)
     hyperparams: dict[str, Any] | None = field(

@@ -86,7 +86,7 @@ def test_the_help_is_the_field_doc_where_the_class_is_ours(command: str) -> None
         for fl in group.flags:
             meta_help = {f.name: f.metadata.get("help") for f in dataclasses.fields(group.cls)}[fl.field]
             assert meta_help or fl.field in docs, f"{group.cls.__name__}.{fl.field} has no doc"
-            assert fl.help == field_help(group.cls, fl.field)
+            assert fl.help == group.cli_text(field_help(group.cls, fl.field), fl.default)
 
 
 def test_every_field_is_a_flag_or_deliberately_not() -> None:
