@@ -143,7 +143,7 @@ def _train_args() -> tuple[DataclassArgs, DataclassArgs, DataclassArgs]:
 
 @cache
 def _sb3_args() -> DataclassArgs:
-    from experiments.train_sb3 import SB3Config
+    from experiments.sb3_config import SB3Config
 
     return DataclassArgs(SB3Config, rename={"residual_base_path": "residual-base-table"})
 
@@ -434,8 +434,8 @@ def parser() -> argparse.ArgumentParser:
     _progress(rp, default=False)
 
     from experiments import label
+    from experiments.sb3_config import PROGRESS as SB3_PROGRESS
     from experiments.train import train
-    from experiments.train_sb3 import train_sb3
 
     lb = add("label", "GA-optimal gains for N random conditions (a resumable dataset)", cmd_label)
     lb.add_argument("--out", required=True, help="dataset folder (rerun the same command to resume)")
@@ -488,7 +488,7 @@ def parser() -> argparse.ArgumentParser:
     rl.add_argument("--out", required=True, help="output folder (model.zip, model.json, tb/, monitor/)")
     rl.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
     _sb3_args().add(rl)
-    _progress(rl, signature_default(train_sb3, "progress"))
+    _progress(rl, SB3_PROGRESS)
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
     _controllers(bn, None)

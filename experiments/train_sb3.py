@@ -28,7 +28,6 @@ import shutil
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -36,12 +35,12 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
-from agents.registry import RESIDUAL_BASES
 from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem, sha256_file
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env._io import atomic_write_text
-from dcmotor_env.params import PRESETS, get_preset
+from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
+from experiments.sb3_config import PROGRESS, SB3Config
 from experiments.summary import geomean
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
@@ -123,49 +122,6 @@ def _geomean_objective(runs: Any) -> float:
     return geomean([r.objective for r in runs])
 
 
-def _key_values(raw: list[str], flag: str) -> dict[str, Any]:
-    return parse_hyperparams(raw, flag)
-
-
-@dataclass(frozen=True)
-class SB3Config:
-    """What ``dcmotor train-sb3`` trains: ``train_sb3``'s arguments (the one source of their defaults
-    and of the command's flags)."""
-
-    #: SB3 algorithm
-    algo: str = field(metadata={"choices": ALGOS})
-    #: environment steps (None: the hyperparameter file's n_timesteps)
-    timesteps: int | None = None
-    #: RL Zoo hyperparameter file (None: agents/hyperparams/ALGO.yml)
-    conf_file: str | None = None
-    #: plant preset
-    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
-    #: training seed
-    seed: int = 0
-    #: evaluate every this many steps
-    eval_freq: int = 15_000
-    #: held-out evaluation conditions
-    n_eval: int = 10
-    #: motors in the batched VecEnv (None: as many as the hyperparameter file says)
-    n_envs: int | None = None
-    #: override the file's hyperparameters (RL Zoo syntax, KEY:VALUE with VALUE read as JSON)
-    hyperparams: dict[str, Any] | None = field(
-        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": _key_values}
-    )
-    #: env options, e.g. action_map:residual action_decades:[1,1,1]
-    env_kwargs: dict[str, Any] | None = field(
-        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": _key_values}
-    )
-    #: learn a residual around this controller's gains (needs env_kwargs action_map:residual)
-    residual_base: str | None = field(default=None, metadata={"choices": RESIDUAL_BASES})
-    #: the gain table for residual_base (None: the shipped one of the preset)
-    residual_base_path: str | None = field(default=None, metadata={"metavar": "PATH"})
-
-    def kwargs(self) -> dict[str, Any]:
-        """``train_sb3``'s keyword arguments but ``algo`` and ``timesteps``."""
-        return {f.name: getattr(self, f.name) for f in fields(self) if f.name not in ("algo", "timesteps")}
-
-
 def train_sb3(
     algo: str,
     timesteps: int | None,
@@ -175,7 +131,7 @@ def train_sb3(
     seed: int = SB3Config.seed,
     n_eval: int = SB3Config.n_eval,
     eval_freq: int = SB3Config.eval_freq,
-    progress: bool = False,
+    progress: bool = PROGRESS,
     n_envs: int | None = SB3Config.n_envs,
     hyperparams: dict[str, Any] | None = SB3Config.hyperparams,
     env_kwargs: dict[str, Any] | None = SB3Config.env_kwargs,

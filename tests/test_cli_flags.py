@@ -124,8 +124,8 @@ def test_the_required_flags_alone_build_the_default_configs(monkeypatch: pytest.
     from agents.ga import LABELLER
     from agents.guard import IntegralGuard
     from experiments.label import LabelConfig
+    from experiments.sb3_config import SB3Config
     from experiments.train import TrainConfig
-    from experiments.train_sb3 import SB3Config
 
     got: dict[str, Any] = {}
 
