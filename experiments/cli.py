@@ -1,5 +1,12 @@
 """The ``dcmotor`` command line: one function per subcommand, each a thin call into ``experiments``.
 
+The flags of ``train``, ``label``, ``train-sb3`` and ``guard`` are generated from their config dataclasses
+(``experiments.cliargs``: TrainConfig, ClosedLoopConfig and GainBounds; LabelConfig and the labeller's
+GAConfig; SB3Config; IntegralGuard), so each default and its help is written once, in the dataclass;
+run options (``--workers``, ``--progress``, ...) take the default of the function they are passed to.
+Long commands end with a summary of at most ``SUMMARY_LINES`` lines naming the file that holds the full
+record. Before the first simulation of an uncompiled checkout, one line says that numba compiles.
+
 Bad input (a wrong name, value or file) is one line on stderr and exit status 2; an unexpected internal
 error keeps its traceback.
 """
