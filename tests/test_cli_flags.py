@@ -113,7 +113,9 @@ def test_every_field_is_a_flag_or_deliberately_not() -> None:
             ), f"{group.cls.__name__}.{f.name}: neither a flag nor listed"
 
 
-def test_the_required_flags_alone_build_the_default_configs(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_required_flags_alone_build_the_default_configs(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
     from dataclasses import replace
 
     import agents.checkpoint
@@ -127,6 +129,7 @@ def test_the_required_flags_alone_build_the_default_configs(monkeypatch: pytest.
     from experiments.sb3_config import SB3Config
     from experiments.train import TrainConfig
 
+    monkeypatch.chdir(tmp_path)  # guard locks its --out O before it attaches
     got: dict[str, Any] = {}
 
     class Done(Exception):
