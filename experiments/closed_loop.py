@@ -23,7 +23,7 @@ import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -34,13 +34,17 @@ from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
+#: the share of every minibatch drawn from ``ClosedLoopConfig.extra_data`` unless ``extra_share`` says
+EXTRA_SHARE = 0.1
 
 
 @dataclass(frozen=True)
 class ClosedLoopConfig:
     """CMA-ES settings of the closed-loop phase (``generations = 0``: no closed-loop phase)."""
 
+    #: CMA-ES generations on the closed loop (0: off)
     generations: int = 0
+    #: time budget of the CMA-ES phase [min]
     minutes: float = 15.0
     batch: int = 64
     popsize: int = 16
@@ -48,41 +52,47 @@ class ClosedLoopConfig:
     val_every: int = 10
     n_val: int = 128
     clip_log_ratio: float = math.log(1000.0)
-    #: share of every minibatch (and of the validation set) that is a random set-point/load profile
+    #: share of set-point/load profiles in every minibatch (and in the validation set): random profiles
     #: (``training_profiles``), so that the scheduler also learns set-point changes during operation
     profile_share: float = 0.25
     n_profiles: int = 400
-    #: 0: each profile's set-points drawn independently over the paper's range (mostly large jumps);
-    #: > 0: after the first, each set-point moves from the last by up to this many rpm (the moderate
-    #: changes of a drive in operation, with the integrator charged by the load)
+    #: rpm by which a profile's set-point moves at each change (0: each drawn over the paper's whole
+    #: range, mostly large jumps; > 0: the moderate changes of a drive in operation, with the integrator
+    #: charged by the load)
     profile_change_rpm: float = 0.0
-    #: what a profile's J is compared with: ``"fixed"``, the documented fixed gains' J; ``"oracle"``, the
-    #: GA's best constant gains for the whole profile (as the bench's ``ga-oracle``, tuned once per
-    #: profile). The mean log-ratio does not depend on it, but the worst 10 % (``cvar``) does: against the
-    #: fixed gains profiles look easy and that term never sees them
-    profile_reference: str = "fixed"
-    #: fitness = mean log-ratio + ``cvar`` x the mean of the worst 10 % (weights the failures)
+    #: a profile's J_ref in the fitness: fixed, the documented fixed gains' J; oracle, the GA's best
+    #: constant gains for the whole profile (as the bench's ga-oracle, tuned once per profile). The mean
+    #: log-ratio does not depend on it, but the worst 10 % (``cvar``) does: against the fixed gains
+    #: profiles look easy and that term never sees them
+    profile_reference: str = field(default="fixed", metadata={"choices": PROFILE_REFERENCES})
+    #: weight of the worst 10 % of log-ratios in the fitness (mean log-ratio + cvar x their mean)
     cvar: float = 0.0
-    #: where CMA-ES starts: ``"best"`` (the start head that scores best on validation), ``"imitation"``,
-    #: or the name of another start (``"fixed"``, ``"median-label"`` in training); the kept head is the
-    #: best on validation among every start and every generation's mean either way
+    #: where CMA-ES starts: best (the start head that scores best on validation), imitation, or the name
+    #: of another start (fixed, median-label in training); the kept head is the best on validation among
+    #: every start and every generation's mean either way
     start: str = "best"
-    #: a second label dataset (``dcmotor label`` folder) whose conditions join the closed-loop phase only
-    #: (not the imitation): ``extra_share`` of every minibatch is drawn from its first 80 %, and its last
-    #: 20 % join the validation conditions. For rare conditions (low set-points) the imitation should not
-    #: be bent towards, but the closed loop must see.
+    #: a second label dataset (a ``dcmotor label`` folder) whose conditions join the closed-loop phase
+    #: only (not the imitation): its first 80 % train, the rest validate. For rare conditions (low
+    #: set-points) the imitation should not be bent towards, but the closed loop must see
     extra_data: str | None = None
-    extra_share: float = 0.0
-    #: > 0: in the fitness only, a step that has not settled at the end of its horizon D is run on to
-    #: ``settle_horizon_s`` (> D), and its settling term ramps from D (settled at D) to
-    #: ``UNDEFINED_TERM_PENALTY`` (not settled by then) with the time it settles there
-    #: (``training_objectives``; only where the label settled). Eq. 21's penalty is flat in how nearly a
-    #: step settles, and CMA-ES got no slope towards it; this one is continuous at both ends.
-    #: Validation and every reported figure are plain eq. 21.
+    extra_share: float | None = field(
+        default=None,
+        metadata={
+            "help": f"share of every closed-loop minibatch drawn from extra_data (None: {EXTRA_SHARE:g} with"
+            " extra_data, 0 without)"
+        },
+    )
+    #: in the fitness only, a step not settled at the end of its horizon D is run on to this many seconds
+    #: (> D), and its settling term ramps from D up to the penalty with the time it settles there
+    #: (0: off; 3-60; ``training_objectives``, only where the label settled)
     settle_horizon_s: float = 0.0
+    # Eq. 21's penalty is flat in how nearly a step settles, and CMA-ES got no slope towards it; the
+    # ramp is continuous at both ends. Validation and every reported figure are plain eq. 21.
 
     def __post_init__(self) -> None:
         o = "ClosedLoopConfig"
+        if self.extra_share is None:  # the default: EXTRA_SHARE of the minibatch when there is extra data
+            object.__setattr__(self, "extra_share", 0.0 if self.extra_data is None else EXTRA_SHARE)
         for name, lo in (("generations", 0), ("batch", 1), ("popsize", 2), ("val_every", 1), ("n_val", 1)):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
@@ -112,6 +122,7 @@ class ClosedLoopConfig:
                 f"{o}.extra_share = {self.extra_share!r}: must be 0 without extra_data and > 0 with it"
                 f" (extra_data = {self.extra_data!r})"
             )
+        assert self.extra_share is not None
         if self.profile_share + self.extra_share >= 1.0 and self.extra_share > 0:
             raise ValueError(
                 f"{o}.extra_share = {self.extra_share!r}: with profile_share {self.profile_share!r} it"
@@ -129,14 +140,14 @@ class ClosedLoopConfig:
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
-        for name in OPTIONAL_FIELDS:  # recorded when used: older records stay comparable
-            if d[name] == getattr(ClosedLoopConfig, name):
+        for name, off in OPTIONAL_FIELDS.items():  # recorded when used: older records stay comparable
+            if d[name] == off:
                 del d[name]
         return d
 
 
-#: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they differ from the default
-OPTIONAL_FIELDS = ("extra_data", "extra_share", "settle_horizon_s")
+#: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they are used (not this value)
+OPTIONAL_FIELDS: dict[str, Any] = {"extra_data": None, "extra_share": 0.0, "settle_horizon_s": 0.0}
 #: the share of the extra dataset's conditions that joins validation (``ClosedLoopConfig.extra_data``)
 EXTRA_VAL_FRACTION = 0.2
 
@@ -304,6 +315,7 @@ def finetune_head(
     workers: int = 1,
     extra_scs: Sequence[Scenario] = (),
     extra_ref: np.ndarray | None = None,
+    progress: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
 
@@ -312,12 +324,8 @@ def finetune_head(
     An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
     stable gains give it a slope to descend. ``workers``: processes that score a generation's candidates
     (the result does not depend on it). ``extra_scs`` / ``extra_ref``: the conditions and label J of
-    ``cfg.extra_data`` (its first 80 % train, the rest validate)."""
-    import cma
-    from joblib import delayed
-
-    from dcmotor_env.procs import parallel
-
+    ``cfg.extra_data`` (its first 80 % train, the rest validate). ``progress``: a bar on stderr (the
+    references, the start heads, then one step per generation)."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: must be an int >= 1")
     # the heads CMA-ES may start from, as flat vectors (checked before any rollout)
@@ -330,7 +338,8 @@ def finetune_head(
                 f" {heads['imitation'].size}"
             )
     extra_ref = np.zeros(0) if extra_ref is None else np.asarray(extra_ref, dtype=np.float64)
-    if len(extra_scs) != extra_ref.size or (cfg.extra_share > 0) != (len(extra_scs) > 0):
+    extra_share = cfg.extra_share or 0.0  # never None after __post_init__
+    if len(extra_scs) != extra_ref.size or (extra_share > 0) != (len(extra_scs) > 0):
         raise ValueError(
             f"extra conditions: {len(extra_scs)} scenarios and {extra_ref.size} references, with"
             f" ClosedLoopConfig.extra_share = {cfg.extra_share!r} (both or neither)"
@@ -341,12 +350,56 @@ def finetune_head(
     if cfg.start != "best" and cfg.start not in heads:
         raise ValueError(f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}")
 
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.generations, unit="gen", desc="closed loop: setting up", smoothing=0.1)
+    try:
+        return _finetune(
+            make_controller, weights, preset, train_scs, train_ref, val_scs, val_ref, cfg, seed, log,
+            heads, workers, extra_scs, extra_ref, bar,
+        )  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _finetune(
+    make_controller: Callable[[dict[str, np.ndarray]], Any],
+    weights: dict[str, np.ndarray],
+    preset: str,
+    train_scs: Sequence[Scenario],
+    train_ref: np.ndarray,
+    val_scs: Sequence[Scenario],
+    val_ref: np.ndarray,
+    cfg: ClosedLoopConfig,
+    seed: int,
+    log: Callable[[str, float, int], None] | None,
+    heads: dict[str, np.ndarray],
+    workers: int,
+    extra_scs: Sequence[Scenario],
+    extra_ref: np.ndarray,
+    bar: Any,
+) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """:func:`finetune_head` after its checks; ``bar``: a tqdm bar of ``cfg.generations`` steps, or None."""
+    import cma
+    from joblib import delayed
+
+    from dcmotor_env.procs import parallel
+
+    def stage(text: str) -> None:
+        if bar is not None:
+            bar.set_description_str(f"closed loop: {text}")
+
     def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
         return head_objectives(make_controller, weights, [theta], scs, preset)[0]
 
     def val_score(theta: np.ndarray) -> float:
         return float(np.exp(np.mean(log_ratios(objective(theta, val_all), val_ref_all, cfg.clip_log_ratio))))
 
+    extra_share = cfg.extra_share or 0.0
+    n_extra_val = round(EXTRA_VAL_FRACTION * len(extra_scs))
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     n_steps = len(train_scs)
     profiles: list[Scenario] = []
@@ -357,6 +410,7 @@ def finetune_head(
         # per-scenario constant: it moves the mean term's optimum nowhere, but it decides which
         # log-ratios are the worst 10 % and it scales the reported ratio)
         profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
+        stage(f"J_ref of {len(profiles)} profiles ({cfg.profile_reference} gains)")
         prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
         n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
     n_extra_tr = len(extra_scs) - n_extra_val
@@ -364,6 +418,7 @@ def finetune_head(
     val_all = list(val_scs) + profiles[:n_prof_val] + list(extra_scs[n_extra_tr:])
     val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val], extra_ref[n_extra_tr:]])
     tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
+    stage(f"scoring {len(heads)} start heads on {len(val_all)} validation conditions")
     start_scores = {name: val_score(theta) for name, theta in heads.items()}
     best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
     best_theta, best_val = heads[best_name].copy(), start_scores[best_name]
@@ -379,7 +434,8 @@ def finetune_head(
     g = 0
     history: list[tuple[int, float]] = [(0, best_val)]
     n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
-    n_extra = min(max(1, round(cfg.extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
+    n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
+    stage(f"CMA-ES from {start_name} (at most {cfg.minutes:g} min)")
     with parallel(workers) as pool:
         while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
             g += 1
@@ -423,6 +479,9 @@ def finetune_head(
                     log("closed_loop/val_geomean_ratio", v, g)
                 if v < best_val:
                     best_val, best_theta = v, np.asarray(es.mean).copy()
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(fitness=f"{np.mean(fit):.3g}", best_val=f"{best_val:.4g}")
     summary = {
         "config": cfg.to_dict(),
         "generations_run": g,

@@ -19,6 +19,7 @@ files, and a rerun computes exactly the missing shards.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -27,7 +28,7 @@ import numbers
 import os
 import zipfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -38,7 +39,7 @@ from agents.ga import LABELLER, GAConfig, tune_many
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.files import LOCK_NAME, atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
-from dcmotor_env.params import GainBounds, get_preset
+from dcmotor_env.params import PRESETS, GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario, check_setpoint_range
 
@@ -47,6 +48,9 @@ METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
 FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
 #: the default ``LabelConfig.low_setpoint_range_rpm`` (and ``dcmotor label --low-setpoint-range``)
 LOW_SETPOINT_RANGE_RPM = (0.0, 30.0)
+#: conditions ``dcmotor label`` re-optimises by differential evolution for DIR/quality.json unless
+#: ``--audit`` says (``run``'s ``audit``; 0: the labels' statistics only)
+CLI_AUDIT = 10
 CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
 
 
@@ -58,18 +62,26 @@ class DatasetError(RuntimeError):
 class LabelConfig:
     """Everything that determines the labels (and so goes into the config hash)."""
 
+    #: number of operating conditions
     n: int
+    #: dataset seed (condition i depends on it and i)
     seed: int
-    preset: str = "paper"
+    #: plant preset
+    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
+    #: conditions per shard file
     shard_size: int = 25
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     ga: GAConfig = LABELLER
     duration_s: float = 1.5
-    #: share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm`` instead of the
-    #: paper's whole range (the same omega0 and load draws): below about 20 rpm under a large load, where
-    #: constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of its conditions
-    low_setpoint_share: float = 0.0
-    low_setpoint_range_rpm: tuple[float, float] = LOW_SETPOINT_RANGE_RPM
+    #: in [0, 1]: the share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm``
+    #: instead of the paper's whole range (the same omega0 and load draws): below about 20 rpm under a
+    #: large load, where constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of
+    #: its conditions (0: all from the paper's range)
+    low_setpoint_share: float = field(default=0.0, metadata={"metavar": "SHARE"})
+    #: rpm, 0 <= LO < HI <= 3000, with ``low_setpoint_share`` > 0
+    low_setpoint_range_rpm: tuple[float, float] = field(
+        default=LOW_SETPOINT_RANGE_RPM, metadata={"metavar": "LO,HI", "hint": "rpm"}
+    )
 
     def __post_init__(self) -> None:
         if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
@@ -435,11 +447,40 @@ def assemble_csv(out: Path, cfg: LabelConfig) -> Path:
     return path
 
 
-def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Path:
+@contextlib.contextmanager
+def _elapsed_bar(desc: str, enabled: bool) -> Iterator[None]:
+    """A bar on stderr that shows the time spent in a step that reports no progress of its own (the
+    audit's pool returns all its results at once); refreshed every second."""
+    if not enabled:
+        yield
+        return
+    import threading
+
+    from tqdm import tqdm
+
+    bar = tqdm(desc=desc, bar_format="{desc}: {elapsed} elapsed")
+    stop = threading.Event()
+
+    def tick() -> None:
+        while not stop.wait(1.0):
+            bar.refresh()
+
+    t = threading.Thread(target=tick, daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        t.join()
+        bar.close()
+
+
+def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progress: bool = False) -> Path:
     """``DIR/quality.json``: the label-quality figures of the dataset. ``n_audit`` conditions spread over
     the dataset are re-optimised by an independent optimiser (``agents.de``:
     differential evolution + Nelder-Mead) and their J_label / J_best summarised; plus the labels' own
-    statistics. Kept while the dataset's config hash is the same (a rerun does not redo it)."""
+    statistics. Kept while the dataset's config hash is the same (a rerun does not redo it).
+    ``progress``: the audit's elapsed time on stderr."""
     from agents.de import DE_SETTINGS, reference_many
     from experiments.summary import ratio_figures
 
@@ -481,7 +522,9 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int) -> Pa
     }
     if idx.size:
         scs = [cfg.condition(int(i))[0] for i in idx]
-        ref = np.array([r[0] for r in reference_many(scs, plant, workers)])
+        desc = f"audit: {idx.size} labels against differential evolution on {min(workers, idx.size)} workers"
+        with _elapsed_bar(desc, progress):
+            ref = np.array([r[0] for r in reference_many(scs, plant, workers)])
         body["audit"] = {
             "indices": idx.tolist(),
             "reference": {
@@ -566,7 +609,7 @@ def _run_locked(
         if bar is not None:
             bar.close()
     csv_path = assemble_csv(out, cfg)
-    write_quality(out, cfg, audit, w)
+    write_quality(out, cfg, audit, w, progress)
     return csv_path
 
 

@@ -40,6 +40,7 @@ from agents.sb3_vec import INFO_METRICS
 from dcmotor_env.files import atomic_write_text, sha256_file
 from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import Scenario
+from experiments.sb3_config import PROGRESS, SB3Config
 from experiments.summary import geomean
 
 HYPERPARAMS = Path(__file__).resolve().parent.parent / "agents" / "hyperparams"
@@ -126,17 +127,17 @@ def train_sb3(
     timesteps: int | None,
     out: str | Path,
     *,
-    preset: str = "paper",
-    seed: int = 0,
-    n_eval: int = 10,
-    eval_freq: int = 15_000,
-    progress: bool = False,
-    n_envs: int | None = None,
-    hyperparams: dict[str, Any] | None = None,
-    env_kwargs: dict[str, Any] | None = None,
-    conf_file: str | Path | None = None,
-    residual_base: str | None = None,
-    residual_base_path: str | Path | None = None,
+    preset: str = SB3Config.preset,
+    seed: int = SB3Config.seed,
+    n_eval: int = SB3Config.n_eval,
+    eval_freq: int = SB3Config.eval_freq,
+    progress: bool = PROGRESS,
+    n_envs: int | None = SB3Config.n_envs,
+    hyperparams: dict[str, Any] | None = SB3Config.hyperparams,
+    env_kwargs: dict[str, Any] | None = SB3Config.env_kwargs,
+    conf_file: str | Path | None = SB3Config.conf_file,
+    residual_base: str | None = SB3Config.residual_base,
+    residual_base_path: str | Path | None = SB3Config.residual_base_path,
     force: bool = False,
 ) -> dict[str, Any]:
     """Train ``algo`` with the RL Zoo file ``conf_file`` (default ``agents/hyperparams/ALGO.yml``);
