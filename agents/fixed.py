@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.controller import Task
+from dcmotor_env.controller import GainController, Task
 from dcmotor_env.params import NOMINAL_GAINS, GainBounds
 
 __all__ = ["NOMINAL_GAINS", "FixedController"]
@@ -25,24 +25,24 @@ def check_in_bounds(gains: np.ndarray, bounds: GainBounds, what: str | None = No
             )
 
 
-class FixedController:
-    """Always the same (Kp, Ki, Kd), mapped to the env's action by the task's action map."""
+class FixedController(GainController):
+    """Always the same (Kp, Ki, Kd), applied exactly (a float64 action of the task's action map)."""
 
     #: acts on a batch of envs (the harness runs it through the vector env)
     batched = True
+    action_dtype = np.float64  # these gains, not their float32 rounding
 
     def __init__(self, gains: tuple[float, float, float] = NOMINAL_GAINS) -> None:
         g = np.asarray(gains, dtype=np.float64)
         if g.shape != (3,) or not np.all(np.isfinite(g)) or np.any(g < 0):
             raise ValueError(f"gains = {gains!r}: must be 3 finite numbers >= 0 (Kp, Ki, Kd)")
         self.gains = g
-        self._action = ActionMap().to_action(g, np.float64)  # reset maps it with the task's action map
+        self.action_map = ActionMap()  # reset takes the task's
 
     def reset(self, seed: int | None = None, task: Task | None = None) -> None:
-        amap = task.action_map if task is not None else ActionMap()
-        check_in_bounds(self.gains, amap.bounds)
-        self._action = amap.to_action(self.gains, np.float64)  # these gains, not their float32 rounding
+        self.action_map = task.action_map if task is not None else ActionMap()
+        check_in_bounds(self.gains, self.action_map.bounds)
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         o = np.asarray(obs)
-        return np.tile(self._action, (o.shape[0], 1)) if o.ndim == 2 else self._action.copy()
+        return np.tile(self.gains, (o.shape[0], 1)) if o.ndim == 2 else self.gains.copy()

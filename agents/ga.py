@@ -38,6 +38,7 @@ import numpy as np
 from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
+from dcmotor_env.controller import GainController
 from dcmotor_env.params import GainBounds, PlantConfig, get_preset
 from dcmotor_env.plant import closed_loop_stable, limits_free
 from dcmotor_env.scenario import Scenario, as_scenario
@@ -661,15 +662,19 @@ def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSeq
     return best
 
 
-class GAOracleController:
+class GAOracleController(GainController):
     """The benchmark's ``ga-oracle``: at every reset it tunes constant gains for that episode's scenario
-    (it sees the scenario, which no deployable controller can), then holds them."""
+    (it sees the scenario, which no deployable controller can), then holds them, applied exactly (a
+    float64 action)."""
+
+    action_dtype = np.float64
 
     def __init__(self, config: GAConfig | None = None, seed: int = 0) -> None:
         self.config = config or LABELLER
         self.seed = seed
         self.result: GAResult | None = None
-        self._action = np.zeros(3, dtype=np.float64)
+        self.action_map = ActionMap()
+        self._gains = self.action_map.to_gains(np.zeros(3))  # the action 0 until the first reset
 
     def seed_sequence(self, seed: int | None = None) -> np.random.SeedSequence:
         """The GA's seed for an episode reset with ``seed`` (``studies.fragility`` tunes with it too)."""
@@ -686,19 +691,14 @@ class GAOracleController:
             config=self.config,
             seed=self.seed_sequence(seed),
         )
-        self._action = self.action_for(self.result.gains, task.action_map)
+        self.action_map = task.action_map
+        self._gains = np.asarray(self.result.gains, dtype=np.float64)
 
-    @staticmethod
-    def action_for(gains: np.ndarray, action_map: ActionMap) -> np.ndarray:
-        """The action it holds for tuned ``gains``: float64, which the env maps back in float64, so it
-        applies the gains tuned, not their float32 rounding."""
-        return action_map.to_action(gains, np.float64)
-
-    @staticmethod
-    def applied_gains(gains: np.ndarray, action_map: ActionMap | None = None) -> np.ndarray:
+    @classmethod
+    def applied_gains(cls, gains: np.ndarray, action_map: ActionMap | None = None) -> np.ndarray:
         """The gains the env applies when it acts for tuned ``gains`` (any leading shape, e.g. (N, 3))."""
         amap = action_map or ActionMap()
-        return amap.to_gains(GAOracleController.action_for(gains, amap))
+        return amap.to_gains(amap.to_action(gains, cls.action_dtype))
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
-        return self._action.copy()
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        return self._gains.copy()

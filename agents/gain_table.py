@@ -30,7 +30,7 @@ from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from agents.fixed import check_in_bounds
 from agents.learned import measured_speed_rpm
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.controller import Task
+from dcmotor_env.controller import GainController, Task
 from dcmotor_env.files import loads_strict, sha256_file
 from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
 
@@ -155,7 +155,7 @@ def load_table(
     return table, p
 
 
-class GainTableController:
+class GainTableController(GainController):
     """``gain-table``: the table's gains for each set-point segment's condition (see the module doc)."""
 
     batched: ClassVar[bool] = True
@@ -168,7 +168,7 @@ class GainTableController:
         plant = get_preset(table.preset)
         self._kt, self._b = plant.motor.kt, plant.motor.b
         self._sp: np.ndarray | None = None
-        self._action: np.ndarray | None = None
+        self._gains: np.ndarray | None = None
         self._fresh: np.ndarray | None = None  # envs whose next condition is a step from rest
 
     @classmethod
@@ -188,7 +188,7 @@ class GainTableController:
                 rows = tbl.reshape(-1, 3)
                 for extreme in (rows.min(axis=0), rows.max(axis=0)):
                     check_in_bounds(extreme, self.action_map.bounds, what=what)
-        self._sp, self._action, self._fresh = None, None, None
+        self._sp, self._gains, self._fresh = None, None, None
 
     def restart(self, mask: np.ndarray) -> None:
         """Envs ``mask`` (of a batch under way) began a new episode: their next ``act`` reads their
@@ -196,13 +196,13 @@ class GainTableController:
         if self._fresh is not None:
             self._fresh |= np.asarray(mask, dtype=bool)
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64))
         w = np.atleast_1d(np.asarray(measured_speed_rpm(info), dtype=np.float64))
         i_a = np.atleast_1d(np.asarray(info["current_a"], dtype=np.float64))
-        if self._sp is None or self._action is None or self._fresh is None or self._sp.shape != sp.shape:
+        if self._sp is None or self._gains is None or self._fresh is None or self._sp.shape != sp.shape:
             self._fresh = np.ones(sp.shape, dtype=bool)
-            self._action = np.zeros((sp.size, 3), dtype=np.float32)
+            self._gains = self.action_map.to_gains(np.zeros((sp.size, 3)))
             self._sp = sp
         new = self._fresh | (sp != self._sp)
         if new.any():
@@ -211,8 +211,8 @@ class GainTableController:
             for change, rows in ((False, new & self._fresh), (True, new & ~self._fresh)):
                 if rows.any():
                     g = self.table.interpolate(self.action_map, cond[rows], change=change)
-                    self._action[rows] = self.action_map.to_action(g)
+                    self._gains[rows] = g
         self._sp = sp.copy()
         self._fresh[:] = False
-        a = self._action.copy()
-        return a if np.asarray(obs).ndim == 2 else a[0]
+        g = self._gains.copy()
+        return g if np.asarray(obs).ndim == 2 else g[0]

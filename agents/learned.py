@@ -20,7 +20,7 @@ from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from agents.guard import GuardState, IntegralGuard
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, StackedNets, numpy_model
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.controller import Task
+from dcmotor_env.controller import GainController, Task
 from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
 
 #: Inputs a checkpoint may be trained on. "paper": the paper's three PID features. "extended": those plus
@@ -90,7 +90,7 @@ def _checked_features(features: np.ndarray, n: int, k: int) -> np.ndarray:
     return f
 
 
-class LearnedGainController:
+class LearnedGainController(GainController):
     kind: ClassVar[str] = ""
     #: acts on a batch of envs (the harness runs it through the vector env)
     batched: ClassVar[bool] = True
@@ -201,10 +201,10 @@ class LearnedGainController:
         out = out.astype(np.float64)
         return out if self.model_config.head == "softplus" else self.target_map.to_gains(out)
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         g = self.gains(feature_rows(info, self.spec))
-        a = self.action_map.to_action(self._guard.apply(g, info) if self._guard else g)
-        return a if np.asarray(info["features"]).ndim == 2 else a[0]
+        g = self._guard.apply(g, info) if self._guard else g
+        return g if np.asarray(info["features"]).ndim == 2 else g[0]
 
     @classmethod
     def stacked(cls, ctrls: Sequence[LearnedGainController]) -> StackedGainControllers | None:
@@ -221,12 +221,12 @@ class LearnedGainController:
         # a subclass that changes how a decision is made is not what the stack computes
         own = all(
             getattr(type(c0), f) is getattr(LearnedGainController, f)
-            for f in ("act", "gains", "_head_gains", "reset")
+            for f in ("act", "decide_gains", "gains", "_head_gains", "reset")
         )
         return StackedGainControllers(ctrls) if same and own and len(ctrls) > 1 else None
 
 
-class StackedGainControllers:
+class StackedGainControllers(GainController):
     """``k`` learned controllers of one model config acting together (``LearnedGainController.stacked``):
     the feature rows, normalisation, networks (``StackedNets``) and action maps run once for all k
     shares, so the per-decision Python work is about that of one controller."""
@@ -241,6 +241,7 @@ class StackedGainControllers:
         self.mean = np.stack([c.mean for c in ctrls])[:, None, :]
         self.std = np.stack([c.std for c in ctrls])[:, None, :]
         self._batch = 0
+        self.action_map = c0.action_map
         self._guard = GuardState(c0.guard) if c0.guard else None
 
     def reset(self, seed: int | None = None) -> None:
@@ -248,7 +249,7 @@ class StackedGainControllers:
         if self._guard:
             self._guard.reset()
 
-    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         n = self.model_config.n_features
         f = _checked_features(feature_rows(info, self.spec), n, self.k)
         b = f.shape[0] // self.k
@@ -258,4 +259,4 @@ class StackedGainControllers:
         # as LearnedGainController.gains and act, per share
         out = self.net.step((f.reshape(self.k, b, n) - self.mean) / self.std).reshape(self.k * b, -1)
         g = self.c0._head_gains(out)
-        return self.c0.action_map.to_action(self._guard.apply(g, info) if self._guard else g)
+        return self._guard.apply(g, info) if self._guard else g

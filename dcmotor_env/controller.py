@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import inspect
 from dataclasses import dataclass
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -35,6 +35,8 @@ class Controller(Protocol):
     returning an action in the env's action space (``Box(-1, 1, (3,))``; float32, or float64, which
     the env maps to gains in float64 without rounding them to float32 first).
 
+    A controller that decides gains derives from ``GainController`` (``output = "gains"``), which maps
+    them to the action in one place; any other returns actions (``output = "action"``, the default).
     A controller whose class sets ``batched = True`` also acts on a vector env's batch: observations
     (N, 5) and infos of arrays in, actions (N, 3) out, one row per env; the evaluation harness then runs
     all its scenarios through the vector env in one pass.
@@ -43,6 +45,25 @@ class Controller(Protocol):
     def reset(self, seed: int | None = None) -> None: ...
 
     def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray: ...
+
+
+class GainController:
+    """Base of the controllers that decide gains (Kp, Ki, Kd) rather than actions (``output = "gains"``):
+    a subclass implements ``decide_gains(obs, info)`` ((3,), or (N, 3) on a batch) and keeps the task's
+    ``action_map``; ``act`` turns them into the env's action, the one place where a controller's gains
+    become an action. ``action_dtype`` is that action's precision: float32, the action space's own (what
+    a policy that outputs actions would give), or float64, which the env maps back without rounding, so
+    that stated gains (fixed gains, the GA oracle's) are applied as they are."""
+
+    output: ClassVar[str] = "gains"
+    action_dtype: ClassVar[type] = np.float32
+    action_map: ActionMap
+
+    def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        raise NotImplementedError
+
+    def act(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
+        return self.action_map.to_action(self.decide_gains(obs, info), self.action_dtype)
 
 
 def reset_controller(ctrl: Controller, seed: int | None, task: Task) -> None:
