@@ -8,7 +8,7 @@ and the evaluation harness (``evaluate``: controllers on scenarios -> run record
 from __future__ import annotations
 
 from dcmotor_env import metrics
-from dcmotor_env.controller import Controller, ControllerFactory, Task
+from dcmotor_env.controller import Controller, ControllerFactory, GainController, Task
 from dcmotor_env.env import DCMotorPIDEnv
 from dcmotor_env.evaluation import Run, evaluate
 from dcmotor_env.params import PRESETS, GainBounds, MotorParams, PlantConfig, get_preset
@@ -30,6 +30,7 @@ __all__ = [
     "DCMotorPIDEnv",
     "DCMotorPIDVectorEnv",
     "GainBounds",
+    "GainController",
     "MotorParams",
     "PlantConfig",
     "Run",
