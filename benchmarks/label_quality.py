@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.dataset import LabelConfig, condition
 from agents.de import reference_many
 from agents.ga import LABELLER, GAConfig, tune_many
 from dcmotor_env.actions import ActionMap
@@ -34,7 +35,6 @@ from dcmotor_env.files import atomic_write_text, loads_strict
 from dcmotor_env.params import get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.scenario import Scenario
-from experiments.label import LabelConfig, condition
 from experiments.summary import ratio_figures
 
 

@@ -19,6 +19,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from agents import dataset
 from agents.ga import LABELLER, GAConfig, pygad_settings
 from experiments import label
 
@@ -43,7 +44,7 @@ def pygad_do_nothing(n: int, cfg: GAConfig) -> float:
 def pipeline_rate(
     n: int, engine: str, workers: int, ga: GAConfig | None = None, shard_size: int = 0
 ) -> float:
-    cfg = label.LabelConfig(
+    cfg = dataset.LabelConfig(
         n=n,
         seed=123,
         ga=ga or GAConfig(engine=engine),
@@ -64,7 +65,7 @@ def main(argv: list[str] | None = None) -> None:
         if val < 1:
             ap.error(f"{flag} {val}: must be an int >= 1")
     label.compute_shard(
-        label.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2)).settings(), 0
+        dataset.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2)).settings(), 0
     )
     base = pygad_do_nothing(20, GAConfig())
     print("== GA labelling, population 50 x 50 generations, paper preset ==")
@@ -83,7 +84,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"== the labeller (dcmotor label), {args.labeller_n} conditions in shards of 25, 2 workers ==")
     plain = replace(LABELLER, seed_points=(), stable_only=False)
     for name, cfg in (("default (library, stable only)", LABELLER), ("--no-library --allow-unstable", plain)):
-        rate = pipeline_rate(args.labeller_n, "vectorized", 2, cfg, label.LabelConfig(n=1, seed=0).shard_size)
+        rate = pipeline_rate(
+            args.labeller_n, "vectorized", 2, cfg, dataset.LabelConfig(n=1, seed=0).shard_size
+        )
         print(
             f"{name:>30}: {rate:6.1f} cond/s, 1000 labels in {1000 / rate:5.1f} s,"
             f" {rates['pygad', 2] / rate:.2f}x the pygad GA's time (50 x 50)"

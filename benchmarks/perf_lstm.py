@@ -84,10 +84,7 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
     from dataclasses import replace
 
     from agents import checkpoint as ck
-    from agents.lstm import LSTMController
-    from dcmotor_env.evaluation import evaluate
-    from dcmotor_env.scenario import Scenario
-    from experiments.closed_loop import (
+    from agents.closed_loop import (
         ClosedLoopConfig,
         finetune_head,
         head_objectives,
@@ -95,6 +92,9 @@ def closed_loop_generations(ctrl: object, generations: int = 40) -> None:
         training_profiles,
         with_head,
     )
+    from agents.lstm import LSTMController
+    from dcmotor_env.evaluation import evaluate
+    from dcmotor_env.scenario import Scenario
 
     weights, meta = ck.load(ctrl.path)  # type: ignore[attr-defined]
     shipped = ClosedLoopConfig(**meta["results"]["closed_loop"]["config"])

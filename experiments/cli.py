@@ -49,9 +49,9 @@ class _Formatter(argparse.RawDescriptionHelpFormatter):
 
 def user_errors() -> tuple[type[BaseException], ...]:
     from agents.checkpoint import CheckpointError
+    from agents.dataset import DatasetError
     from agents.sb3 import SB3LoadError
     from dcmotor_env.files import FolderBusy
-    from experiments.label import DatasetError
 
     # GainTableError is a ValueError
     return (ValueError, CheckpointError, SB3LoadError, DatasetError, FolderBusy)
@@ -63,8 +63,8 @@ def user_errors() -> tuple[type[BaseException], ...]:
 
 @cache
 def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
+    from agents.dataset import LabelConfig
     from agents.ga import ENGINES, GAConfig
-    from experiments.label import LabelConfig
 
     label_args = DataclassArgs(
         LabelConfig,
@@ -88,9 +88,9 @@ def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
 
 @cache
 def _train_args() -> tuple[DataclassArgs, DataclassArgs, DataclassArgs]:
+    from agents.closed_loop import ClosedLoopConfig
+    from agents.training import CONSTANT_STARTS, TrainConfig
     from dcmotor_env.params import GainBounds
-    from experiments.closed_loop import ClosedLoopConfig
-    from experiments.train import CONSTANT_STARTS, TrainConfig
 
     train_args = DataclassArgs(
         TrainConfig,
@@ -326,7 +326,8 @@ def cmd_label(a: argparse.Namespace) -> int:
 
 
 def cmd_train(a: argparse.Namespace) -> int:
-    from experiments.train import TrainConfig, train
+    from agents.training import TrainConfig
+    from experiments.train import train
 
     train_args, cl_args, box_args = _train_args()
     kw = train_args.values(a)  # --hidden first, then the box, then the closed loop (each checks itself)

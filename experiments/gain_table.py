@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
+from agents.dataset import LabelConfig
 from agents.ga import GAConfig, tune_many
 from agents.gain_table import GainTable
 from dcmotor_env.files import atomic_write_text
 from dcmotor_env.params import get_preset
 from dcmotor_env.scenario import DEFAULT_DURATION_S, Scenario
-from experiments.label import LabelConfig
 
 OMEGA0_RPM = tuple(np.linspace(500.0, 3000.0, 6).tolist())
 #: set-points midway between the omega0 grid's multiples of 250 rpm: no grid point is a step of less than

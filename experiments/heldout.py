@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from agents.dataset import METRIC_NAMES, DatasetError, LabelDataset
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import simulate
 from dcmotor_env.evaluation import Run, evaluate
@@ -24,8 +25,6 @@ from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from dcmotor_env.params import get_preset
 from experiments import summary as sm
-from experiments.dataset import LabelDataset
-from experiments.label import METRIC_NAMES, DatasetError
 from experiments.records import dumps
 
 

@@ -14,190 +14,40 @@ Layout of DIR::
     labels.csv              one row per condition, in condition order (written when all shards exist)
 
 Shards and CSV are written to a temp file and ``os.replace``d: a kill at any moment leaves only whole
-files, and a rerun computes exactly the missing shards.
+files, and a rerun computes exactly the missing shards. The settings (``LabelConfig``), the shard
+format and the reader of a finished dataset are ``agents.dataset``.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import io
 import json
-import math
-import numbers
 import os
-import zipfile
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 import dcmotor_env
-from agents.ga import LABELLER, GAConfig, tune_many
-from dcmotor_env.actions import ActionMap
-from dcmotor_env.files import LOCK_NAME, atomic_write, atomic_write_text, loads_strict
-from dcmotor_env.metrics import METRIC_KEYS, check_weights
-from dcmotor_env.params import PRESETS, GainBounds, get_preset
+from agents.dataset import (
+    METRIC_NAMES,
+    DatasetError,
+    LabelConfig,
+    read_shard,
+    settings_diff,
+    shard_path,
+    write_shard,
+)
+from agents.ga import tune_many
+from dcmotor_env.files import LOCK_NAME, atomic_write_text, loads_strict
+from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
-from dcmotor_env.scenario import Scenario, check_setpoint_range
 
-FORMAT_VERSION = 1
-METRIC_NAMES = (*METRIC_KEYS, "energy_j", "peak_voltage_v", "peak_current_a")
-FEATURE_NAMES = ("error_rad_s", "integral_rad", "derivative_rad_s2")
-#: the default ``LabelConfig.low_setpoint_range_rpm`` (and ``dcmotor label --low-setpoint-range``)
-LOW_SETPOINT_RANGE_RPM = (0.0, 30.0)
 #: conditions ``dcmotor label`` re-optimises by differential evolution for DIR/quality.json unless
 #: ``--audit`` says (``run``'s ``audit``; 0: the labels' statistics only)
 CLI_AUDIT = 10
 CSV_COLUMNS = ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "kp", "ki", "kd", "objective")
-
-
-class DatasetError(RuntimeError):
-    """A dataset folder that cannot be used as it is (other settings, a corrupt shard)."""
-
-
-@dataclass(frozen=True)
-class LabelConfig:
-    """Everything that determines the labels (and so goes into the config hash)."""
-
-    #: number of operating conditions
-    n: int
-    #: dataset seed (condition i depends on it and i)
-    seed: int
-    #: plant preset
-    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
-    #: conditions per shard file
-    shard_size: int = 25
-    weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    ga: GAConfig = LABELLER
-    duration_s: float = 1.5
-    #: in [0, 1]: the share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm``
-    #: instead of the paper's whole range (the same omega0 and load draws): below about 20 rpm under a
-    #: large load, where constant gains stand on a cliff of eq. 21, the paper's range puts only 0.7 % of
-    #: its conditions (0: all from the paper's range)
-    low_setpoint_share: float = field(default=0.0, metadata={"metavar": "SHARE"})
-    #: rpm, 0 <= LO < HI <= 3000, with ``low_setpoint_share`` > 0
-    low_setpoint_range_rpm: tuple[float, float] = field(
-        default=LOW_SETPOINT_RANGE_RPM, metadata={"metavar": "LO,HI", "hint": "rpm"}
-    )
-
-    def __post_init__(self) -> None:
-        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
-            raise ValueError(f"LabelConfig.n = {self.n!r}: must be an int >= 1")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"LabelConfig.seed = {self.seed!r}: must be an int >= 0")
-        if not isinstance(self.shard_size, int) or self.shard_size < 1:
-            raise ValueError(f"LabelConfig.shard_size = {self.shard_size!r}: must be an int >= 1")
-        get_preset(self.preset)
-        object.__setattr__(self, "weights", check_weights(self.weights))
-        share = self.low_setpoint_share
-        if isinstance(share, bool) or not isinstance(share, numbers.Real) or not 0.0 <= share <= 1.0:
-            raise ValueError(f"LabelConfig.low_setpoint_share = {share!r}: must be a number in [0, 1]")
-        try:
-            rng = check_setpoint_range(self.low_setpoint_range_rpm)
-        except ValueError as e:
-            raise ValueError(f"LabelConfig.low_{e}") from None
-        if share == 0 and rng != LOW_SETPOINT_RANGE_RPM:
-            # the range would be silently unused (and left out of the hash)
-            raise ValueError(
-                f"LabelConfig.low_setpoint_range_rpm = {self.low_setpoint_range_rpm!r}: needs"
-                " low_setpoint_share > 0 (with 0 every set-point is drawn from the paper's range)"
-            )
-        object.__setattr__(self, "low_setpoint_share", float(share))
-        object.__setattr__(self, "low_setpoint_range_rpm", rng)
-
-    @property
-    def n_shards(self) -> int:
-        return math.ceil(self.n / self.shard_size)
-
-    def shard_range(self, k: int) -> range:
-        return range(k * self.shard_size, min(self.n, (k + 1) * self.shard_size))
-
-    def settings(self) -> dict[str, Any]:
-        """The hashed part of the manifest."""
-        plant = get_preset(self.preset)
-        amap = ActionMap(GainBounds())
-        return {
-            "format_version": FORMAT_VERSION,
-            "n": self.n,
-            "seed": self.seed,
-            "preset": self.preset,
-            "plant": plant.to_dict(),
-            "gain_bounds": {"low": list(amap.bounds.low), "high": list(amap.bounds.high)},
-            "search_space": {"kind": amap.kind, "decades": list(amap.decades)},
-            "weights": list(self.weights),
-            "ga": self.ga.to_dict(),
-            "shard_size": self.shard_size,
-            "duration_s": self.duration_s,
-            "env_id": dcmotor_env.ENV_ID,
-            "package_version": dcmotor_env.__version__,
-            "feature_names": list(FEATURE_NAMES),
-            "metric_names": list(METRIC_NAMES),
-            # recorded only when used, so that the hash of a paper-range dataset stays what it was
-            **({"low_setpoints": self._low_setpoints()} if self.low_setpoint_share > 0 else {}),
-        }
-
-    def _low_setpoints(self) -> dict[str, Any]:
-        return {"share": self.low_setpoint_share, "range_rpm": list(self.low_setpoint_range_rpm)}
-
-    def config_hash(self) -> str:
-        return settings_hash(self.settings())
-
-    def condition(self, i: int) -> tuple[Scenario, np.random.SeedSequence]:
-        """Scenario and GA seed of condition ``i`` of this dataset (:func:`condition`)."""
-        return condition(self.seed, i, self.duration_s, self.low_setpoint_share, self.low_setpoint_range_rpm)
-
-    def manifest(self) -> dict[str, Any]:
-        return {"config_hash": self.config_hash(), "settings": self.settings()}
-
-    @classmethod
-    def from_settings(cls, s: dict[str, Any]) -> LabelConfig:
-        return cls(
-            n=s["n"],
-            seed=s["seed"],
-            preset=s["preset"],
-            shard_size=s["shard_size"],
-            weights=tuple(s["weights"]),
-            ga=GAConfig(**s["ga"]),
-            duration_s=s["duration_s"],
-            **(
-                {
-                    "low_setpoint_share": s["low_setpoints"]["share"],
-                    "low_setpoint_range_rpm": tuple(s["low_setpoints"]["range_rpm"]),
-                }
-                if "low_setpoints" in s
-                else {}
-            ),
-        )
-
-
-def settings_hash(settings: dict[str, Any]) -> str:
-    """The config hash of a settings dict (as stored in a manifest)."""
-    return hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:16]
-
-
-def condition(
-    seed: int,
-    i: int,
-    duration_s: float = 1.5,
-    low_setpoint_share: float = 0.0,
-    low_setpoint_range_rpm: tuple[float, float] = LOW_SETPOINT_RANGE_RPM,
-) -> tuple[Scenario, np.random.SeedSequence]:
-    """Scenario and GA seed of condition ``i``. With ``low_setpoint_share`` > 0, a uniform draw from
-    ``SeedSequence(seed, spawn_key=(i, 2))`` below it moves the set-point's draw into
-    ``low_setpoint_range_rpm``; every other condition is the one the share 0 gives."""
-    rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 0)))
-    low = low_setpoint_share > 0 and (
-        np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(i, 2))).uniform() < low_setpoint_share
-    )
-    sc = (
-        Scenario.sample(rng, duration_s, setpoint_range_rpm=low_setpoint_range_rpm)
-        if low
-        else Scenario.sample(rng, duration_s)
-    )
-    return sc, np.random.SeedSequence(seed, spawn_key=(i, 1))
 
 
 def compute_shard(
@@ -232,104 +82,6 @@ def compute_shard(
         "metrics": np.array([[float(m[name]) for name in METRIC_NAMES] for m in mets]),  # type: ignore[index]
         "features": np.asarray(roll.features, dtype=np.float64),
     }
-
-
-SHARD_KEYS = (
-    "index",
-    "omega0_rpm",
-    "setpoint_rpm",
-    "load_torque_nm",
-    "gains",
-    "objective",
-    "ga_objective",
-    "ga_history",
-    "ga_evaluations",
-    "diverged",
-    "metrics",
-    "features",
-)
-
-
-def shard_path(out: Path, k: int) -> Path:
-    return out / "shards" / f"shard-{k:06d}.npz"
-
-
-def write_shard(path: Path, arrays: dict[str, np.ndarray], config_hash: str) -> None:
-    # values typed Any: numpy's stub lets any ``**`` key fill savez's ``allow_pickle: bool`` parameter,
-    # though no shard key is called that
-    members: dict[str, Any] = {"config_hash": np.array(config_hash), **arrays}
-    atomic_write(path, lambda f: np.savez(f, **members))
-
-
-def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndarray]:
-    """Load and check one shard; any problem is a ``DatasetError`` naming the file."""
-    try:
-        with open(path, "rb") as f:
-            blob = f.read()
-        with np.load(io.BytesIO(blob), allow_pickle=False) as z:
-            data = {key: z[key] for key in (*SHARD_KEYS, "config_hash")}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise DatasetError(
-            f"{path}: corrupt or truncated shard ({type(e).__name__}: {e}); "
-            "delete it and rerun to recompute it"
-        ) from None
-    if str(data["config_hash"]) != config_hash:
-        raise DatasetError(f"{path}: made with config {data['config_hash']}, not {config_hash}")
-    if not np.array_equal(data["index"], np.arange(expect.start, expect.stop)):
-        raise DatasetError(f"{path}: holds conditions {data['index'][:3]}..., expected {expect}")
-    del data["config_hash"]
-    check_shard(path, data)
-    return data
-
-
-def check_shard(path: Path, data: dict[str, np.ndarray]) -> None:
-    """Shapes, types and values a shard must have to be trained on; a ``DatasetError`` naming the file,
-    the entry and the rule otherwise (a rewritten or damaged shard never reaches training)."""
-    n = data["index"].size
-    shapes = {
-        "omega0_rpm": (n,),
-        "setpoint_rpm": (n,),
-        "load_torque_nm": (n,),
-        "gains": (n, 3),
-        "objective": (n,),
-        "ga_objective": (n,),
-        "ga_evaluations": (n,),
-        "diverged": (n,),
-        "metrics": (n, len(METRIC_NAMES)),
-    }
-    for key, shape in shapes.items():
-        if data[key].shape != shape:
-            raise DatasetError(f"{path}: {key} has shape {data[key].shape}, must be {shape}")
-    f = data["features"]
-    if f.ndim != 3 or f.shape[0] != n or f.shape[2] != len(FEATURE_NAMES) or data["ga_history"].shape[0] != n:
-        raise DatasetError(f"{path}: features has shape {f.shape}, must be ({n}, T, {len(FEATURE_NAMES)})")
-    for key in (*shapes, "features", "ga_history"):
-        if data[key].dtype.kind not in "biuf":
-            raise DatasetError(f"{path}: {key} has dtype {data[key].dtype}, must be numeric")
-    for key in ("omega0_rpm", "setpoint_rpm", "load_torque_nm", "gains", "objective", "features"):
-        bad = ~np.isfinite(data[key])
-        if bad.any():
-            row = int(data["index"][np.argwhere(bad)[0][0]])
-            raise DatasetError(f"{path}: {key} of condition {row} is not finite; delete the shard and rerun")
-    low, high = np.asarray(GainBounds().low), np.asarray(GainBounds().high)
-    out = (data["gains"] < low - 1e-9) | (data["gains"] > high + 1e-9)
-    if out.any():
-        i, j = np.argwhere(out)[0]
-        raise DatasetError(
-            f"{path}: gain {('Kp', 'Ki', 'Kd')[j]} = {float(data['gains'][i, j])!r} of condition"
-            f" {int(data['index'][i])} is outside the box [{low[j]}, {high[j]}]"
-        )
-    if (data["objective"] < 0).any():
-        raise DatasetError(f"{path}: objective must be >= 0 (eq. 21 is a sum of magnitudes)")
-
-
-def settings_diff(old: Any, new: Any, prefix: str = "") -> list[str]:
-    if isinstance(old, dict) and isinstance(new, dict):
-        out = []
-        for key in sorted(set(old) | set(new)):
-            out += settings_diff(old.get(key), new.get(key), f"{prefix}{key}.")
-        return out
-    return [] if old == new else [f"{prefix.rstrip('.')}: {old!r} in the folder, {new!r} now"]
 
 
 def prepare(out: Path, cfg: LabelConfig) -> None:
@@ -613,4 +365,4 @@ def _run_locked(
     return csv_path
 
 
-__all__ = ["DatasetError", "LabelConfig", "compute_shard", "condition", "run"]
+__all__ = ["compute_shard", "run"]

@@ -263,13 +263,15 @@ def full(
     output_folder(work, "--work")  # named as its flag, not as the --out of the labelling it starts with
 
     from agents import checkpoint as ck
+    from agents import dataset
+    from agents.closed_loop import ClosedLoopConfig
     from agents.ga import LABELLER
     from agents.guard import IntegralGuard, attach
+    from agents.training import ADAPTIVE_HIDDEN, TrainConfig
     from dcmotor_env.params import GainBounds
     from experiments import label
-    from experiments.closed_loop import ClosedLoopConfig
     from experiments.gain_table import run as gain_table
-    from experiments.train import ADAPTIVE_HIDDEN, TrainConfig, train
+    from experiments.train import train
     from experiments.train_sb3 import SHIPPED_RECIPE, train_sb3
 
     sc = {
@@ -294,7 +296,7 @@ def full(
         seed_points=LABELLER.seed_points if SHIPPED_LABEL_LIBRARY[preset] else (),
         stable_only=SHIPPED_LABEL_STABLE[preset],
     )
-    label.run(data, label.LabelConfig(n=sc["n"], seed=0, preset=preset, ga=ga), progress=True)
+    label.run(data, dataset.LabelConfig(n=sc["n"], seed=0, preset=preset, ga=ga), progress=True)
     print(f"[full] labels: {time.perf_counter() - t0:.0f} s")
     if not (work / "gain-table" / "table.json").exists():
         grid = (sc["table"],) * 3 if "table" in sc else None

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
+from agents.closed_loop import training_profiles
 from agents.fixed import FixedController
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env.evaluation import evaluate, scenario_kind
 from dcmotor_env.scenario import Scenario
-from experiments.closed_loop import training_profiles
 from experiments.summary import geomean, ratios
 
 COLUMNS = (

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import dcmotor_env  # noqa: F401  # registers DCMotorPID-v0
+from agents import dataset
 from agents.ga import GAConfig
 from dcmotor_env import Scenario
 from dcmotor_env.params import GainBounds, MotorParams
@@ -36,7 +37,7 @@ class BadAct:
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     d = tmp_path_factory.mktemp("data")
-    cfg = label.LabelConfig(n=6, seed=3, shard_size=3, ga=GAConfig(population=8, generations=2, polish=0))
+    cfg = dataset.LabelConfig(n=6, seed=3, shard_size=3, ga=GAConfig(population=8, generations=2, polish=0))
     label.run(d, cfg, workers=1, progress=False)
     return d
 
@@ -77,7 +78,7 @@ def test_train_on_too_few_conditions(tmp_path: Path, capsys: pytest.CaptureFixtu
     d = tmp_path / "d2"
     label.run(
         d,
-        label.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2, polish=0)),
+        dataset.LabelConfig(n=2, seed=0, ga=GAConfig(population=8, generations=2, polish=0)),
         workers=1,
         progress=False,
     )
@@ -90,12 +91,12 @@ def test_train_on_nan_features(tmp_path: Path, capsys: pytest.CaptureFixture[str
 
     d = tmp_path / "d"
     shutil.copytree(data, d)
-    shard = label.shard_path(d, 1)
+    shard = dataset.shard_path(d, 1)
     with np.load(shard) as z:
         arrays = {k: z[k] for k in z.files if k != "config_hash"}
         h = str(z["config_hash"])
     arrays["features"][0, 3, 2] = np.nan
-    label.write_shard(shard, arrays, h)
+    dataset.write_shard(shard, arrays, h)
     argv = ["train", "--model", "lstm", "--data", str(d), "--out", str(tmp_path / "t"), "--no-progress"]
     one_line_exit_2(argv, capsys, "shard-000001.npz: features of condition 3 is not finite")
 

@@ -91,9 +91,9 @@ def test_the_help_is_the_field_doc_where_the_class_is_ours(command: str) -> None
 
 def test_every_field_is_a_flag_or_deliberately_not() -> None:
     """A new field of a config must be given a flag or named here (its default is then the only one)."""
-    from experiments.closed_loop import ClosedLoopConfig
-    from experiments.label import LabelConfig
-    from experiments.train import TrainConfig
+    from agents.closed_loop import ClosedLoopConfig
+    from agents.dataset import LabelConfig
+    from agents.training import TrainConfig
 
     not_flags = {
         TrainConfig: {"split_seed", "test_fraction", "val_fraction", "eval_every", "n_eval"},
@@ -123,11 +123,11 @@ def test_the_required_flags_alone_build_the_default_configs(
     import experiments.label
     import experiments.train
     import experiments.train_sb3
+    from agents.dataset import LabelConfig
     from agents.ga import LABELLER
     from agents.guard import IntegralGuard
-    from experiments.label import LabelConfig
+    from agents.training import TrainConfig
     from experiments.sb3_config import SB3Config
-    from experiments.train import TrainConfig
 
     monkeypatch.chdir(tmp_path)  # guard locks its --out O before it attaches
     got: dict[str, Any] = {}
@@ -166,7 +166,7 @@ def test_the_required_flags_alone_build_the_default_configs(
 
 
 def test_the_closed_loop_extra_share_default_lives_in_the_dataclass() -> None:
-    from experiments.closed_loop import EXTRA_SHARE, ClosedLoopConfig
+    from agents.closed_loop import EXTRA_SHARE, ClosedLoopConfig
 
     assert ClosedLoopConfig().extra_share == 0.0
     assert ClosedLoopConfig(extra_data="elsewhere").extra_share == EXTRA_SHARE

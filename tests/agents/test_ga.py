@@ -154,10 +154,10 @@ def test_the_labeller_refuses_a_growing_loop_that_has_not_diverged_yet() -> None
     checked."""
     from dataclasses import replace
 
+    from agents.dataset import condition
     from agents.ga import LABELLER
     from dcmotor_env.metrics import DIVERGENCE_PENALTY
     from dcmotor_env.plant import closed_loop_stable
-    from experiments.label import condition
 
     paper = get_preset("paper")
     loose_cfg = replace(LABELLER, stable_only=False)

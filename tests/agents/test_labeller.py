@@ -74,7 +74,7 @@ def test_library_points_start_every_population_so_the_result_is_never_worse_than
     # condition 59 of a --seed 777 dataset: the labeller without the library ended in the slow basin
     # (0.14, 10, 0.00056), J = 0.026, while differential evolution's optimum (1.514, 10, 0.00267) has
     # J = 0.0093; each engine evaluates the library's points, so it can do no worse than the best of them
-    from experiments.label import condition
+    from agents.dataset import condition
 
     sc, ss = condition(777, 59)
     point = (1.514, 10.0, 0.00267)
@@ -87,7 +87,7 @@ def test_library_points_start_every_population_so_the_result_is_never_worse_than
 
 
 def test_seed_points_are_validated_and_survive_a_manifest_round_trip() -> None:
-    from experiments.label import LabelConfig
+    from agents.dataset import LabelConfig
 
     for pts, needle in (
         (((1.0, 2.0),), "seed_points = .*3 finite numbers >= 0"),

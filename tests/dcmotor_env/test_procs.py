@@ -173,10 +173,10 @@ def test_an_interrupt_between_shards_stops_the_pool_at_once_and_silently(tmp_pat
     printed 'cannot schedule new futures after shutdown' tracebacks (the Ctrl-C test's rare hang)."""
     code = (
         "import sys, psutil\n"
-        "from experiments import label\n"
+        "from agents.dataset import LabelConfig\nfrom experiments import label\n"
         "def stop(k): raise KeyboardInterrupt\n"
         "try:\n"
-        f"    label.run({str(tmp_path / 'd')!r}, label.LabelConfig(n=400, seed=1, shard_size=5), workers=2,"
+        f"    label.run({str(tmp_path / 'd')!r}, LabelConfig(n=400, seed=1, shard_size=5), workers=2,"
         " progress=False, on_shard=stop, audit=0)\n"
         "except KeyboardInterrupt as e:\n"
         "    held = e  # as the CLI's handler holds it while it prints\n"

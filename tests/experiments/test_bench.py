@@ -90,11 +90,11 @@ def test_batched_controllers_sharing_a_vector_env_get_the_records_they_get_alone
     candidates, bench's specs): each must get, bit for bit, the records it gets alone, also when its
     neighbours diverge, end earlier or later, or are a user's class."""
     from agents import checkpoint as ck
+    from agents.closed_loop import head_vector, with_head
     from agents.fixed import FixedController
     from agents.lstm import LSTMController
     from agents.mlp import ANNController
     from dcmotor_env.evaluation import _actors, _Member
-    from experiments.closed_loop import head_vector, with_head
 
     w, meta = ck.load("agents/checkpoints/lstm")
     th = head_vector(w)

@@ -11,10 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agents import dataset
+from agents.dataset import DatasetError, LabelConfig, LabelDataset
 from agents.ga import GAConfig
 from experiments import label
-from experiments.dataset import LabelDataset
-from experiments.label import DatasetError, LabelConfig
 
 SMALL = GAConfig(population=8, generations=3)
 
@@ -47,7 +47,7 @@ def test_label_csv_and_shards(tmp_path: Path) -> None:
     # conditions come from the paper's ranges, depend only on (seed, i), and the rollout's objective is
     # the GA's
     assert np.all((rows[:, 0] >= 500) & (rows[:, 0] <= 3000) & (rows[:, 2] >= 0) & (rows[:, 2] <= 0.5))
-    sc, _ = label.condition(4, 5)
+    sc, _ = dataset.condition(4, 5)
     assert rows[5, 0] == sc.omega0_rpm
     np.testing.assert_array_equal(d["objective"], d["ga_objective"])
     assert d["features"].shape == (12, 150, 3) and d["ga_history"].shape == (12, 4)
@@ -147,7 +147,7 @@ def test_a_rewritten_shard_is_refused_naming_file_entry_and_rule(tmp_path: Path,
     new = edit(data[key])
     if new is not None:
         data[key] = new
-    label.write_shard(path, {k: v for k, v in data.items() if k != "config_hash"}, str(data["config_hash"]))
+    dataset.write_shard(path, {k: v for k, v in data.items() if k != "config_hash"}, str(data["config_hash"]))
     with pytest.raises(DatasetError, match=r"shard-000001\.npz: " + match):
         LabelDataset.load(tmp_path)
 
@@ -191,13 +191,13 @@ def test_dataset_made_by_another_version_still_loads(tmp_path: Path) -> None:
     label.run(tmp_path, c, workers=1, progress=False)
     man = json.loads((tmp_path / "manifest.json").read_text())
     man["settings"]["plant"].pop("speed_noise_std_rpm")  # as written before that field existed
-    old_hash = label.settings_hash(man["settings"])
+    old_hash = dataset.settings_hash(man["settings"])
     man["config_hash"] = old_hash
     (tmp_path / "manifest.json").write_text(json.dumps(man))
     for p in sorted((tmp_path / "shards").glob("shard-*.npz")):
         k = int(p.stem.split("-")[1])
-        d = label.read_shard(p, c.config_hash(), c.shard_range(k))
-        label.write_shard(p, d, old_hash)
+        d = dataset.read_shard(p, c.config_hash(), c.shard_range(k))
+        dataset.write_shard(p, d, old_hash)
     ds = LabelDataset.load(tmp_path)
     assert len(ds) == 12 and ds.config_hash == old_hash
     # resuming it with today's settings is refused, naming the difference
@@ -229,11 +229,11 @@ def test_a_folder_made_before_the_stability_check_names_the_flag_that_resumes_it
 
     from agents.ga import LABELLER
 
-    old = label.LabelConfig(n=4, seed=0, ga=replace(LABELLER, stable_only=False))
+    old = dataset.LabelConfig(n=4, seed=0, ga=replace(LABELLER, stable_only=False))
     label.prepare(tmp_path, old)
     assert "stable_only" not in (tmp_path / "manifest.json").read_text()  # the hash of older folders
-    with pytest.raises(label.DatasetError, match=r"ga\.stable_only.*add --allow-unstable"):
-        label.prepare(tmp_path, label.LabelConfig(n=4, seed=0))
+    with pytest.raises(dataset.DatasetError, match=r"ga\.stable_only.*add --allow-unstable"):
+        label.prepare(tmp_path, dataset.LabelConfig(n=4, seed=0))
     label.prepare(tmp_path, old)  # the same settings resume
 
 

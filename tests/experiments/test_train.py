@@ -8,12 +8,14 @@ import numpy as np
 import pytest
 
 from agents import checkpoint as ck
+from agents import dataset
 from agents.ga import GAConfig
 from agents.lstm import LSTMController
 from agents.mlp import ANNController
+from agents.training import TrainConfig
 from dcmotor_env.evaluation import evaluate
 from experiments import label
-from experiments.train import TrainConfig, train
+from experiments.train import train
 
 pytest.importorskip("torch")
 
@@ -23,7 +25,7 @@ def data(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("data")
     label.run(
         d,
-        label.LabelConfig(n=20, seed=2, shard_size=5, ga=GAConfig(population=8, generations=3)),
+        dataset.LabelConfig(n=20, seed=2, shard_size=5, ga=GAConfig(population=8, generations=3)),
         workers=1,
         progress=False,
     )
@@ -43,7 +45,7 @@ def test_training_is_deterministic_and_self_describing(data: Path, tmp_path: Pat
     assert meta["preset"] == "paper" and meta["model_kind"] == "lstm"
     for key in ("normalization", "feature_spec", "dataset", "split", "env_id", "results", "train_config"):
         assert key in meta
-    from experiments.dataset import LabelDataset
+    from agents.dataset import LabelDataset
 
     assert meta["dataset"]["config_hash"] == LabelDataset.load(data).config_hash
     assert np.isfinite(r1["test_loss"]) and r1["epochs_run"] == 4
@@ -79,7 +81,7 @@ def test_controllers_from_trained_checkpoints(data: Path, tmp_path: Path) -> Non
         LSTMController.load(tmp_path / "lstm", preset="realistic")
     with pytest.raises(ck.CheckpointError, match="model_kind"):
         ANNController.load(tmp_path / "lstm")
-    sc = label.condition(2, 3)[0]
+    sc = dataset.condition(2, 3)[0]
     a, b = evaluate([("a", lstm)], [sc, sc])  # reset clears the hidden state: the same episode again
     assert a.objective == b.objective and np.isfinite(a.objective)
     assert np.isfinite(evaluate([("ann", ann)], [sc])[0].objective)
@@ -111,7 +113,7 @@ def test_extended_recipe_and_dagger_round(data: Path, tmp_path: Path) -> None:
     ctrl = LSTMController.load(tmp_path / "ext")
     assert ctrl.spec == "extended" and ctrl.model_config.head == "action"
     assert np.isfinite(res["test_loss"]) and (tmp_path / "ext" / "dagger.json").exists()
-    sc = label.condition(2, 4)[0]
+    sc = dataset.condition(2, 4)[0]
     gains = evaluate([("x", ctrl)], [sc])[0].gains
     lo, hi = np.array([0, 0, 0]), np.array([10, 10, 10])
     assert np.all((gains >= lo) & (gains <= hi))
@@ -127,8 +129,8 @@ def test_shipped_checkpoints_load_and_drive_the_env() -> None:
 
 
 def test_heldout_summaries_against_the_labels(data: Path, tmp_path: Path) -> None:
+    from agents.dataset import LabelDataset
     from experiments.cli import main
-    from experiments.dataset import LabelDataset
 
     assert main(["heldout", "--data", str(data), "--controllers", "fixed", "--n-fit", "4"]) == 0
     from experiments.heldout import run
@@ -144,7 +146,7 @@ def test_heldout_summaries_against_the_labels(data: Path, tmp_path: Path) -> Non
 def test_heldout_refuses_test_conditions_a_checkpoint_trained_on(data: Path, tmp_path: Path) -> None:
     """Another --split-seed puts training conditions into the test set; heldout said nothing and
     reported them as held out."""
-    from experiments.dataset import LabelDataset
+    from agents.dataset import LabelDataset
     from experiments.heldout import run, training_overlap
 
     train(data, tmp_path / "m", TrainConfig(**SMALL), progress=False)
@@ -164,7 +166,7 @@ def test_heldout_refuses_test_conditions_a_checkpoint_trained_on(data: Path, tmp
 
 
 def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> None:
-    from experiments.closed_loop import ClosedLoopConfig
+    from agents.closed_loop import ClosedLoopConfig
 
     # without profiles the validation set is the conditions alone (re-scored below)
     cl = ClosedLoopConfig(generations=3, batch=4, popsize=4, val_every=1, n_val=2, profile_share=0.0)
@@ -179,7 +181,7 @@ def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> N
     assert summ["val_geomean_ratio_after"] == min(v for _, v in summ["history"])
     assert res["closed_loop"]["generations_run"] == 3
     # the checkpoint's head is the selected one: re-scoring the validation conditions gives that figure
-    from experiments.dataset import LabelDataset
+    from agents.dataset import LabelDataset
 
     ds = LabelDataset.load(data)
     split = ds.split(0)
@@ -193,7 +195,7 @@ def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> N
 
 
 def test_closed_loop_trains_on_profiles_too(data: Path, tmp_path: Path) -> None:
-    from experiments.closed_loop import ClosedLoopConfig, training_profiles
+    from agents.closed_loop import ClosedLoopConfig, training_profiles
 
     cl = ClosedLoopConfig(generations=2, batch=8, popsize=4, val_every=1, n_val=4, n_profiles=6)
     train(data, tmp_path / "p", TrainConfig(recipe="adaptive", closed_loop=cl, **SMALL), progress=False)
@@ -205,8 +207,8 @@ def test_closed_loop_trains_on_profiles_too(data: Path, tmp_path: Path) -> None:
 
 
 def test_profile_references_are_the_fixed_gains_or_the_ga_oracle() -> None:
+    from agents.closed_loop import ClosedLoopConfig, profile_references, training_profiles
     from agents.fixed import FixedController
-    from experiments.closed_loop import ClosedLoopConfig, profile_references, training_profiles
 
     p = training_profiles(4, 3)
     fixed = profile_references(p, "paper", "fixed", 0)
@@ -221,7 +223,7 @@ def test_profile_references_are_the_fixed_gains_or_the_ga_oracle() -> None:
 
 
 def test_operating_profiles_move_the_set_point_by_at_most_the_change() -> None:
-    from experiments.closed_loop import ClosedLoopConfig, training_profiles
+    from agents.closed_loop import ClosedLoopConfig, training_profiles
 
     for p in training_profiles(200, 4, segments=5, change_rpm=600.0):
         sp = np.array([v for _, v in p.setpoint_profile])
@@ -235,7 +237,7 @@ def test_operating_profiles_move_the_set_point_by_at_most_the_change() -> None:
 
 
 def test_closed_loop_weights_do_not_depend_on_the_workers(data: Path, tmp_path: Path) -> None:
-    from experiments.closed_loop import ClosedLoopConfig
+    from agents.closed_loop import ClosedLoopConfig
 
     # the candidates of a generation are scored in worker processes: same fitness, same weights
     cl = ClosedLoopConfig(generations=2, batch=6, popsize=5, val_every=1, n_val=3, n_profiles=4)
@@ -280,7 +282,7 @@ def test_gain_bounds_hold_every_gain_the_scheduler_applies(data: Path, tmp_path:
 
 
 def test_a_skip_head_sees_the_inputs_and_trains_in_closed_loop(data: Path, tmp_path: Path) -> None:
-    from experiments.closed_loop import ClosedLoopConfig
+    from agents.closed_loop import ClosedLoopConfig
 
     cl = ClosedLoopConfig(generations=2, batch=4, popsize=4, val_every=1, n_val=2, profile_share=0.0)
     cfg = TrainConfig(recipe="adaptive", head_skip=True, closed_loop=cl, **SMALL)
@@ -323,14 +325,14 @@ def test_train_sb3_bad_settings_are_clear_errors(tmp_path: Path) -> None:
 @pytest.mark.parametrize("kind", ["lstm", "ann"])
 def test_constant_head_applies_exactly_the_given_gains(kind: str, data: Path, tmp_path: Path) -> None:
     """The closed-loop phase may start from a head that ignores the network (a stable constant PID)."""
-    from experiments.train import _controller, constant_head
+    from agents.training import constant_head, controller
 
     out = tmp_path / kind
     train(data, out, TrainConfig(kind=kind, recipe="adaptive", **{**SMALL, "epochs": 1}), progress=False)
     weights, meta = ck.load(out)
-    ctrl = _controller(kind, weights, meta)
+    ctrl = controller(kind, weights, meta)
     g = (2.05, 10.0, 0.009)
-    run = evaluate([("c", _controller(kind, {**weights, **constant_head(ctrl, weights, g)}, meta))],
+    run = evaluate([("c", controller(kind, {**weights, **constant_head(ctrl, weights, g)}, meta))],
                    [__import__("dcmotor_env").Scenario.trial(3)], workers=1)[0]  # fmt: skip
     np.testing.assert_allclose(run.gains, np.tile(g, (len(run.gains), 1)), rtol=2e-3)
 
@@ -340,8 +342,8 @@ def test_rollout_inputs_are_what_the_controller_saw() -> None:
     # measured speed and the current: the adaptive spec could not be rebuilt, and on a drive with an
     # encoder the speed input would have been the true speed instead of the measured one.
     from agents.learned import INFO_KEYS, feature_rows
+    from agents.training import rollout
     from dcmotor_env import Scenario
-    from experiments.train import rollout
 
     ctrl = LSTMController.load("agents/checkpoints/realistic/lstm", preset="realistic")
     scs = [Scenario.trial(1)]
@@ -361,7 +363,7 @@ def test_log_ratios_are_clipped_both_ways() -> None:
     was that exploit, not the best controller."""
     import math
 
-    from experiments.closed_loop import log_ratios
+    from agents.closed_loop import log_ratios
 
     lr = log_ratios(np.array([0.0, 2.0, 1e9]), np.array([6e-4, 1.0, 1.0]), math.log(1000.0))
     np.testing.assert_allclose(lr, [-math.log(1000.0), math.log(2.0), math.log(1000.0)])
@@ -398,7 +400,7 @@ def test_gain_box_flags_bad_input_is_one_line_and_exit_2(data: Path, tmp_path: P
 def test_bad_train_config_is_named(kw: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
         TrainConfig(**kw)
-    from experiments.closed_loop import ClosedLoopConfig
+    from agents.closed_loop import ClosedLoopConfig
 
     # an unknown start is refused before training, not after the imitation phase
     with pytest.raises(ValueError, match=r"start = 'foo': must be one of"):
@@ -408,10 +410,10 @@ def test_bad_train_config_is_named(kw: dict, match: str) -> None:
 def test_settle_horizon_ramps_the_penalty_of_a_step_that_settles_late() -> None:
     import dataclasses
 
+    from agents.closed_loop import settling_ramp, training_objectives, training_profiles
     from agents.fixed import FixedController
     from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY, eq21
     from dcmotor_env.scenario import Scenario
-    from experiments.closed_loop import settling_ramp, training_objectives, training_profiles
 
     # a downward step to 17 rpm under a large load: the integral, wound down by the braking, recovers
     # the slower the smaller Ki, and with Ki 0 (P only, 0.37 rpm off, the band 0.34) it never settles.
@@ -459,7 +461,7 @@ def test_settle_horizon_ramps_the_penalty_of_a_step_that_settles_late() -> None:
 def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: Path) -> None:
     from dataclasses import replace
 
-    from experiments.closed_loop import ClosedLoopConfig
+    from agents.closed_loop import ClosedLoopConfig
 
     cl = ClosedLoopConfig(
         generations=2,
@@ -505,7 +507,7 @@ def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: P
     other = tmp_path / "realistic"
     label.run(
         other,
-        label.LabelConfig(n=3, seed=1, preset="realistic", ga=GAConfig(population=8, generations=2)),
+        dataset.LabelConfig(n=3, seed=1, preset="realistic", ga=GAConfig(population=8, generations=2)),
         workers=1,
         progress=False,
     )

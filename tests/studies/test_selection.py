@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from agents.closed_loop import training_profiles
 from agents.registry import parse_specs
 from dcmotor_env.scenario import Scenario
-from experiments.closed_loop import training_profiles
 from studies import selection
 
 
