@@ -202,7 +202,7 @@ class StackedNets:
     input. numpy multiplies a stack of matrices slice by slice with the 2-D product each network computes
     alone, and the rest is elementwise, so network ``j``'s outputs are bit for bit those of its own
     ``step`` on ``x[j]``, at a fraction of k separate calls' Python work (the closed-loop phase's
-    candidates, ``experiments.closed_loop``)."""
+    candidates, ``agents.closed_loop``)."""
 
     def __init__(self, nets: Sequence[NumpyLSTM | NumpyMLP]) -> None:
         cfg = nets[0].cfg
