@@ -3,6 +3,7 @@ that imports neither SB3 nor torch: the CLI builds its flags from :class:`SB3Con
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -14,10 +15,19 @@ from dcmotor_env.params import PRESETS
 PROGRESS = False
 
 
-def _key_values(raw: list[str], flag: str) -> dict[str, Any]:
-    from experiments.train_sb3 import parse_hyperparams
-
-    return parse_hyperparams(raw, flag)
+def parse_hyperparams(items: list[str], flag: str = "--hyperparams") -> dict[str, Any]:
+    """``["n_steps:150", "learning_rate:1e-4", "policy_kwargs:{\"net_arch\":[64,64]}"]`` -> dict (values
+    parsed as JSON, else kept as strings), as RL Zoo's ``--hyperparams``."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, raw = item.partition(":")
+        if not sep or not key:
+            raise ValueError(f"{flag} {item!r}: must be key:value")
+        try:
+            out[key] = json.loads(raw)
+        except ValueError:
+            out[key] = raw
+    return out
 
 
 @dataclass(frozen=True)
@@ -43,11 +53,11 @@ class SB3Config:
     n_envs: int | None = None
     #: override the file's hyperparameters (RL Zoo syntax, KEY:VALUE with VALUE read as JSON)
     hyperparams: dict[str, Any] | None = field(
-        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": _key_values}
+        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": parse_hyperparams}
     )
     #: env options, e.g. action_map:residual action_decades:[1,1,1]
     env_kwargs: dict[str, Any] | None = field(
-        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": _key_values}
+        default=None, metadata={"nargs": "*", "metavar": "KEY:VALUE", "parse": parse_hyperparams}
     )
     #: learn a residual around this controller's gains (needs env_kwargs action_map:residual)
     residual_base: str | None = field(default=None, metadata={"choices": RESIDUAL_BASES})

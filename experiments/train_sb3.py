@@ -275,21 +275,6 @@ def schedules(hp: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def parse_hyperparams(items: list[str], flag: str = "--hyperparams") -> dict[str, Any]:
-    """``["n_steps:150", "learning_rate:1e-4", "policy_kwargs:{\"net_arch\":[64,64]}"]`` -> dict (values
-    parsed as JSON, else kept as strings), as RL Zoo's ``--hyperparams``."""
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, raw = item.partition(":")
-        if not sep or not key:
-            raise ValueError(f"{flag} {item!r}: must be key:value")
-        try:
-            out[key] = json.loads(raw)
-        except ValueError:
-            out[key] = raw
-    return out
-
-
 def _train_sb3_locked(
     algo: str,
     timesteps: int,

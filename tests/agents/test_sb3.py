@@ -177,7 +177,8 @@ def test_eval_is_logged_at_its_step_and_rounding_is_stated(tmp_path: Path, capsy
 
 
 def test_hyperparams_are_checked_and_parsed() -> None:
-    from experiments.train_sb3 import check_hyperparams, parse_hyperparams
+    from experiments.sb3_config import parse_hyperparams
+    from experiments.train_sb3 import check_hyperparams
 
     assert parse_hyperparams(["n_steps:150", "policy_kwargs:{\"net_arch\": [32]}", "ent_coef:auto"]) == {
         "n_steps": 150, "policy_kwargs": {"net_arch": [32]}, "ent_coef": "auto"}  # fmt: skip
