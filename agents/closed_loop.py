@@ -350,151 +350,130 @@ def finetune_head(
     if cfg.start != "best" and cfg.start not in heads:
         raise ValueError(f"ClosedLoopConfig.start = {cfg.start!r}: must be 'best' or one of {sorted(heads)}")
 
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    from tqdm import tqdm
 
-        bar = tqdm(total=cfg.generations, unit="gen", desc="closed loop: setting up", smoothing=0.1)
-    try:
-        return _finetune(
-            make_controller, weights, preset, train_scs, train_ref, val_scs, val_ref, cfg, seed, log,
-            heads, workers, extra_scs, extra_ref, bar,
-        )  # fmt: skip
-    finally:
-        if bar is not None:
-            bar.close()
+    # a disabled bar is a no-op: the search below reports to it either way
+    with tqdm(
+        total=cfg.generations,
+        unit="gen",
+        desc="closed loop: setting up",
+        smoothing=0.1,
+        disable=not progress,
+    ) as bar:
+        import cma
+        from joblib import delayed
 
+        from dcmotor_env.procs import parallel
 
-def _finetune(
-    make_controller: Callable[[dict[str, np.ndarray]], Any],
-    weights: dict[str, np.ndarray],
-    preset: str,
-    train_scs: Sequence[Scenario],
-    train_ref: np.ndarray,
-    val_scs: Sequence[Scenario],
-    val_ref: np.ndarray,
-    cfg: ClosedLoopConfig,
-    seed: int,
-    log: Callable[[str, float, int], None] | None,
-    heads: dict[str, np.ndarray],
-    workers: int,
-    extra_scs: Sequence[Scenario],
-    extra_ref: np.ndarray,
-    bar: Any,
-) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """:func:`finetune_head` after its checks; ``bar``: a tqdm bar of ``cfg.generations`` steps, or None."""
-    import cma
-    from joblib import delayed
-
-    from dcmotor_env.procs import parallel
-
-    def stage(text: str) -> None:
-        if bar is not None:
+        def stage(text: str) -> None:
             bar.set_description_str(f"closed loop: {text}")
 
-    def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
-        return head_objectives(make_controller, weights, [theta], scs, preset)[0]
+        def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
+            return head_objectives(make_controller, weights, [theta], scs, preset)[0]
 
-    def val_score(theta: np.ndarray) -> float:
-        return float(np.exp(np.mean(log_ratios(objective(theta, val_all), val_ref_all, cfg.clip_log_ratio))))
-
-    extra_share = cfg.extra_share or 0.0
-    n_extra_val = round(EXTRA_VAL_FRACTION * len(extra_scs))
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
-    n_steps = len(train_scs)
-    profiles: list[Scenario] = []
-    prof_ref = np.zeros(0)
-    n_prof_val = 0
-    if cfg.profile_share > 0 and cfg.n_profiles > 0:
-        # profiles have no label in the dataset: their reference is made here (in log space a
-        # per-scenario constant: it moves the mean term's optimum nowhere, but it decides which
-        # log-ratios are the worst 10 % and it scales the reported ratio)
-        profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
-        stage(f"J_ref of {len(profiles)} profiles ({cfg.profile_reference} gains)")
-        prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
-        n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
-    n_extra_tr = len(extra_scs) - n_extra_val
-    tr_extra, tr_extra_ref = list(extra_scs[:n_extra_tr]), extra_ref[:n_extra_tr]
-    val_all = list(val_scs) + profiles[:n_prof_val] + list(extra_scs[n_extra_tr:])
-    val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val], extra_ref[n_extra_tr:]])
-    tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
-    stage(f"scoring {len(heads)} start heads on {len(val_all)} validation conditions")
-    start_scores = {name: val_score(theta) for name, theta in heads.items()}
-    best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
-    best_theta, best_val = heads[best_name].copy(), start_scores[best_name]
-    start_name = best_name if cfg.start == "best" else cfg.start
-    theta0 = heads[start_name].copy()
-    start_val = start_scores[start_name]
-    es = cma.CMAEvolutionStrategy(
-        theta0, cfg.sigma, {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
-    )
-    if log:
-        log("closed_loop/val_geomean_ratio", best_val, 0)
-    t0 = time.perf_counter()
-    g = 0
-    history: list[tuple[int, float]] = [(0, best_val)]
-    n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
-    n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
-    stage(f"CMA-ES from {start_name} (at most {cfg.minutes:g} min)")
-    with parallel(workers) as pool:
-        while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
-            g += 1
-            pick = rng.choice(n_steps, size=min(cfg.batch - n_prof - n_extra, n_steps), replace=False)
-            pick_p = rng.choice(len(tr_profiles), size=min(n_prof, len(tr_profiles)), replace=False)
-            scs = [train_scs[i] for i in pick] + [tr_profiles[i] for i in pick_p]
-            ref = np.concatenate([train_ref[pick], tr_prof_ref[pick_p]])
-            if n_extra:  # drawn only when used, so the minibatches without extra data are unchanged
-                pick_e = rng.choice(n_extra_tr, size=n_extra, replace=False)
-                scs += [tr_extra[i] for i in pick_e]
-                ref = np.concatenate([ref, tr_extra_ref[pick_e]])
-            # shaped only where the label settled: its J is plain eq. 21, and a shaped run must not
-            # look better than a reference that pays the whole penalty for the same failure
-            shape = list(ref < UNDEFINED_TERM_PENALTY)
-            cands = es.ask()
-            groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
-            parts = pool(
-                delayed(head_objectives)(
-                    make_controller,
-                    weights,
-                    [np.asarray(cands[i]) for i in grp],
-                    scs,
-                    preset,
-                    shape,
-                    cfg.settle_horizon_s,
-                )
-                for grp in groups
+        def val_score(theta: np.ndarray) -> float:
+            return float(
+                np.exp(np.mean(log_ratios(objective(theta, val_all), val_ref_all, cfg.clip_log_ratio)))
             )
-            fit = [
-                fitness_of(log_ratios(j, ref, cfg.clip_log_ratio), cfg.cvar)
-                for j in itertools.chain.from_iterable(parts)
-            ]
-            es.tell(cands, fit)
-            if log:
-                log("closed_loop/train_mean_log_ratio", float(np.mean(fit)), g)
-                log("closed_loop/sigma", float(es.sigma), g)
-            if g % cfg.val_every == 0 or g == cfg.generations:
-                v = val_score(np.asarray(es.mean))
-                history.append((g, v))
+
+        extra_share = cfg.extra_share or 0.0
+        n_extra_val = round(EXTRA_VAL_FRACTION * len(extra_scs))
+        rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+        n_steps = len(train_scs)
+        profiles: list[Scenario] = []
+        prof_ref = np.zeros(0)
+        n_prof_val = 0
+        if cfg.profile_share > 0 and cfg.n_profiles > 0:
+            # profiles have no label in the dataset: their reference is made here (in log space a
+            # per-scenario constant: it moves the mean term's optimum nowhere, but it decides which
+            # log-ratios are the worst 10 % and it scales the reported ratio)
+            profiles = training_profiles(cfg.n_profiles, seed, change_rpm=cfg.profile_change_rpm)
+            stage(f"J_ref of {len(profiles)} profiles ({cfg.profile_reference} gains)")
+            prof_ref = profile_references(profiles, preset, cfg.profile_reference, seed)
+            n_prof_val = max(1, round(cfg.profile_share * len(val_scs)))
+        n_extra_tr = len(extra_scs) - n_extra_val
+        tr_extra, tr_extra_ref = list(extra_scs[:n_extra_tr]), extra_ref[:n_extra_tr]
+        val_all = list(val_scs) + profiles[:n_prof_val] + list(extra_scs[n_extra_tr:])
+        val_ref_all = np.concatenate([val_ref, prof_ref[:n_prof_val], extra_ref[n_extra_tr:]])
+        tr_profiles, tr_prof_ref = profiles[n_prof_val:], prof_ref[n_prof_val:]
+        stage(f"scoring {len(heads)} start heads on {len(val_all)} validation conditions")
+        start_scores = {name: val_score(theta) for name, theta in heads.items()}
+        best_name = min(start_scores, key=start_scores.__getitem__)  # ties: the earlier (imitation first)
+        best_theta, best_val = heads[best_name].copy(), start_scores[best_name]
+        start_name = best_name if cfg.start == "best" else cfg.start
+        theta0 = heads[start_name].copy()
+        start_val = start_scores[start_name]
+        es = cma.CMAEvolutionStrategy(
+            theta0,
+            cfg.sigma,
+            {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9},
+        )
+        if log:
+            log("closed_loop/val_geomean_ratio", best_val, 0)
+        t0 = time.perf_counter()
+        g = 0
+        history: list[tuple[int, float]] = [(0, best_val)]
+        n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
+        n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
+        stage(f"CMA-ES from {start_name} (at most {cfg.minutes:g} min)")
+        with parallel(workers) as pool:
+            while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
+                g += 1
+                pick = rng.choice(n_steps, size=min(cfg.batch - n_prof - n_extra, n_steps), replace=False)
+                pick_p = rng.choice(len(tr_profiles), size=min(n_prof, len(tr_profiles)), replace=False)
+                scs = [train_scs[i] for i in pick] + [tr_profiles[i] for i in pick_p]
+                ref = np.concatenate([train_ref[pick], tr_prof_ref[pick_p]])
+                if n_extra:  # drawn only when used, so the minibatches without extra data are unchanged
+                    pick_e = rng.choice(n_extra_tr, size=n_extra, replace=False)
+                    scs += [tr_extra[i] for i in pick_e]
+                    ref = np.concatenate([ref, tr_extra_ref[pick_e]])
+                # shaped only where the label settled: its J is plain eq. 21, and a shaped run must not
+                # look better than a reference that pays the whole penalty for the same failure
+                shape = list(ref < UNDEFINED_TERM_PENALTY)
+                cands = es.ask()
+                groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
+                parts = pool(
+                    delayed(head_objectives)(
+                        make_controller,
+                        weights,
+                        [np.asarray(cands[i]) for i in grp],
+                        scs,
+                        preset,
+                        shape,
+                        cfg.settle_horizon_s,
+                    )
+                    for grp in groups
+                )
+                fit = [
+                    fitness_of(log_ratios(j, ref, cfg.clip_log_ratio), cfg.cvar)
+                    for j in itertools.chain.from_iterable(parts)
+                ]
+                es.tell(cands, fit)
                 if log:
-                    log("closed_loop/val_geomean_ratio", v, g)
-                if v < best_val:
-                    best_val, best_theta = v, np.asarray(es.mean).copy()
-            if bar is not None:
+                    log("closed_loop/train_mean_log_ratio", float(np.mean(fit)), g)
+                    log("closed_loop/sigma", float(es.sigma), g)
+                if g % cfg.val_every == 0 or g == cfg.generations:
+                    v = val_score(np.asarray(es.mean))
+                    history.append((g, v))
+                    if log:
+                        log("closed_loop/val_geomean_ratio", v, g)
+                    if v < best_val:
+                        best_val, best_theta = v, np.asarray(es.mean).copy()
                 bar.update(1)
                 bar.set_postfix(fitness=f"{np.mean(fit):.3g}", best_val=f"{best_val:.4g}")
-    summary = {
-        "config": cfg.to_dict(),
-        "generations_run": g,
-        "seconds": round(time.perf_counter() - t0, 1),
-        "start": start_name,
-        "start_val_geomean_ratio": start_scores,
-        "val_geomean_ratio_before": start_val,
-        "val_geomean_ratio_after": best_val,
-        "history": history,
-        "n_train_conditions": n_steps,
-        "n_train_profiles": len(tr_profiles),
-        "n_val_conditions": len(val_scs),
-        "n_val_profiles": n_prof_val,
-        **({"n_train_extra": n_extra_tr, "n_val_extra": n_extra_val} if extra_scs else {}),
-    }
-    return with_head(weights, best_theta), summary
+        summary = {
+            "config": cfg.to_dict(),
+            "generations_run": g,
+            "seconds": round(time.perf_counter() - t0, 1),
+            "start": start_name,
+            "start_val_geomean_ratio": start_scores,
+            "val_geomean_ratio_before": start_val,
+            "val_geomean_ratio_after": best_val,
+            "history": history,
+            "n_train_conditions": n_steps,
+            "n_train_profiles": len(tr_profiles),
+            "n_val_conditions": len(val_scs),
+            "n_val_profiles": n_prof_val,
+            **({"n_train_extra": n_extra_tr, "n_val_extra": n_extra_val} if extra_scs else {}),
+        }
+        return with_head(weights, best_theta), summary
