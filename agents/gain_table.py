@@ -33,7 +33,8 @@ from agents.registry import SHIPPED_ROOT, shipped_artifact
 from agents.sb3 import sha256_file
 from dcmotor_env._io import loads_strict
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import RAD_S_PER_RPM, get_preset, plant_mismatch
+from dcmotor_env.motor import load_estimate_nm
+from dcmotor_env.params import get_preset, plant_mismatch
 
 SHIPPED = SHIPPED_ROOT / "gain-table"
 FORMAT = "dcmotor-pid-gain-table/1"
@@ -167,7 +168,7 @@ class GainTableController:
         self.meta = {"sha256": sha256_file(path)} if path is not None else {}
         self.action_map = ActionMap()
         plant = get_preset(table.preset)
-        self._kt, self._b = plant.motor.kt, plant.motor.b
+        self._plant = plant
         self._sp: np.ndarray | None = None
         self._action: np.ndarray | None = None
         self._fresh: np.ndarray | None = None  # envs whose next condition is a step from rest
@@ -182,7 +183,7 @@ class GainTableController:
     def reset(self, seed: int | None = None, task: Task | None = None) -> None:
         if task is not None:
             self.action_map = task.action_map
-            self._kt, self._b = task.plant.motor.kt, task.plant.motor.b
+            self._plant = task.plant
         what = f"gain table {self.path or ''}".rstrip()
         for tbl in (self.table.gains, self.table.gains_change):
             if tbl is not None:  # as for fixed=: gains the env would clip are refused, not run as others
@@ -207,7 +208,7 @@ class GainTableController:
             self._sp = sp
         new = self._fresh | (sp != self._sp)
         if new.any():
-            load = self._kt * i_a - self._b * w * RAD_S_PER_RPM
+            load = load_estimate_nm(self._plant, w, i_a)
             cond = np.column_stack([w, sp, load])
             for change, rows in ((False, new & self._fresh), (True, new & ~self._fresh)):
                 if rows.any():

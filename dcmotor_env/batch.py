@@ -13,16 +13,16 @@ import numpy as np
 
 from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
+from dcmotor_env.motor import make_plant
 from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, MotorParams, PlantConfig
-from dcmotor_env.plant import zoh_coefficients
 from dcmotor_env.scenario import Profile, Scenario
 
 
-def feature_rows(x: np.ndarray) -> np.ndarray:
-    """(n, 3) features from kernel state rows: e = sp - y (y: the speed the PID measured last, the true
-    speed unless the plant has a sensor model), the PID integral, the PID derivative."""
-    f = x[:, kn.X_SP : kn.X_D + 1].copy()
-    f[:, 0] -= x[:, kn.X_Y]
+def feature_rows(x: np.ndarray, model: Any) -> np.ndarray:
+    """(n, 3) features from kernel state rows of plant ``model``: e = sp - y (y: the speed the PID measured
+    last, the true speed unless the plant has a sensor model), the PID integral, the PID derivative."""
+    f = kn.pid_state(x)
+    f[:, 0] -= model.measured_speed_rad_s(kn.plant_state(x))
     return f
 
 
@@ -58,7 +58,9 @@ class MotorBatch:
     """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
 
     ``motor_params`` may differ per motor (robustness studies); the rest of the plant config is shared.
-    ``stats`` picks how much the kernel accumulates (``STATS_LEVELS``).
+    ``stats`` picks how much the kernel accumulates (``STATS_LEVELS``). ``model`` is the plant the kernel
+    runs (``motor.make_plant``: its coefficients, state and substep); the read-outs below go through it
+    and the kernel's accessors, never the state's layout.
     """
 
     def __init__(self, plant: PlantConfig, n: int, *, stats: str = "full") -> None:
@@ -70,23 +72,17 @@ class MotorBatch:
         self.n = n
         self.level = STATS_LEVELS[stats]
         self.stats = self.level > kn.STATS_NONE
-        self.x = np.zeros((n, kn.NX))
+        self.model = make_plant(plant, n)
+        self.law = kn.law_record(plant)
+        self.x = np.zeros((n, kn.state_width(self.model)))
         self.ks = np.zeros((n, kn.NK), dtype=np.int64)
-        self.coef = np.tile(zoh_coefficients(plant.motor, plant.dt_s), (n, 1))
-        self.kt = np.full(n, plant.motor.kt)
-        self.b = np.full(n, plant.motor.b)
-        self.ra = np.full(n, plant.motor.ra)
-        self.ke = np.full(n, plant.motor.ke)
-        self.counts_per_rad = plant.encoder_counts_per_rev / (2.0 * np.pi)
-        self.ewm_c = plant.dt_s / plant.ess_window_s if plant.ess_window_s > 0.0 else 0.0
+        self.ewm_c = float(self.law[0]["ewm_c"])
         self.gains = np.zeros((n, 3))
         self._alloc_profiles(1, 1)
         self.n_segments = np.ones(n, dtype=np.int64)
         self.n_substeps = np.zeros(n, dtype=np.int64)
         self._no_rec = np.zeros((3, n, 0))
-        self.noisy = plant.speed_noise_std_rpm > 0.0
-        self.noise_std = np.full(n, plant.speed_noise_std_rpm * RAD_S_PER_RPM)
-        self.noise_key = np.zeros(n, dtype=np.uint64)
+        self.noisy = self.model.noisy
         self._fresh = False  # every motor reset and none advanced since: a start for restart_from
 
     def _alloc_profiles(self, p: int, q: int) -> None:
@@ -142,9 +138,7 @@ class MotorBatch:
             self.n_segments[b] = len(spt)
             self.n_substeps[b] = substeps[j]
             if motor_params is not None:
-                mp = motor_params[j]
-                self.coef[b] = zoh_coefficients(mp, dt)
-                self.kt[b], self.b[b], self.ra[b], self.ke[b] = mp.kt, mp.b, mp.ra, mp.ke
+                self.model.set_params([b], [motor_params[j]])
         w0 = np.array([s.omega0_rpm for s in scenarios]) * RAD_S_PER_RPM
         tl0 = self.tl_v[ids, 0]
         if self.noisy:
@@ -155,24 +149,9 @@ class MotorBatch:
                         for b in ids
                     ]
                 )
-            self.noise_key[ids] = np.asarray(noise_keys, dtype=np.uint64)
-        noise0 = (
-            self.noise_std[ids] * kn.noise_samples(self.noise_key[ids], np.zeros(ids.size, dtype=np.int64))
-            if self.noisy
-            else 0.0
-        )
+            self.model.set_noise_keys(ids, noise_keys)
         x, ks = kn.initial_state(
-            w0,
-            tl0,
-            self.sp_v[ids, 0],
-            self.kt[ids],
-            self.b[ids],
-            self.ra[ids],
-            self.ke[ids],
-            self.counts_per_rad,
-            dt,
-            noise0,
-            self.plant.derivative_on == "measurement",
+            self.model, ids, w0, tl0, self.sp_v[ids, 0], self.plant.derivative_on == "measurement"
         )
         self.x[ids] = x
         self.ks[ids] = ks
@@ -201,8 +180,7 @@ class MotorBatch:
             raise ValueError("start must be a batch reset on all its motors and not advanced since")
         self.x = start.x[rows]
         self.ks = start.ks[rows]
-        self.coef = start.coef[rows]
-        self.kt, self.b, self.ra, self.ke = start.kt[rows], start.b[rows], start.ra[rows], start.ke[rows]
+        self.model = start.model.take(rows)
         self.sp_t, self.sp_v = start.sp_t[rows], start.sp_v[rows]
         self.tl_t, self.tl_v = start.tl_t[rows], start.tl_v[rows]
         self.acc = start.acc[rows]
@@ -216,11 +194,11 @@ class MotorBatch:
         """Hold ``gains`` (n, 3) for ``n_sub`` substeps; optionally record into ``rec`` (3, n, R)."""
         self.gains[:] = gains
         self._fresh = False
-        p = self.plant
         kn.advance(
+            self.model,
+            self.law,
             self.x,
             self.ks,
-            self.coef,
             self.gains,
             self.sp_t,
             self.sp_v,
@@ -230,66 +208,60 @@ class MotorBatch:
             self._no_rec if rec is None else rec,
             rec_every,
             int(n_sub),
-            p.dt_s,
-            p.vmax,
-            p.anti_windup,
-            p.derivative_alpha,
-            p.omega_limit_rpm * RAD_S_PER_RPM,
             self.level,
-            self.noise_std if self.noisy else None,
-            self.noise_key if self.noisy else None,
-            p.imax,
-            p.derivative_on == "measurement",
-            p.bumpless_start,
-            self.counts_per_rad,
-            self.ewm_c,
         )
 
     # -- read-outs -----------------------------------------------------------------------------------
     @property
+    def step_index(self) -> np.ndarray:
+        """Global substep index of each motor (a view)."""
+        return kn.step_index(self.ks)
+
+    @property
     def time_s(self) -> np.ndarray:
-        return self.ks[:, kn.K_STEP] * self.plant.dt_s
+        return kn.step_index(self.ks) * self.plant.dt_s
 
     @property
     def setpoint_rad_s(self) -> np.ndarray:
         """Set-point in force from the current time on."""
-        return self.x[:, kn.X_SP]
+        return kn.setpoint(self.x)
 
     @property
     def load_nm(self) -> np.ndarray:
-        return self.x[:, kn.X_TL]
+        return kn.load(self.x)
 
     @property
     def omega_rad_s(self) -> np.ndarray:
-        return self.x[:, kn.X_W]
+        return self.model.speed_rad_s(kn.plant_state(self.x))
 
     @property
     def measured_omega_rad_s(self) -> np.ndarray:
         """The speed the PID measured at the last substep (the true speed unless the plant has a sensor)."""
-        return self.x[:, kn.X_Y]
+        return self.model.measured_speed_rad_s(kn.plant_state(self.x))
 
     @property
     def current_a(self) -> np.ndarray:
-        return self.x[:, kn.X_I]
+        return self.model.current_a(kn.plant_state(self.x))
 
     @property
     def voltage_v(self) -> np.ndarray:
         """Voltage applied over the last substep."""
-        return self.x[:, kn.X_V]
+        return kn.voltage(self.x)
 
     @property
     def diverged(self) -> np.ndarray:
         return kn.diverged(self.x)
 
-    def features(self) -> np.ndarray:
-        """The paper's PID features (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]."""
-        return feature_rows(self.x)
+    def features(self, rows: slice | np.ndarray | None = None) -> np.ndarray:
+        """The paper's PID features (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]
+        (of motors ``rows`` only, if given)."""
+        return feature_rows(self.x if rows is None else self.x[rows], self.model)
 
     def segment_metrics(self, b: int) -> list[dict[str, Any]]:
         """Metrics of motor ``b``'s set-point segments begun so far (``stats="full"`` only)."""
         if self.level != kn.STATS_FULL:
             raise RuntimeError('segment metrics need a batch built with stats="full"')
-        return [mt.finalize(self.acc[b, p]) for p in range(int(self.ks[b, kn.K_SP]) + 1)]
+        return [mt.finalize(self.acc[b, p]) for p in range(int(kn.segment_index(self.ks)[b]) + 1)]
 
     def objective(
         self, weights: Sequence[float] | np.ndarray = (1.0, 1.0, 1.0, 1.0), *, partial: bool = False
@@ -302,7 +274,7 @@ class MotorBatch:
         if not self.stats:
             raise RuntimeError('this batch was built with stats="none"')
         w = weights if isinstance(weights, np.ndarray) else np.asarray(mt.check_weights(weights))
-        return mt.objective_rows(self.acc, self.ks[:, kn.K_SP] + 1, w, partial)
+        return mt.objective_rows(self.acc, kn.segment_index(self.ks) + 1, w, partial)
 
 
 __all__ = ["RPM_PER_RAD_S", "MotorBatch"]

@@ -11,10 +11,9 @@ import numpy as np
 from gymnasium import spaces
 
 from dcmotor_env import _validate as v
-from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.batch import MotorBatch, feature_rows
+from dcmotor_env.batch import MotorBatch
 from dcmotor_env.params import RPM_PER_RAD_S, GainBounds, PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario, as_scenario
 
@@ -91,11 +90,10 @@ def noise_keys(mb: MotorBatch, rngs: Sequence[np.random.Generator]) -> np.ndarra
 
 def observe(mb: MotorBatch) -> np.ndarray:
     """(n, 5) float32 observations of a batch (layout ``OBS_NAMES``)."""
-    x = mb.x
     raw = np.empty((mb.n, len(OBS_NAMES)))
-    raw[:, :3] = feature_rows(x)
-    raw[:, 3] = x[:, kn.X_Y]  # what the drive measures, not the true speed
-    raw[:, 4] = x[:, kn.X_SP]
+    raw[:, :3] = mb.features()
+    raw[:, 3] = mb.measured_omega_rad_s  # what the drive measures, not the true speed
+    raw[:, 4] = mb.setpoint_rad_s
     raw /= OBS_SCALES
     np.arcsinh(raw, out=raw)
     np.minimum(raw, OBS_LIMIT, out=raw)
@@ -303,8 +301,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
         gains = self.config.action_map.to_gains(a)
         mb = self._mb
         mb.advance(gains[None, :], self._per)
-        terminated = bool(mb.x[0, kn.X_DIV] != 0.0)
-        truncated = bool(mb.ks[0, kn.K_STEP] >= mb.n_substeps[0]) and not terminated
+        terminated = bool(mb.diverged[0])
+        truncated = bool(mb.step_index[0] >= mb.n_substeps[0]) and not terminated
         end = terminated or truncated
         phi = float(potential(mb, self._w, self.config.reward_j_scale, np.array([end]))[0])
         reward = self._phi - phi
@@ -321,16 +319,15 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
 
     def _info(self, gains: np.ndarray) -> dict[str, Any]:
         mb = self._mb
-        x = mb.x[0].tolist()
-        f = feature_rows(mb.x[:1])[0]
+        f = mb.features(slice(0, 1))[0]
         return {
-            "time_s": int(mb.ks[0, kn.K_STEP]) * mb.plant.dt_s,
-            "omega_rpm": x[kn.X_W] * RPM_PER_RAD_S,
-            "measured_omega_rpm": x[kn.X_Y] * RPM_PER_RAD_S,
-            "setpoint_rpm": x[kn.X_SP] * RPM_PER_RAD_S,
-            "voltage_v": x[kn.X_V],
-            "current_a": x[kn.X_I],
-            "load_torque_nm": x[kn.X_TL],
+            "time_s": int(mb.step_index[0]) * mb.plant.dt_s,
+            "omega_rpm": float(mb.omega_rad_s[0]) * RPM_PER_RAD_S,
+            "measured_omega_rpm": float(mb.measured_omega_rad_s[0]) * RPM_PER_RAD_S,
+            "setpoint_rpm": float(mb.setpoint_rad_s[0]) * RPM_PER_RAD_S,
+            "voltage_v": float(mb.voltage_v[0]),
+            "current_a": float(mb.current_a[0]),
+            "load_torque_nm": float(mb.load_nm[0]),
             "gains": np.array(gains, dtype=np.float64),
             "features": f,
         }

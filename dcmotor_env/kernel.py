@@ -22,9 +22,10 @@ substep loop outside and the motor loop inside, so the motor loop vectorises (SI
 from __future__ import annotations
 
 import hashlib
-import math
+import sys
 import types
 from pathlib import Path
+from typing import Any
 
 import numba as nb
 import numpy as np
@@ -42,19 +43,23 @@ from dcmotor_env.metrics import (
     acc_sums,
     acc_window,
 )
-from dcmotor_env.params import RPM_PER_RAD_S
+from dcmotor_env.motor import DCMotor, noise_samples, speed_noise
+from dcmotor_env.params import RPM_PER_RAD_S, PlantConfig
 
 # numba keys its on-disk cache by this file's timestamp only: the metrics functions it inlines (and NACC)
-# could change under a stale cache. Their source's digest goes into each variant's name, so they cannot.
+# and the plant's substep could change under a stale cache. Their sources' digests go into each variant's
+# name, so they cannot.
 _METRICS_DIGEST = hashlib.sha256(Path(_metrics.__file__).read_bytes()).hexdigest()[:10]
 
-# Float state per motor.
+# This module is the one reader of the kernel's state layout; everything else uses the read-outs below
+# (``MotorBatch`` turns them into named properties).
+# Float state per motor: the control law's columns, then the plant's (``plant.state_names``) from X_PLANT.
 # X_SP and X_TL are the set-point [rad/s] and load in force from the current time on.
 # The layout keeps (set-point, integral, derivative) adjacent: the PID features are one slice.
-# X_EP is the derivative's previous input (e, or -y on the measurement); X_TH the shaft angle [rad], X_Q
-# the encoder count at the previous substep, X_Y the speed the PID measured at the last substep [rad/s].
-X_I, X_W, X_SP, X_INT, X_D, X_EP, X_V, X_DIV, X_TL, X_TH, X_Q, X_Y = range(12)
-NX = 12
+# X_EP is the derivative's previous input (e, or -y on the measurement); X_V the voltage applied over the
+# last substep (at reset, the one holding the initial state); X_DIV 1 once the motor has diverged.
+X_SP, X_INT, X_D, X_EP, X_V, X_DIV, X_TL = range(7)
+X_PLANT = 7
 # Integer state per motor: global substep index, current set-point and load profile positions.
 K_STEP, K_SP, K_TL = range(3)
 NK = 3
@@ -66,46 +71,75 @@ NEVER = np.iinfo(np.int64).max // 4
 #: Metrics levels: nothing, the eq.-21 terms only (what the GA needs), everything in ``metrics``.
 STATS_NONE, STATS_OBJECTIVE, STATS_FULL = 0, 1, 2
 
-
-_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
-_M1 = np.uint64(0xBF58476D1CE4E5B9)
-_M2 = np.uint64(0x94D049BB133111EB)
-
-
-@nb.njit(cache=True, inline="always")
-def _uniform(key: np.uint64, counter: np.uint64) -> float:
-    """A uniform in [0, 1) from (key, counter) by splitmix64: counter-based, so the noise of substep k does
-    not depend on how a run is split into calls or grouped into batches."""
-    z = key + counter * _GOLDEN
-    z = (z ^ (z >> np.uint64(30))) * _M1
-    z = (z ^ (z >> np.uint64(27))) * _M2
-    z = z ^ (z >> np.uint64(31))
-    return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+#: The control law's settings (one record per batch; ``law_record``).
+LAW_DTYPE = np.dtype(
+    [
+        ("dt", np.float64),
+        ("inv_dt", np.float64),
+        ("alpha", np.float64),  # the derivative filter's weight of the previous value
+        ("one_m_alpha", np.float64),
+        ("anti_windup", np.bool_),
+        ("d_meas", np.bool_),  # the derivative acts on the measurement
+        ("bumpless", np.bool_),
+        ("ewm_c", np.float64),  # weight per sample of the windowed steady-state error (0: not kept)
+    ]
+)
 
 
-@nb.njit(cache=True, inline="always")
-def speed_noise(key: np.uint64, k: np.int64) -> float:
-    """Standard normal sample for substep ``k`` of the motor with noise ``key`` (Box-Muller)."""
-    c = np.uint64(k) * np.uint64(2)
-    u1 = 1.0 - _uniform(key, c)
-    u2 = _uniform(key, c + np.uint64(1))
-    return math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * u2)
+def law_record(config: PlantConfig) -> np.ndarray:
+    """(1,) ``LAW_DTYPE``: the discrete PID law of ``config``."""
+    law = np.zeros(1, dtype=LAW_DTYPE)
+    r = law[0]
+    r["dt"] = config.dt_s
+    r["inv_dt"] = 1.0 / config.dt_s
+    r["alpha"] = config.derivative_alpha
+    r["one_m_alpha"] = 1.0 - config.derivative_alpha
+    r["anti_windup"] = config.anti_windup
+    r["d_meas"] = config.derivative_on == "measurement"
+    r["bumpless"] = config.bumpless_start
+    r["ewm_c"] = config.dt_s / config.ess_window_s if config.ess_window_s > 0.0 else 0.0
+    return law
 
 
-def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = False):  # type: ignore[no-untyped-def]
-    """Compile one variant. ``level``, ``drive`` (current limit, derivative on the measurement, bumpless
-    start, encoder) and ``noisy`` (sensor noise; implies ``drive``) are compile-time constants, so code a
-    variant does not need is not in the motor loops at all (even untaken, it would keep them from
-    vectorising)."""
+def law_has_drive_features(law: np.ndarray) -> bool:
+    """Whether the law needs the drive's form (derivative on the measurement, bumpless start)."""
+    return bool(law[0]["d_meas"]) or bool(law[0]["bumpless"])
+
+
+# The plant's kernel functions (``plant_type.kernel_parts(variant)``) as the compiled variant sees them:
+# each variant's own globals bind these names (the placeholders here are for the linters only).
+_p_options: Any = None
+_p_alloc: Any = None
+_p_load: Any = None
+_p_store: Any = None
+_p_set_load: Any = None
+_p_speed: Any = None
+_p_current: Any = None
+_p_measured: Any = None
+_p_actuate: Any = None
+_p_saturated: Any = None
+_p_step: Any = None
+
+
+def _make_kernel(plant_type: Any, variant: str, level: int, parallel: bool):  # type: ignore[no-untyped-def]
+    """Compile one variant of the kernel for ``plant_type`` (e.g. ``DCMotor``), whose
+    ``kernel_parts(variant)`` are inlined into the motor loops. ``level`` and ``variant`` are compile-time
+    constants, so code a variant does not need is not in the motor loops at all (even untaken, it would keep
+    them from vectorising). Any variant but the plant's first (``"ideal"``) runs the law in the drive's
+    form: the PID sees the plant's measurement, its derivative may act on it, bumpless start; its motor loop
+    is split in three (law, plant substep, law commit) so that each is small enough to vectorise."""
     stats = level > STATS_NONE
     full = level == STATS_FULL
-    drive = drive or noisy
+    drive = variant != plant_type.variants[0]
+    parts = plant_type.kernel_parts(variant)
 
     def _advance_impl(
-        x: np.ndarray,  # (B, NX) float64, updated in place
+        x: np.ndarray,  # (B, X_PLANT + plant NS) float64, updated in place
         ks: np.ndarray,  # (B, NK) int64, updated in place
-        coef: np.ndarray,  # (B, 12) ZOH coefficients (plant.COEF_NAMES)
         gains: np.ndarray,  # (B, 3) Kp, Ki, Kd held over this call
+        motors: np.ndarray,  # (B,) the plant's per-motor records
+        plant_opts: np.ndarray,  # (1,) the plant's options record
+        law_opts: np.ndarray,  # (1,) LAW_DTYPE
         sp_t: np.ndarray,  # (B, P) int64 substep where each set-point value starts; padded with NEVER
         sp_v: np.ndarray,  # (B, P) float64 set-point [rad/s]
         tl_t: np.ndarray,  # (B, Q) int64
@@ -114,35 +148,28 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
         rec: np.ndarray,  # (3, B, R) recorded (w [rpm], i [A], V [V]), or (3, B, 0); all motors share k
         rec_every: int,
         n_sub: int,
-        dt: float,
-        vmax: float,
-        anti_windup: bool,
-        alpha: float,
-        w_lim: float,
-        noise_std: np.ndarray,  # (B,) speed-sensor noise [rad/s] (used by the noisy variant)
-        noise_key: np.ndarray,  # (B,) uint64 noise keys
-        imax: float,  # current limit [A] (inf: none); drive variants
-        d_meas: bool,  # derivative on the measurement
-        bumpless: bool,
-        counts_per_rad: float,  # encoder counts per radian (0: the PID measures the true speed)
-        ewm_c: float,  # weight per sample of the windowed steady-state error (0: not kept)
     ) -> None:
+        lw = law_opts[0]
+        dt = lw.dt
+        inv_dt = lw.inv_dt
+        alpha = lw.alpha
+        one_m_alpha = lw.one_m_alpha
+        anti_windup = lw.anti_windup
+        d_meas = lw.d_meas
+        bumpless = lw.bumpless
+        ewm_c = lw.ewm_c
+        po = _p_options(plant_opts)  # (the plant's, injected below)
         n_b = x.shape[0]
         n_p = sp_t.shape[1]
         n_q = tl_t.shape[1]
         n_rec = rec.shape[2]
         record = n_rec > 0
-        inv_dt = 1.0 / dt
-        one_m_alpha = 1.0 - alpha
-        enc = counts_per_rad > 0.0
-        w_per_count = 1.0 / (counts_per_rad * dt) if enc else 0.0
         n_chunks = (n_b + CHUNK - 1) // CHUNK
         for c in nb.prange(n_chunks):
             b0 = c * CHUNK
             n_m = min(n_b, b0 + CHUNK) - b0
-            # chunk-local structure of arrays: the motor loop below reads and writes these contiguously
-            ci = np.empty(n_m)
-            cw = np.empty(n_m)
+            # chunk-local structure of arrays: the motor loops below read and write these contiguously
+            ch = _p_alloc(n_m)  # the plant's state and coefficients
             cint = np.empty(n_m)
             cep = np.empty(n_m)
             cd = np.empty(n_m)
@@ -153,33 +180,18 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
             kd = np.empty(n_m)
             sp = np.empty(n_m)
             tl = np.empty(n_m)
-            a11 = np.empty(n_m)
-            a12 = np.empty(n_m)
-            a21 = np.empty(n_m)
-            a22 = np.empty(n_m)
-            bv1 = np.empty(n_m)
-            bv2 = np.empty(n_m)
-            f1 = np.empty(n_m)  # bt1 * T_L, constant between events
-            f2 = np.empty(n_m)
             # substeps from the segment start to this run's first sample; integers held exactly in floats,
             # so sample times do not depend on how a run is split into calls
             tbase = np.empty(n_m)
             kk0 = np.empty(n_m, dtype=np.int64)  # global substep of this run's first substep
-            nstd = np.empty(n_m)
-            nkey = np.empty(n_m, dtype=np.uint64)
-            cth = np.empty(n_m)
-            cq = np.empty(n_m)
-            cy = np.empty(n_m)
-            t_i = np.empty(n_m)
-            t_w = np.empty(n_m)
+            # the law's new values within a substep, before the plant says whether the motor is still live
             t_v = np.empty(n_m)
-            f3 = np.empty(n_m)
-            inv_bv1 = np.empty(n_m)
+            t_int = np.empty(n_m)
+            t_din = np.empty(n_m)
+            t_dd = np.empty(n_m)
             la = np.empty((NACC, n_m))
             for m in range(n_m):
                 b = b0 + m
-                ci[m] = x[b, X_I]
-                cw[m] = x[b, X_W]
                 cint[m] = x[b, X_INT]
                 cep[m] = x[b, X_EP]
                 cd[m] = x[b, X_D]
@@ -188,24 +200,13 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
                 kp[m] = gains[b, 0]
                 ki[m] = gains[b, 1]
                 kd[m] = gains[b, 2]
-                a11[m] = coef[b, 0]
-                a12[m] = coef[b, 1]
-                a21[m] = coef[b, 2]
-                a22[m] = coef[b, 3]
-                bv1[m] = coef[b, 4]
-                bv2[m] = coef[b, 5]
-                cy[m] = x[b, X_Y]
-                if drive:
-                    cth[m] = x[b, X_TH]
-                    cq[m] = x[b, X_Q]
-                    t_i[m] = coef[b, 8]
-                    t_w[m] = coef[b, 9]
-                    t_v[m] = coef[b, 10]
-                    inv_bv1[m] = 1.0 / coef[b, 4]
+                _p_load(ch, motors, x, b, m, X_PLANT)
                 if stats:
                     p = ks[b, K_SP]
                     for r in range(NACC):
                         la[r, m] = acc[b, p, r]
+            cw = _p_speed(ch)  # the true speed and the current, for the metrics and records
+            ci = _p_current(ch)
             done = 0
             while True:
                 # Events: advance profile pointers (a new set-point begins a metrics segment from the speed it
@@ -235,15 +236,9 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
                         run = min(run, tl_t[b, q + 1] - k)
                     sp[m] = sp_v[b, p]
                     tl[m] = tl_v[b, q]
-                    f1[m] = coef[b, 6] * tl[m]
-                    f2[m] = coef[b, 7] * tl[m]
-                    if drive:
-                        f3[m] = coef[b, 11] * tl[m]
+                    _p_set_load(ch, motors, b, m, tl[m])
                     tbase[m] = float(k - sp_t[b, p] + 1)
                     kk0[m] = k
-                    if noisy:
-                        nstd[m] = noise_std[b]
-                        nkey[m] = noise_key[b]
                     if drive and bumpless and k == 0 and ki[m] > 0.0:
                         # bumpless: the integral starts where Ki I holds the steady voltage (X_V at reset)
                         cint[m] = cv[m] / ki[m]
@@ -251,65 +246,56 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
                     break
                 k_rec = ks[b0, K_STEP]
                 for j in range(run):
-                    # Branch-free body (selects only), so that the loop over motors vectorises.
-                    for m in range(n_m):
-                        w = cw[m]
-                        cur = ci[m]
-                        i_old = cint[m]
-                        if drive:
-                            # the drive's law: the PID sees the speed through its sensor (the motor does
-                            # not), its derivative may act on the measurement, the current regulator caps V
-                            y = cy[m]  # measured at t_k (by the previous substep, or at reset)
+                    # Branch-free bodies (selects only), so that the loops over motors vectorise.
+                    if drive:
+                        # the drive's law: the PID sees the speed through the plant's sensor (the motor
+                        # does not), its derivative may act on the measurement, the drive caps V
+                        for m in range(n_m):
+                            y = _p_measured(ch, m)  # measured at t_k
                             e = sp[m] - y
                             din = -y if d_meas else e
                             dp = cep[m]  # at k = 0 this is din itself (set at reset): D_0 = 0
                             dd = alpha * cd[m] + one_m_alpha * (din - dp) * inv_dt
                             pd = kp[m] * e + kd[m] * dd
+                            i_old = cint[m]
                             integ = i_old + e * dt
                             vu = pd + ki[m] * integ
-                            # the voltages that put i at +-imax at the end of this substep
-                            base = a11[m] * cur + a12[m] * w + f1[m]
-                            v_lo = (-imax - base) * inv_bv1[m]
-                            v_hi = (imax - base) * inv_bv1[m]
-                            v = min(max(min(max(vu, v_lo), v_hi), -vmax), vmax)
-                            frozen_i = anti_windup & (v != vu)
+                            v = _p_actuate(ch, m, vu, po)
+                            frozen_i = anti_windup & _p_saturated(v, vu, po)
                             integ = i_old if frozen_i else integ
                             vu = pd + ki[m] * integ
-                            v = min(max(min(max(vu, v_lo), v_hi), -vmax), vmax)
-                            th_n = cth[m] + t_i[m] * cur + t_w[m] * w + t_v[m] * v + f3[m]
-                        else:
-                            e = sp[m] - w
-                            din = e
+                            t_v[m] = _p_actuate(ch, m, vu, po)
+                            t_int[m] = integ
+                            t_din[m] = din
+                            t_dd[m] = dd
+                        for m in range(n_m):
+                            ok = _p_step(ch, m, t_v[m], live[m] > 0.0, kk0[m] + j + 1, po)
+                            live[m] = 1.0 if ok else 0.0
+                        for m in range(n_m):
+                            ok = live[m] > 0.0
+                            cint[m] = t_int[m] if ok else cint[m]
+                            cep[m] = t_din[m] if ok else cep[m]
+                            cd[m] = t_dd[m] if ok else cd[m]
+                            cv[m] = t_v[m] if ok else cv[m]
+                    else:
+                        for m in range(n_m):
+                            e = sp[m] - _p_measured(ch, m)
+                            i_old = cint[m]
                             dd = alpha * cd[m] + one_m_alpha * (e - cep[m]) * inv_dt
                             pd = kp[m] * e + kd[m] * dd
                             integ = i_old + e * dt
                             vu = pd + ki[m] * integ
-                            frozen_i = anti_windup & (abs(vu) > vmax)
+                            v = _p_actuate(ch, m, vu, po)
+                            frozen_i = anti_windup & _p_saturated(v, vu, po)
                             integ = i_old if frozen_i else integ
                             vu = pd + ki[m] * integ
-                            v = min(max(vu, -vmax), vmax)
-                        i_n = a11[m] * cur + a12[m] * w + bv1[m] * v + f1[m]
-                        w_n = a21[m] * cur + a22[m] * w + bv2[m] * v + f2[m]
-                        # a non-finite value fails these comparisons too
-                        ok = (live[m] > 0.0) & (abs(w_n) < w_lim) & (abs(i_n) < 1e12)
-                        if drive:
-                            # the measurement at t_{k+1}: counts over this substep, plus noise
-                            qn = np.floor(th_n * counts_per_rad)
-                            y_n = (qn - cq[m]) * w_per_count if enc else w_n
-                            if noisy:
-                                y_n = y_n + nstd[m] * speed_noise(nkey[m], kk0[m] + j + 1)
-                            cth[m] = th_n if ok else cth[m]
-                            cq[m] = qn if ok else cq[m]
-                            cy[m] = y_n if ok else cy[m]
-                        else:
-                            cy[m] = w_n if ok else w
-                        ci[m] = i_n if ok else cur
-                        cw[m] = w_n if ok else w
-                        cint[m] = integ if ok else i_old
-                        cep[m] = din if ok else cep[m]
-                        cd[m] = dd if ok else cd[m]
-                        cv[m] = v if ok else cv[m]
-                        live[m] = 1.0 if ok else 0.0
+                            v = _p_actuate(ch, m, vu, po)
+                            ok = _p_step(ch, m, v, live[m] > 0.0, kk0[m] + j + 1, po)
+                            cint[m] = integ if ok else i_old
+                            cep[m] = e if ok else cep[m]
+                            cd[m] = dd if ok else cd[m]
+                            cv[m] = v if ok else cv[m]
+                            live[m] = 1.0 if ok else 0.0
                     if stats:
                         # metrics of the new sample, read back from the state (a frozen motor's row is left
                         # unchanged, so its stale state is never used)
@@ -354,8 +340,6 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
                     ks[b0 + m, K_STEP] += run
             for m in range(n_m):
                 b = b0 + m
-                x[b, X_I] = ci[m]
-                x[b, X_W] = cw[m]
                 x[b, X_INT] = cint[m]
                 x[b, X_EP] = cep[m]
                 x[b, X_D] = cd[m]
@@ -363,10 +347,7 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
                 x[b, X_DIV] = 1.0 - live[m]
                 x[b, X_SP] = sp[m]
                 x[b, X_TL] = tl[m]
-                x[b, X_Y] = cy[m]
-                if drive:
-                    x[b, X_TH] = cth[m]
-                    x[b, X_Q] = cq[m]
+                _p_store(ch, x, b, m, X_PLANT)
                 if stats:
                     p = ks[b, K_SP]
                     for r in range(NACC):
@@ -374,11 +355,19 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
 
     # Each variant gets its own name: numba's on-disk cache is keyed by the function's qualified name and
     # source line, so variants sharing one name would load each other's machine code.
-    variant = "_noisy" if noisy else "_drive" if drive else ""
-    name = f"advance_level{level}_{'parallel' if parallel else 'serial'}{variant}_{_METRICS_DIGEST}"
+    plant_file = sys.modules[plant_type.__module__].__file__
+    plant_digest = hashlib.sha256(Path(plant_file).read_bytes()).hexdigest()[:10]  # type: ignore[arg-type]
+    name = (
+        f"advance_{plant_type.kind}_{variant}_level{level}_{'parallel' if parallel else 'serial'}"
+        f"_{plant_digest}_{_METRICS_DIGEST}"
+    )
+    # the plant's functions are globals of this variant only (not closure cells: numba's cache index would
+    # pickle them)
+    glb = dict(_advance_impl.__globals__)
+    glb.update({f"_p_{k}": f for k, f in vars(parts).items()})
     impl = types.FunctionType(
         _advance_impl.__code__.replace(co_name=name, co_qualname=name),
-        _advance_impl.__globals__,
+        glb,
         name,
         None,
         _advance_impl.__closure__,
@@ -387,20 +376,22 @@ def _make_kernel(level: int, parallel: bool, drive: bool = False, noisy: bool = 
     return nb.njit(cache=True, error_model="numpy", parallel=parallel)(impl)
 
 
+#: Compiled on first use (numba compiles a variant on its first call and caches it on disk).
 _KERNELS = {
-    (lv, par, dr, nz): _make_kernel(lv, par, dr, nz)
+    (pt.kind, vr, lv, par): _make_kernel(pt, vr, lv, par)
+    for pt in (DCMotor,)
+    for vr in pt.variants
     for lv in (0, 1, 2)
     for par in (False, True)
-    for dr, nz in ((False, False), (True, False), (True, True))
 }
 PARALLEL_MIN_MOTORS = 2 * CHUNK
-_NO_NOISE = (np.zeros(4096), np.zeros(4096, dtype=np.uint64))
 
 
 def advance(
+    plant: Any,
+    law: np.ndarray,
     x: np.ndarray,
     ks: np.ndarray,
-    coef: np.ndarray,
     gains: np.ndarray,
     sp_t: np.ndarray,
     sp_v: np.ndarray,
@@ -410,71 +401,20 @@ def advance(
     rec: np.ndarray,
     rec_every: int,
     n_sub: int,
-    dt: float,
-    vmax: float,
-    anti_windup: bool,
-    alpha: float,
-    w_lim: float,
     level: int = STATS_FULL,
-    noise_std: np.ndarray | None = None,
-    noise_key: np.ndarray | None = None,
-    imax: float = math.inf,
-    d_meas: bool = False,
-    bumpless: bool = False,
-    counts_per_rad: float = 0.0,
-    ewm_c: float = 0.0,
 ) -> None:
-    """Advance every motor ``n_sub`` substeps in place (see the module docstring for the arrays).
+    """Advance every motor of ``plant`` (e.g. a ``DCMotor``) ``n_sub`` substeps in place under the PID law
+    ``law`` (``law_record``); see the module docstring for the arrays.
 
-    Recording (``rec`` with R > 0) requires all motors to be at the same substep. ``imax``, ``d_meas``,
-    ``bumpless`` and ``counts_per_rad`` are ``PlantConfig``'s drive features, ``ewm_c`` = dt / ess_window_s
-    (0: off) its windowed steady-state error (``MotorBatch`` passes them).
+    Recording (``rec`` with R > 0) requires all motors to be at the same substep.
     """
     if rec.shape[2] > 0 and x.shape[0] > 1 and np.any(ks[:, K_STEP] != ks[0, K_STEP]):
         raise ValueError("recording needs every motor of the batch at the same substep")
-    noisy = noise_std is not None and bool(np.any(noise_std > 0.0))
-    if noise_std is None or noise_key is None:
-        noise_std, noise_key = _NO_NOISE[0][: x.shape[0]], _NO_NOISE[1][: x.shape[0]]
-        if noise_std.shape[0] < x.shape[0]:
-            noise_std, noise_key = np.zeros(x.shape[0]), np.zeros(x.shape[0], dtype=np.uint64)
-    drive = noisy or math.isfinite(imax) or d_meas or bumpless or counts_per_rad > 0.0
-    key = (level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS, drive, noisy)
-    fn = _KERNELS[key]
-    fn(
-        x,
-        ks,
-        coef,
-        gains,
-        sp_t,
-        sp_v,
-        tl_t,
-        tl_v,
-        acc,
-        rec,
-        rec_every,
-        n_sub,
-        dt,
-        vmax,
-        anti_windup,
-        alpha,
-        w_lim,
-        noise_std,
-        noise_key,
-        float(imax),
-        bool(d_meas),
-        bool(bumpless),
-        float(counts_per_rad),
-        float(ewm_c),
+    variant = plant.variant(law_has_drive_features(law))
+    key = (plant.kind, variant, level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS)
+    _KERNELS[key](
+        x, ks, gains, plant.motors, plant.drive, law, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub
     )
-
-
-@nb.njit(cache=True)
-def noise_samples(key: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """Standard normal samples of substeps ``k`` for motors with noise keys ``key`` (the kernel's noise)."""
-    out = np.empty(key.shape[0])
-    for b in range(key.shape[0]):
-        out[b] = speed_noise(key[b], k[b])
-    return out
 
 
 @nb.njit(cache=False)  # not cached: it inlines metrics.acc_begin (see _METRICS_DIGEST); compiles in < 1 s
@@ -490,37 +430,33 @@ def _init_acc(acc: np.ndarray, sp_v: np.ndarray, w_rpm: np.ndarray, ewm_c: float
                 acc[b, p, r] = 0.0
 
 
+def state_width(plant: Any) -> int:
+    """Float state columns per motor of ``plant``'s kernel state."""
+    return X_PLANT + len(plant.state_names)
+
+
 def initial_state(
+    plant: Any,
+    ids: np.ndarray,
     omega0_rad_s: np.ndarray,
     load0_nm: np.ndarray,
     sp0_rad_s: np.ndarray,
-    kt: np.ndarray,
-    b: np.ndarray,
-    ra: np.ndarray | float = 0.0,
-    ke: np.ndarray | float = 0.0,
-    counts_per_rad: float = 0.0,
-    dt: float = 1e-4,
-    noise0_rad_s: np.ndarray | float = 0.0,
     d_meas: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Float and int state of motors in steady state at omega0 under the initial load; PID at rest.
+    """Float and int state of motors ``ids`` of ``plant`` in steady state at omega0 under the initial load;
+    PID at rest.
 
     The integral starts at 0 (bumpless: the kernel sets it on the first substep, from the holding voltage
-    ``X_V`` = Ra i0 + Ke omega0 and the first Ki) and the first derivative sample is 0 (no kick: the
-    derivative's previous input is its first one). The shaft angle and its count start at 0;
-    ``noise0_rad_s`` is the sensor noise of the measurement at t = 0 (the kernel draws the later ones).
+    ``X_V`` and the first Ki) and the first derivative sample is 0 (no kick: the derivative's previous input
+    is its first one). The plant's state is its steady state (``plant.initial_state``).
     """
     n = omega0_rad_s.shape[0]
-    x = np.zeros((n, NX))
-    x[:, X_I] = (load0_nm + b * omega0_rad_s) / kt
-    x[:, X_W] = omega0_rad_s
+    x = np.zeros((n, state_width(plant)))
     x[:, X_SP] = sp0_rad_s
     x[:, X_TL] = load0_nm
-    x[:, X_V] = ra * x[:, X_I] + ke * omega0_rad_s
-    # the measurement at t = 0: the true speed, or the counts of the substep before (the angle is 0 now)
-    prev = np.floor(-omega0_rad_s * dt * counts_per_rad)
-    x[:, X_Y] = (-prev / (counts_per_rad * dt) if counts_per_rad > 0 else omega0_rad_s) + noise0_rad_s
-    x[:, X_EP] = -x[:, X_Y] if d_meas else sp0_rad_s - x[:, X_Y]
+    x[:, X_V] = plant.initial_state(ids, omega0_rad_s, load0_nm, x[:, X_PLANT:])
+    y = plant.measured_speed_rad_s(x[:, X_PLANT:])
+    x[:, X_EP] = -y if d_meas else sp0_rad_s - y
     ks = np.zeros((n, NK), dtype=np.int64)
     return x, ks
 
@@ -532,8 +468,55 @@ def init_accumulators(
     _init_acc(acc, sp_v, omega0_rad_s * RPM_PER_RAD_S, float(ewm_c))
 
 
+# -- read-outs of the state (the layout is this module's) ----------------------------------------------
+def plant_state(x: np.ndarray) -> np.ndarray:
+    """The plant's columns of state rows ``x`` (a view; read with the plant's accessors)."""
+    return x[:, X_PLANT:]
+
+
+def setpoint(x: np.ndarray) -> np.ndarray:
+    """Set-point in force from the current time on [rad/s]."""
+    return x[:, X_SP]
+
+
+def load(x: np.ndarray) -> np.ndarray:
+    """Load torque in force [N m]."""
+    return x[:, X_TL]
+
+
+def voltage(x: np.ndarray) -> np.ndarray:
+    """Voltage applied over the last substep [V]."""
+    return x[:, X_V]
+
+
 def diverged(x: np.ndarray) -> np.ndarray:
     return x[:, X_DIV] != 0.0
 
 
-__all__ = ["NEVER", "NK", "NX", "advance", "diverged", "init_accumulators", "initial_state"]
+def pid_state(x: np.ndarray) -> np.ndarray:
+    """(n, 3) copy of (set-point [rad/s], the PID integral [rad], the PID derivative [rad/s^2])."""
+    return x[:, X_SP : X_D + 1].copy()
+
+
+def step_index(ks: np.ndarray) -> np.ndarray:
+    """Global substep index of each motor."""
+    return ks[:, K_STEP]
+
+
+def segment_index(ks: np.ndarray) -> np.ndarray:
+    """Index of the set-point segment each motor is in."""
+    return ks[:, K_SP]
+
+
+__all__ = [
+    "NEVER",
+    "NK",
+    "advance",
+    "diverged",
+    "init_accumulators",
+    "initial_state",
+    "law_record",
+    "noise_samples",
+    "speed_noise",
+    "state_width",
+]

@@ -21,7 +21,6 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from dcmotor_env import kernel as kn
 from dcmotor_env import metrics as mt
 from dcmotor_env.batch import MotorBatch, accepted_substeps
 from dcmotor_env.env import EnvConfig, check_action, noise_keys, observe, potential
@@ -184,8 +183,8 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         gains = self.config.action_map.to_gains(a)
         self._gains[:] = gains
         mb.advance(gains, self._per)
-        terminated = mb.x[:, kn.X_DIV] != 0.0
-        truncated = (mb.ks[:, kn.K_STEP] >= mb.n_substeps) & ~terminated
+        terminated = mb.diverged
+        truncated = (mb.step_index >= mb.n_substeps) & ~terminated
         end = terminated | truncated
         phi = potential(mb, self._w, self.config.reward_j_scale, end)
         reward = self._phi - phi
@@ -210,15 +209,14 @@ class DCMotorPIDVectorEnv(gym.vector.VectorEnv):
         mb = self._mb
         n = self.num_envs
         on = np.ones(n, dtype=bool)
-        x = mb.x
         info: dict[str, Any] = {
-            "time_s": mb.ks[:, kn.K_STEP] * mb.plant.dt_s,
-            "omega_rpm": x[:, kn.X_W] * RPM_PER_RAD_S,
-            "measured_omega_rpm": x[:, kn.X_Y] * RPM_PER_RAD_S,
-            "setpoint_rpm": x[:, kn.X_SP] * RPM_PER_RAD_S,
-            "voltage_v": x[:, kn.X_V].copy(),
-            "current_a": x[:, kn.X_I].copy(),
-            "load_torque_nm": x[:, kn.X_TL].copy(),
+            "time_s": mb.time_s,
+            "omega_rpm": mb.omega_rad_s * RPM_PER_RAD_S,
+            "measured_omega_rpm": mb.measured_omega_rad_s * RPM_PER_RAD_S,
+            "setpoint_rpm": mb.setpoint_rad_s * RPM_PER_RAD_S,
+            "voltage_v": mb.voltage_v.copy(),
+            "current_a": mb.current_a.copy(),
+            "load_torque_nm": mb.load_nm.copy(),
             "gains": self._gains.copy(),
             "features": mb.features(),
         }

@@ -24,7 +24,7 @@ r = simulate("trial1", g, batch=True, record="none", features=False, stats=level
 out = {"objective": float(r.objective[0])}
 if level == "full":
     out["iae"] = r.metrics[0]["iae"]
-fn = kernel._KERNELS[({"objective": 1, "full": 2}[level], n >= kernel.PARALLEL_MIN_MOTORS, False, False)]
+fn = kernel._KERNELS[("dc", "ideal", {"objective": 1, "full": 2}[level], n >= kernel.PARALLEL_MIN_MOTORS)]
 out["cache_hits"] = sum(fn.stats.cache_hits.values())
 print(json.dumps(out))
 """
@@ -100,6 +100,7 @@ def test_restart_from_equals_reset(preset: str, stats: str) -> None:
     start = MotorBatch(plant, len(scs), stats=stats)
     start.reset(scs, motor_params=mps)
     before = {k: v.copy() for k, v in vars(start).items() if isinstance(v, np.ndarray)}
+    before_motors = start.model.motors.copy()
     rows = np.array([4, 0, 3, 3, 1, 2, 0])
     gains = np.tile([[2.0, 9.0, 0.01], [0.5, 3.0, 0.002]], (4, 1))[: rows.size]
     fast = MotorBatch(plant, rows.size, stats=stats)
@@ -108,8 +109,10 @@ def test_restart_from_equals_reset(preset: str, stats: str) -> None:
     fast.restart_from(start, rows)
     slow = MotorBatch(plant, rows.size, stats=stats)
     slow.reset([scs[int(r)] for r in rows], motor_params=[mps[int(r)] for r in rows])
-    for name in ("x", "ks", "coef", "kt", "b", "ra", "ke", "n_segments", "n_substeps", "gains", "noise_key"):
+    for name in ("x", "ks", "n_segments", "n_substeps", "gains"):
         np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name), err_msg=name)
+    # the plant's records: coefficients, motor constants, noise keys
+    np.testing.assert_array_equal(fast.model.motors, slow.model.motors)
     for name in ("sp_t", "sp_v", "tl_t", "tl_v", "acc"):  # slow's arrays may be narrower (its own widest)
         w = getattr(slow, name).shape[1]
         np.testing.assert_array_equal(getattr(fast, name)[:, :w], getattr(slow, name), err_msg=name)
@@ -124,6 +127,7 @@ def test_restart_from_equals_reset(preset: str, stats: str) -> None:
             assert fast.segment_metrics(m) == slow.segment_metrics(m)
     for k, v in before.items():  # the copies never write into start
         np.testing.assert_array_equal(getattr(start, k), v, err_msg=k)
+    np.testing.assert_array_equal(start.model.motors, before_motors)
 
 
 def test_restart_from_refusals() -> None:
@@ -169,8 +173,10 @@ def test_variant_names_carry_the_metrics_source_digest() -> None:
     import hashlib
     from pathlib import Path
 
-    from dcmotor_env import kernel, metrics
+    from dcmotor_env import kernel, metrics, motor
 
     digest = hashlib.sha256(Path(metrics.__file__).read_bytes()).hexdigest()[:10]
+    # and the plant's substep, which the kernel inlines too
+    plant_digest = hashlib.sha256(Path(motor.__file__).read_bytes()).hexdigest()[:10]
     for fn in kernel._KERNELS.values():
-        assert fn.py_func.__name__.endswith(digest)
+        assert fn.py_func.__name__.endswith(f"_{plant_digest}_{digest}")
