@@ -272,11 +272,13 @@ def _make_kernel(plant_type: Any, variant: str, level: int, parallel: bool):  # 
                             ok = _p_step(ch, m, t_v[m], live[m] > 0.0, kk0[m] + j + 1, po)
                             live[m] = 1.0 if ok else 0.0
                         for m in range(n_m):
-                            ok = live[m] > 0.0
-                            cint[m] = t_int[m] if ok else cint[m]
-                            cep[m] = t_din[m] if ok else cep[m]
-                            cd[m] = t_dd[m] if ok else cd[m]
-                            cv[m] = t_v[m] if ok else cv[m]
+                            # a branch, not selects of loaded values: LLVM turns those into a select of
+                            # addresses, which keeps the loop from vectorising (this one uses masked stores)
+                            if live[m] > 0.0:
+                                cint[m] = t_int[m]
+                                cep[m] = t_din[m]
+                                cd[m] = t_dd[m]
+                                cv[m] = t_v[m]
                     else:
                         for m in range(n_m):
                             e = sp[m] - _p_measured(ch, m)
