@@ -279,11 +279,16 @@ class DCMotor:
 
     def set_params(self, ids: np.ndarray | Sequence[int], params: Sequence[MotorParams]) -> None:
         """Give motors ``ids`` the constants ``params`` (their ZOH coefficients on this plant's dt)."""
-        for b, p in zip(ids, params, strict=True):
-            rec = self.motors[b]
-            for name, c in zip(COEF_NAMES, zoh_coefficients(p, self.dt), strict=True):
-                rec[name] = c
-            rec["kt"], rec["b"], rec["ra"], rec["ke"] = p.kt, p.b, p.ra, p.ke
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(set(params)) == 1:  # one motor for all (the usual case): one record, broadcast
+            rows = np.asarray([self._record(params[0])])
+        else:
+            rows = np.asarray([self._record(p) for p in params])
+        for i, name in enumerate((*COEF_NAMES, "kt", "b", "ra", "ke")):
+            self.motors[name][ids] = rows[:, i]
+
+    def _record(self, p: MotorParams) -> tuple[float, ...]:
+        return (*(float(c) for c in zoh_coefficients(p, self.dt)), p.kt, p.b, p.ra, p.ke)
 
     def set_noise_keys(self, ids: np.ndarray, keys: np.ndarray) -> None:
         self.motors["noise_key"][ids] = np.asarray(keys, dtype=np.uint64)
