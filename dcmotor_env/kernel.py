@@ -168,28 +168,31 @@ def _make_kernel(plant_type: Any, variant: str, level: int, parallel: bool):  # 
         for c in nb.prange(n_chunks):
             b0 = c * CHUNK
             n_m = min(n_b, b0 + CHUNK) - b0
-            # chunk-local structure of arrays: the motor loops below read and write these contiguously
-            ch = _p_alloc(n_m)  # the plant's state and coefficients
-            cint = np.empty(n_m)
-            cep = np.empty(n_m)
-            cd = np.empty(n_m)
-            cv = np.empty(n_m)
-            live = np.empty(n_m)  # 1.0 / 0.0: float flags vectorise better than bools
-            kp = np.empty(n_m)
-            ki = np.empty(n_m)
-            kd = np.empty(n_m)
-            sp = np.empty(n_m)
-            tl = np.empty(n_m)
+            # chunk-local structure of arrays: the motor loops below read and write these contiguously. The
+            # law's are rows of one array of the chunk's fixed width (as the plant's), so that LLVM sees them
+            # a constant distance apart and the loops need no runtime alias checks to vectorise.
+            ch = _p_alloc(CHUNK)  # the plant's state and coefficients
+            lf = np.empty((15, CHUNK))
+            cint = lf[0]
+            cep = lf[1]
+            cd = lf[2]
+            cv = lf[3]
+            live = lf[4]  # 1.0 / 0.0: float flags vectorise better than bools
+            kp = lf[5]
+            ki = lf[6]
+            kd = lf[7]
+            sp = lf[8]
+            tl = lf[9]
             # substeps from the segment start to this run's first sample; integers held exactly in floats,
             # so sample times do not depend on how a run is split into calls
-            tbase = np.empty(n_m)
-            kk0 = np.empty(n_m, dtype=np.int64)  # global substep of this run's first substep
+            tbase = lf[10]
+            kk0 = np.empty(CHUNK, dtype=np.int64)  # global substep of this run's first substep
             # the law's new values within a substep, before the plant says whether the motor is still live
-            t_v = np.empty(n_m)
-            t_int = np.empty(n_m)
-            t_din = np.empty(n_m)
-            t_dd = np.empty(n_m)
-            la = np.empty((NACC, n_m))
+            t_v = lf[11]
+            t_int = lf[12]
+            t_din = lf[13]
+            t_dd = lf[14]
+            la = np.empty((NACC, CHUNK))
             for m in range(n_m):
                 b = b0 + m
                 cint[m] = x[b, X_INT]

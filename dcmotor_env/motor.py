@@ -89,15 +89,19 @@ def noise_samples(key: np.ndarray, k: np.ndarray) -> np.ndarray:
 
 
 # -- the kernel's side: one chunk of motors ------------------------------------------------------------
-#: Chunk-local structure of arrays of the plant, a tuple indexed by these names: state (ci .. cy),
-#: coefficients (a11 .. t_v, inv_bv1), the load's constant inputs between events (f1 .. f3) and the sensor
-#: noise (nstd, nkey). (A plain tuple: numba 0.68's parfors share a namedtuple made in a prange body between
-#: threads.)
+#: Chunk-local structure of arrays of the plant, ``(f, nkey)``: the rows of ``f`` (NF, width) are these:
+#: state (ci .. cy), coefficients (a11 .. t_v, inv_bv1), the load's constant inputs between events
+#: (f1 .. f3) and the sensor noise (nstd); ``nkey`` the noise keys. One 2-d array of a fixed width (the
+#: kernel's chunk), not one array per field: its rows are then a constant distance apart, so LLVM sees that
+#: the motor loops' stores cannot alias its loads without a runtime check per pair of arrays (with ~20
+#: arrays there were too many, and the drive's loop did not vectorise). (Not a namedtuple: numba 0.68's
+#: parfors share a namedtuple made in a prange body between threads.)
 CHUNK_FIELDS = ("ci", "cw", "cth", "cq", "cy", "a11", "a12", "a21", "a22", "bv1", "bv2", "t_i", "t_w", "t_v",
-                "inv_bv1", "f1", "f2", "f3", "nstd", "nkey")  # fmt: skip
-(CI, CW, CTH, CQ, CY, A11, A12, A21, A22, BV1, BV2, T_I, T_W, T_V, INV_BV1, F1, F2, F3, NSTD, NKEY) = range(
+                "inv_bv1", "f1", "f2", "f3", "nstd")  # fmt: skip
+(CI, CW, CTH, CQ, CY, A11, A12, A21, A22, BV1, BV2, T_I, T_W, T_V, INV_BV1, F1, F2, F3, NSTD) = range(
     len(CHUNK_FIELDS)
 )
+NF = len(CHUNK_FIELDS)
 #: ``DRIVE_DTYPE``'s fields as plain scalars, read once per kernel call.
 DriveOpts = namedtuple("DriveOpts", "vmax imax counts_per_rad w_per_count w_lim")
 
@@ -117,77 +121,73 @@ def kernel_parts(variant: str) -> SimpleNamespace:
         return DriveOpts(d.vmax, d.imax, d.counts_per_rad, d.w_per_count, d.w_lim)
 
     @nb.njit(inline="always")
-    def alloc(n_m):  # type: ignore[no-untyped-def]
-        e = np.empty
-        return (
-            e(n_m), e(n_m), e(n_m), e(n_m), e(n_m),
-            e(n_m), e(n_m), e(n_m), e(n_m), e(n_m), e(n_m), e(n_m), e(n_m), e(n_m), e(n_m),
-            e(n_m), e(n_m), e(n_m), e(n_m), np.empty(n_m, dtype=np.uint64),
-        )  # fmt: skip
+    def alloc(width):  # type: ignore[no-untyped-def]
+        """A chunk of up to ``width`` motors (a compile-time constant: the kernel's chunk)."""
+        return (np.empty((NF, width)), np.empty(width, dtype=np.uint64))
 
     @nb.njit(inline="always")
     def load(ch, motors, x, b, m, c0):  # type: ignore[no-untyped-def]
         mo = motors[b]
-        ch[CI][m] = x[b, c0 + S_I]
-        ch[CW][m] = x[b, c0 + S_W]
-        ch[CY][m] = x[b, c0 + S_Y]
-        ch[A11][m] = mo.a11
-        ch[A12][m] = mo.a12
-        ch[A21][m] = mo.a21
-        ch[A22][m] = mo.a22
-        ch[BV1][m] = mo.bv1
-        ch[BV2][m] = mo.bv2
+        ch[0][CI, m] = x[b, c0 + S_I]
+        ch[0][CW, m] = x[b, c0 + S_W]
+        ch[0][CY, m] = x[b, c0 + S_Y]
+        ch[0][A11, m] = mo.a11
+        ch[0][A12, m] = mo.a12
+        ch[0][A21, m] = mo.a21
+        ch[0][A22, m] = mo.a22
+        ch[0][BV1, m] = mo.bv1
+        ch[0][BV2, m] = mo.bv2
         if drive:
-            ch[CTH][m] = x[b, c0 + S_TH]
-            ch[CQ][m] = x[b, c0 + S_Q]
-            ch[T_I][m] = mo.th_i
-            ch[T_W][m] = mo.th_w
-            ch[T_V][m] = mo.th_v
-            ch[INV_BV1][m] = 1.0 / mo.bv1
+            ch[0][CTH, m] = x[b, c0 + S_TH]
+            ch[0][CQ, m] = x[b, c0 + S_Q]
+            ch[0][T_I, m] = mo.th_i
+            ch[0][T_W, m] = mo.th_w
+            ch[0][T_V, m] = mo.th_v
+            ch[0][INV_BV1, m] = 1.0 / mo.bv1
         if noisy:
-            ch[NSTD][m] = mo.noise_std
-            ch[NKEY][m] = mo.noise_key
+            ch[0][NSTD, m] = mo.noise_std
+            ch[1][m] = mo.noise_key
 
     @nb.njit(inline="always")
     def store(ch, x, b, m, c0):  # type: ignore[no-untyped-def]
-        x[b, c0 + S_I] = ch[CI][m]
-        x[b, c0 + S_W] = ch[CW][m]
-        x[b, c0 + S_Y] = ch[CY][m]
+        x[b, c0 + S_I] = ch[0][CI, m]
+        x[b, c0 + S_W] = ch[0][CW, m]
+        x[b, c0 + S_Y] = ch[0][CY, m]
         if drive:
-            x[b, c0 + S_TH] = ch[CTH][m]
-            x[b, c0 + S_Q] = ch[CQ][m]
+            x[b, c0 + S_TH] = ch[0][CTH, m]
+            x[b, c0 + S_Q] = ch[0][CQ, m]
 
     @nb.njit(inline="always")
     def set_load(ch, motors, b, m, tl):  # type: ignore[no-untyped-def]
         """The load torque ``tl`` [N m] in force until the next event: its constant inputs."""
         mo = motors[b]
-        ch[F1][m] = mo.bt1 * tl
-        ch[F2][m] = mo.bt2 * tl
+        ch[0][F1, m] = mo.bt1 * tl
+        ch[0][F2, m] = mo.bt2 * tl
         if drive:
-            ch[F3][m] = mo.th_t * tl
+            ch[0][F3, m] = mo.th_t * tl
 
     @nb.njit(inline="always")
     def speed(ch):  # type: ignore[no-untyped-def]
         """The chunk's true speeds [rad/s] (for the metrics and the records)."""
-        return ch[CW]
+        return ch[0][CW]
 
     @nb.njit(inline="always")
     def current(ch):  # type: ignore[no-untyped-def]
-        return ch[CI]
+        return ch[0][CI]
 
     @nb.njit(inline="always")
     def measured(ch, m):  # type: ignore[no-untyped-def]
         """The speed the PID sees at t_k [rad/s]: the true one (ideal), or the sensor's."""
-        return ch[CY][m] if drive else ch[CW][m]
+        return ch[0][CY, m] if drive else ch[0][CW, m]
 
     @nb.njit(inline="always")
     def actuate(ch, m, vu, o):  # type: ignore[no-untyped-def]
         """The voltage the drive applies for the PID's ``vu``: the current regulator's cap (the voltages
         that put i at +-imax at the end of this substep), then the supply."""
         if drive:
-            base = ch[A11][m] * ch[CI][m] + ch[A12][m] * ch[CW][m] + ch[F1][m]
-            v_lo = (-o.imax - base) * ch[INV_BV1][m]
-            v_hi = (o.imax - base) * ch[INV_BV1][m]
+            base = ch[0][A11, m] * ch[0][CI, m] + ch[0][A12, m] * ch[0][CW, m] + ch[0][F1, m]
+            v_lo = (-o.imax - base) * ch[0][INV_BV1, m]
+            v_hi = (o.imax - base) * ch[0][INV_BV1, m]
             return min(max(min(max(vu, v_lo), v_hi), -o.vmax), o.vmax)
         return min(max(vu, -o.vmax), o.vmax)
 
@@ -202,27 +202,27 @@ def kernel_parts(variant: str) -> SimpleNamespace:
     def step(ch, m, v, live, k_next, o):  # type: ignore[no-untyped-def]
         """One substep of ``v`` [V] from t_k: the state at t_{k+1}, kept only if the motor was ``live`` and
         has not diverged (returned); the measurement at t_{k+1}."""
-        w = ch[CW][m]
-        cur = ch[CI][m]
+        w = ch[0][CW, m]
+        cur = ch[0][CI, m]
         if drive:
-            th_n = ch[CTH][m] + ch[T_I][m] * cur + ch[T_W][m] * w + ch[T_V][m] * v + ch[F3][m]
-        i_n = ch[A11][m] * cur + ch[A12][m] * w + ch[BV1][m] * v + ch[F1][m]
-        w_n = ch[A21][m] * cur + ch[A22][m] * w + ch[BV2][m] * v + ch[F2][m]
+            th_n = ch[0][CTH, m] + ch[0][T_I, m] * cur + ch[0][T_W, m] * w + ch[0][T_V, m] * v + ch[0][F3, m]
+        i_n = ch[0][A11, m] * cur + ch[0][A12, m] * w + ch[0][BV1, m] * v + ch[0][F1, m]
+        w_n = ch[0][A21, m] * cur + ch[0][A22, m] * w + ch[0][BV2, m] * v + ch[0][F2, m]
         # a non-finite value fails these comparisons too
         ok = live & (abs(w_n) < o.w_lim) & (abs(i_n) < 1e12)
         if drive:
             # the measurement at t_{k+1}: counts over this substep, plus noise
             qn = np.floor(th_n * o.counts_per_rad)
-            y_n = (qn - ch[CQ][m]) * o.w_per_count if o.counts_per_rad > 0.0 else w_n
+            y_n = (qn - ch[0][CQ, m]) * o.w_per_count if o.counts_per_rad > 0.0 else w_n
             if noisy:
-                y_n = y_n + ch[NSTD][m] * speed_noise(ch[NKEY][m], k_next)
-            ch[CTH][m] = th_n if ok else ch[CTH][m]
-            ch[CQ][m] = qn if ok else ch[CQ][m]
-            ch[CY][m] = y_n if ok else ch[CY][m]
+                y_n = y_n + ch[0][NSTD, m] * speed_noise(ch[1][m], k_next)
+            ch[0][CTH, m] = th_n if ok else ch[0][CTH, m]
+            ch[0][CQ, m] = qn if ok else ch[0][CQ, m]
+            ch[0][CY, m] = y_n if ok else ch[0][CY, m]
         else:
-            ch[CY][m] = w_n if ok else w
-        ch[CI][m] = i_n if ok else cur
-        ch[CW][m] = w_n if ok else w
+            ch[0][CY, m] = w_n if ok else w
+        ch[0][CI, m] = i_n if ok else cur
+        ch[0][CW, m] = w_n if ok else w
         return ok
 
     return SimpleNamespace(
