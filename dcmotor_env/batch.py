@@ -77,6 +77,7 @@ class MotorBatch:
         self.x = np.zeros((n, kn.state_width(self.model)))
         self.ks = np.zeros((n, kn.NK), dtype=np.int64)
         self.ewm_c = float(self.law[0]["ewm_c"])
+        self._kernel = kn.select(self.model, self.law, self.level, n)
         self.gains = np.zeros((n, 3))
         self._alloc_profiles(1, 1)
         self.n_segments = np.ones(n, dtype=np.int64)
@@ -209,6 +210,7 @@ class MotorBatch:
             rec_every,
             int(n_sub),
             self.level,
+            self._kernel,
         )
 
     # -- read-outs -----------------------------------------------------------------------------------
@@ -251,6 +253,11 @@ class MotorBatch:
     @property
     def diverged(self) -> np.ndarray:
         return kn.diverged(self.x)
+
+    def row_values(self, b: int) -> dict[str, float]:
+        """Motor ``b``'s quantities as Python floats (``kernel.row_values``): ``setpoint``, ``load``,
+        ``voltage``, ``speed``, ``measured_speed``, ``current`` (SI units)."""
+        return kn.row_values(self.x, b, self.model)
 
     def features(self, rows: slice | np.ndarray | None = None) -> np.ndarray:
         """The paper's PID features (n, 3): e = sp - w [rad/s], integral of e [rad], de/dt [rad/s^2]

@@ -320,14 +320,15 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     def _info(self, gains: np.ndarray) -> dict[str, Any]:
         mb = self._mb
         f = mb.features(slice(0, 1))[0]
+        r = mb.row_values(0)
         return {
             "time_s": int(mb.step_index[0]) * mb.plant.dt_s,
-            "omega_rpm": float(mb.omega_rad_s[0]) * RPM_PER_RAD_S,
-            "measured_omega_rpm": float(mb.measured_omega_rad_s[0]) * RPM_PER_RAD_S,
-            "setpoint_rpm": float(mb.setpoint_rad_s[0]) * RPM_PER_RAD_S,
-            "voltage_v": float(mb.voltage_v[0]),
-            "current_a": float(mb.current_a[0]),
-            "load_torque_nm": float(mb.load_nm[0]),
+            "omega_rpm": r["speed"] * RPM_PER_RAD_S,
+            "measured_omega_rpm": r["measured_speed"] * RPM_PER_RAD_S,
+            "setpoint_rpm": r["setpoint"] * RPM_PER_RAD_S,
+            "voltage_v": r["voltage"],
+            "current_a": r["current"],
+            "load_torque_nm": r["load"],
             "gains": np.array(gains, dtype=np.float64),
             "features": f,
         }

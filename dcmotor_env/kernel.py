@@ -392,6 +392,13 @@ _KERNELS = {
 PARALLEL_MIN_MOTORS = 2 * CHUNK
 
 
+def select(plant: Any, law: np.ndarray, level: int, n: int) -> Any:
+    """The compiled variant that ``advance`` runs for ``n`` motors of ``plant`` under ``law`` at metrics
+    ``level`` (``STATS_NONE`` when the accumulators are empty); a batch may look it up once."""
+    variant = plant.variant(law_has_drive_features(law))
+    return _KERNELS[(plant.kind, variant, level, n >= PARALLEL_MIN_MOTORS)]
+
+
 def advance(
     plant: Any,
     law: np.ndarray,
@@ -407,19 +414,19 @@ def advance(
     rec_every: int,
     n_sub: int,
     level: int = STATS_FULL,
+    kernel: Any = None,
 ) -> None:
     """Advance every motor of ``plant`` (e.g. a ``DCMotor``) ``n_sub`` substeps in place under the PID law
-    ``law`` (``law_record``); see the module docstring for the arrays.
+    ``law`` (``law_record``); see the module docstring for the arrays. ``kernel``: ``select``'s answer for
+    these arguments, if the caller keeps it.
 
     Recording (``rec`` with R > 0) requires all motors to be at the same substep.
     """
     if rec.shape[2] > 0 and x.shape[0] > 1 and np.any(ks[:, K_STEP] != ks[0, K_STEP]):
         raise ValueError("recording needs every motor of the batch at the same substep")
-    variant = plant.variant(law_has_drive_features(law))
-    key = (plant.kind, variant, level if acc.shape[1] > 0 else STATS_NONE, x.shape[0] >= PARALLEL_MIN_MOTORS)
-    _KERNELS[key](
-        x, ks, gains, plant.motors, plant.drive, law, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub
-    )
+    if kernel is None:
+        kernel = select(plant, law, level if acc.shape[1] > 0 else STATS_NONE, x.shape[0])
+    kernel(x, ks, gains, plant.motors, plant.drive, law, sp_t, sp_v, tl_t, tl_v, acc, rec, rec_every, n_sub)
 
 
 @nb.njit(cache=False)  # not cached: it inlines metrics.acc_begin (see _METRICS_DIGEST); compiles in < 1 s
@@ -496,6 +503,13 @@ def voltage(x: np.ndarray) -> np.ndarray:
 
 def diverged(x: np.ndarray) -> np.ndarray:
     return x[:, X_DIV] != 0.0
+
+
+def row_values(x: np.ndarray, b: int, plant: Any) -> dict[str, float]:
+    """Motor ``b``'s quantities as Python floats: ``setpoint`` [rad/s], ``load`` [N m], ``voltage`` [V]
+    and the plant's (``plant.row_values``: e.g. ``speed``, ``measured_speed``, ``current``)."""
+    r = x[b].tolist()
+    return {"setpoint": r[X_SP], "load": r[X_TL], "voltage": r[X_V], **plant.row_values(r[X_PLANT:])}
 
 
 def pid_state(x: np.ndarray) -> np.ndarray:

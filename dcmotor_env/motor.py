@@ -344,6 +344,11 @@ class DCMotor:
     def angle_rad(s: np.ndarray) -> np.ndarray:
         return s[:, S_TH]
 
+    @staticmethod
+    def row_values(r: list[float]) -> dict[str, float]:
+        """One motor's state row (a list) by name: ``speed``, ``measured_speed`` [rad/s], ``current`` [A]."""
+        return {"speed": r[S_W], "measured_speed": r[S_Y], "current": r[S_I]}
+
 
 def load_estimate_nm(config: PlantConfig, omega_rpm: np.ndarray, current_a: np.ndarray) -> np.ndarray:
     """The load torque that would hold speed ``omega_rpm`` at ``current_a`` on ``config``'s motor in steady
