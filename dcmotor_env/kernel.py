@@ -1,7 +1,13 @@
 """The one simulation kernel: B motors under the discrete PID law, advanced K substeps of dt.
 
-This is the only copy of the plant and the control law in the package; the env, the vector env,
-:func:`dcmotor_env.simulate`, the GA fitness and the benchmark all call :func:`advance`.
+This is the only copy of the control law and of the motor loop in the package; the env, the vector env,
+:func:`dcmotor_env.simulate`, the GA fitness and the benchmark all call :func:`advance` (through
+``MotorBatch``). The plant is a seam: an object (``dcmotor_env.motor.DCMotor``) with its per-motor
+coefficient records, its drive options record, its columns of the state and the numba functions of its
+substep (``kernel_parts``), which each compiled variant inlines; the compiled function takes the state, the
+gains, the plant's two records, the law's record (``law_record``), the profiles and the outputs. This
+module is the one reader of the state's layout (the read-outs at the end; the plant's columns through the
+plant).
 
 Per substep k (docs/model.md, "The discrete PID law as implemented"), with e in rad/s::
 
@@ -16,7 +22,7 @@ Per substep k (docs/model.md, "The discrete PID law as implemented"), with e in 
 Set-point and load are piecewise-constant profiles given as (substep index, value) event lists per motor.
 Each set-point segment gets its own metrics accumulator row (``dcmotor_env.metrics``), so metrics are
 streamed in O(1) memory per motor and segment. Motors are processed in chunks: threads across chunks, the
-substep loop outside and the motor loop inside, so the motor loop vectorises (SIMD).
+substep loop outside and the motor loops inside, so they vectorise (SIMD).
 """
 
 from __future__ import annotations
