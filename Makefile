@@ -22,7 +22,7 @@ reproduce: $(BIN)/dcmotor
 	$(BIN)/dcmotor reproduce --preset realistic --out results/realistic
 
 test: $(BIN)/dcmotor
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 -q --dist worksteal
 
 lint: $(BIN)/dcmotor
 	$(BIN)/ruff check $(SRC)

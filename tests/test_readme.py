@@ -44,15 +44,10 @@ def sig(x: float) -> str:
 
 
 @pytest.fixture(scope="module")
-def main_job(tmp_path_factory: pytest.TempPathFactory) -> dict[str, object]:
-    from experiments import bench, reproduce
-
-    out = tmp_path_factory.mktemp("main-job")
-    recs = reproduce.run(out / "results", "paper", workers=1)
-    bench_runs = bench.run(
-        list(reproduce.CONTROLLERS), bench.parse_scenarios("trials"), "paper", out / "bench", progress=False
-    )
-    return {"reproduce": recs, "bench": [r.record() for r in bench_runs], "out": out}
+def main_job(paper_main_job: tuple[list, Path], paper_bench_trials: tuple[list, Path]) -> dict[str, object]:
+    # the session's one run of each (tests/conftest.py): reproduce.run(out, "paper", workers=1) and
+    # bench.run(reproduce.CONTROLLERS, trials, "paper", out)
+    return {"reproduce": paper_main_job[0], "bench": paper_bench_trials[0], "out": paper_main_job[1]}
 
 
 def run_blocks(blocks: list[str], name: str, where: Path) -> None:
@@ -131,11 +126,12 @@ def test_readme_table1_is_the_main_jobs(main_job: dict[str, object]) -> None:
         assert ours == [sig(m[key]) for m in lstm], row[0]
 
 
-def test_readme_realistic_tables_are_the_main_jobs(tmp_path: Path) -> None:
-    # `make reproduce`'s second command: the realistic drive with its own shipped artifacts
+def test_readme_realistic_tables_are_the_main_jobs(realistic_main_job: tuple[list, Path]) -> None:
+    # `make reproduce`'s second command: the realistic drive with its own shipped artifacts (the session's
+    # one reproduce.run(out, "realistic", workers=1, robustness=False), tests/conftest.py)
     from experiments import reproduce
 
-    recs = reproduce.run(tmp_path, "realistic", workers=1, robustness=False)
+    recs = realistic_main_job[0]
     rows = table_after(README, "| eq. 21, realistic (lower is better)")
     quoted = {r[0]: r[1:4] for r in rows[1:]}
     produced: dict[str, list[float]] = {}

@@ -410,7 +410,8 @@ def test_robustness_table(tmp_path: Path) -> None:
     assert robustness.tables(pairs)[0] == robustness.table(pairs)
 
 
-def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
+def test_reproduce_full_pipeline_small(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from experiments import reproduce
     from experiments.reproduce import full
 
     scale = {
@@ -423,7 +424,16 @@ def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
         "ppo": 600,
         "sac": 200,
     }
+    trials_calls: list[tuple] = []
+    real_run = reproduce.run
+
+    def trials_run(*args, **kwargs):  # the trials on the artifacts made (recorded, then run)
+        trials_calls.append((args, kwargs))
+        return real_run(*args, **kwargs)
+
+    monkeypatch.setattr(reproduce, "run", trials_run)
     recs = full(tmp_path, scale=scale)
+    assert len(trials_calls) == 1
     names = {r["controller"] for r in recs}
     assert names == {"fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac"} and len(recs) == 21
     assert (tmp_path / "results" / "report.md").exists() and (tmp_path / "data" / "labels.csv").exists()
@@ -435,7 +445,25 @@ def test_reproduce_full_pipeline_small(tmp_path: Path) -> None:
     assert LSTMController.load(tmp_path / "lstm").guard == IntegralGuard()
     assert ANNController.load(tmp_path / "ann").guard is None
     before = (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns
-    full(tmp_path, scale=scale)  # every step's output exists: nothing is retrained
+    # every step's output exists: nothing is retrained. No step that makes an artifact may be called (each
+    # refuses), and the trials are asked for on the same artifacts as before; their evaluation (with
+    # robustness, the first call's) is not repeated: its result was checked above
+    from agents import guard
+    from experiments import gain_table, train, train_sb3
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("a step whose output exists ran again")
+
+    for module, name in ((train, "train"), (train_sb3, "train_sb3"), (gain_table, "run"), (guard, "attach")):
+        monkeypatch.setattr(module, name, refuse)
+
+    def trials_again(*args, **kwargs):
+        trials_calls.append((args, kwargs))
+        return recs
+
+    monkeypatch.setattr(reproduce, "run", trials_again)
+    assert full(tmp_path, scale=scale) == recs
+    assert len(trials_calls) == 2 and trials_calls[1] == trials_calls[0]
     assert (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns == before
 
 

@@ -15,12 +15,18 @@ from agents.ga import GAConfig
 from experiments import label
 from experiments.dataset import LabelDataset
 from experiments.label import DatasetError, LabelConfig
+from tests.conftest import copy_dataset, small_label_config
 
 SMALL = GAConfig(population=8, generations=3)
 
 
 def cfg(n: int = 12, **kw) -> LabelConfig:
     return LabelConfig(n=n, seed=4, shard_size=kw.pop("shard_size", 3), ga=kw.pop("ga", SMALL), **kw)
+
+
+def test_the_shared_small_labelling_is_cfg() -> None:
+    # small_label and small_label_2_workers (tests/conftest.py, one run per session) label cfg()
+    assert small_label_config() == cfg()
 
 
 def shards(d: Path) -> dict[str, np.ndarray]:
@@ -35,9 +41,11 @@ def assert_same_dataset(a: Path, b: Path) -> None:
         np.testing.assert_array_equal(x[key], y[key], err_msg=key)
 
 
-def test_label_csv_and_shards(tmp_path: Path) -> None:
+def test_label_csv_and_shards(small_label: Path) -> None:
+    # small_label: label.run(folder, cfg(), workers=1, progress=False), run once per session
     c = cfg()
-    path = label.run(tmp_path, c, workers=1, progress=False)
+    tmp_path = small_label
+    path = tmp_path / "labels.csv"
     lines = path.read_text().splitlines()
     assert lines[0] == "omega0_rpm,setpoint_rpm,load_torque_nm,kp,ki,kd,objective"
     assert len(lines) == 13
@@ -57,10 +65,11 @@ def test_label_csv_and_shards(tmp_path: Path) -> None:
     assert man["config_hash"] == c.config_hash()
 
 
-def test_workers_and_engine_grouping_do_not_change_results(tmp_path: Path) -> None:
-    label.run(tmp_path / "one", cfg(), workers=1, progress=False)
-    label.run(tmp_path / "two", cfg(), workers=2, progress=False)
-    assert_same_dataset(tmp_path / "one", tmp_path / "two")
+def test_workers_and_engine_grouping_do_not_change_results(
+    small_label: Path, small_label_2_workers: Path
+) -> None:
+    # label.run(..., cfg(), workers=1) and workers=2, each run once per session (tests/conftest.py)
+    assert_same_dataset(small_label, small_label_2_workers)
 
 
 def test_resume_recomputes_nothing_finished(tmp_path: Path) -> None:
@@ -80,8 +89,12 @@ def test_resume_recomputes_nothing_finished(tmp_path: Path) -> None:
 
 
 def test_kill_9_then_rerun_equals_uninterrupted(tmp_path: Path) -> None:
-    # 40 shards of ~30 ms: a kill after the third lands well before the end even on a loaded machine
-    args = ["--n", "80", "--seed", "9", "--population", "12", "--generations", "6", "--shard-size", "2"]
+    # 12 shards of 0.3-1 s (the CLI's labeller polishes each GA result): a kill after the third lands well
+    # before the end even on a loaded machine (it lands within ~10 ms: the loop polls every 5 ms). No
+    # audit: it runs after the last shard (differential evolution on 10 labels, half a minute per run)
+    # and writes quality.json only, which is not compared
+    args = ["--n", "24", "--seed", "9", "--population", "12", "--generations", "6", "--shard-size", "2"]
+    args += ["--audit", "0"]
     ref, killed = tmp_path / "ref", tmp_path / "killed"
     cmd = [sys.executable, "-m", "experiments.cli", "label", *args, "--workers", "1", "--no-progress"]
     subprocess.run([*cmd, "--out", str(ref)], check=True, capture_output=True)
@@ -97,22 +110,22 @@ def test_kill_9_then_rerun_equals_uninterrupted(tmp_path: Path) -> None:
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
     n_done = len(list((killed / "shards").glob("shard-*.npz")))
-    assert 3 <= n_done < 40 and not (killed / "labels.csv").exists()
+    assert 3 <= n_done < 12 and not (killed / "labels.csv").exists()
     subprocess.run([*cmd, "--out", str(killed)], check=True, capture_output=True)
     assert_same_dataset(ref, killed)
 
 
-def test_other_settings_are_refused_naming_the_difference(tmp_path: Path) -> None:
-    label.run(tmp_path, cfg(), workers=1, progress=False)
+def test_other_settings_are_refused_naming_the_difference(tmp_path: Path, small_label: Path) -> None:
+    copy_dataset(small_label, tmp_path)  # what label.run(tmp_path, cfg(), workers=1) writes
     with pytest.raises(DatasetError, match=r"seed: 4 in the folder, 5 now"):
         label.run(tmp_path, LabelConfig(n=12, seed=5, shard_size=3, ga=SMALL), workers=1, progress=False)
     with pytest.raises(DatasetError, match=r"ga.population: 8 in the folder, 9 now"):
         label.run(tmp_path, cfg(ga=GAConfig(population=9, generations=3)), workers=1, progress=False)
 
 
-def test_corrupt_or_truncated_shard_is_named(tmp_path: Path) -> None:
+def test_corrupt_or_truncated_shard_is_named(tmp_path: Path, small_label: Path) -> None:
     c = cfg()
-    label.run(tmp_path, c, workers=1, progress=False)
+    copy_dataset(small_label, tmp_path)  # what label.run(tmp_path, c, workers=1) writes
     bad = tmp_path / "shards" / "shard-000001.npz"
     blob = bad.read_bytes()
     bad.write_bytes(blob[: len(blob) // 2])
@@ -138,9 +151,10 @@ def test_corrupt_or_truncated_shard_is_named(tmp_path: Path) -> None:
         ("objective", lambda a: -a, r"objective must be >= 0"),
     ],
 )
-def test_a_rewritten_shard_is_refused_naming_file_entry_and_rule(tmp_path: Path, key, edit, match) -> None:
-    c = cfg()
-    label.run(tmp_path, c, workers=1, progress=False)
+def test_a_rewritten_shard_is_refused_naming_file_entry_and_rule(
+    tmp_path: Path, small_label: Path, key, edit, match
+) -> None:
+    copy_dataset(small_label, tmp_path)  # what label.run(tmp_path, cfg(), workers=1) writes
     path = tmp_path / "shards" / "shard-000001.npz"
     with np.load(path) as z:
         data = {k: z[k] for k in z.files}
@@ -161,11 +175,11 @@ def test_leftover_temp_files_are_ignored(tmp_path: Path) -> None:
     assert not list((tmp_path / "shards").glob(".*.tmp"))
 
 
-def test_dask_local_cluster_equals_loky(tmp_path: Path) -> None:
+def test_dask_local_cluster_equals_loky(tmp_path: Path, small_label_2_workers: Path) -> None:
     pytest.importorskip("distributed")
-    label.run(tmp_path / "loky", cfg(), workers=2, progress=False)
+    # the loky run: label.run(..., cfg(), workers=2), once per session (tests/conftest.py)
     label.run(tmp_path / "dask", cfg(), workers=2, backend="dask", progress=False)
-    assert_same_dataset(tmp_path / "loky", tmp_path / "dask")
+    assert_same_dataset(small_label_2_workers, tmp_path / "dask")
 
 
 def test_dataset_split_by_condition_with_train_only_statistics(tmp_path: Path) -> None:
@@ -184,11 +198,11 @@ def test_dataset_split_by_condition_with_train_only_statistics(tmp_path: Path) -
     assert stored["train"] == s.train.tolist() and stored["mean"] == s.mean.tolist()
 
 
-def test_dataset_made_by_another_version_still_loads(tmp_path: Path) -> None:
+def test_dataset_made_by_another_version_still_loads(tmp_path: Path, small_label: Path) -> None:
     # Regression: loading recomputed the hash from today's settings (e.g. a PlantConfig field added
     # since), so a dataset written by an earlier version could not be loaded at all.
     c = cfg()
-    label.run(tmp_path, c, workers=1, progress=False)
+    copy_dataset(small_label, tmp_path)  # what label.run(tmp_path, c, workers=1) writes
     man = json.loads((tmp_path / "manifest.json").read_text())
     man["settings"]["plant"].pop("speed_noise_std_rpm")  # as written before that field existed
     old_hash = label.settings_hash(man["settings"])
