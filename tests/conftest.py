@@ -12,13 +12,16 @@ import pickle
 import shutil
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pytest
 from filelock import FileLock
 
 import dcmotor_env
+
+if TYPE_CHECKING:
+    from experiments.label import LabelConfig
 
 
 @pytest.fixture(scope="session")
@@ -101,7 +104,7 @@ def paper_bench_trials(tmp_path_factory: pytest.TempPathFactory) -> tuple[list[d
 
 #: the small labelling most of tests/experiments/test_label.py reads (its ``cfg()``): 12 conditions in
 #: shards of 3, seed 4, a GA of 8 x 3
-def small_label_config():  # -> experiments.label.LabelConfig (imported late: collection stays light)
+def small_label_config() -> LabelConfig:  # imported late: collection stays light
     from agents.ga import GAConfig
     from experiments.label import LabelConfig
 
@@ -141,43 +144,41 @@ def copy_dataset(src: Path, dst: Path) -> Path:
 # bounded below by its longest chains, so the long tests are split into two lanes of about equal total
 # time (longest first, each to the lighter lane), one at the head of each half; the rest follow in
 # collection order. Tests that read one shared job (the main job) are one entry: one lane, so that no
-# worker waits on the lock while the other computes it. Times: seconds on a busy 2-core machine (rough).
+# worker waits on the lock while the other computes it. Times: seconds on a busy 2-core machine, warm
+# numba cache (rough, from --durations).
 LONG_TESTS: dict[tuple[str, ...], float] = {
-    ("tests/experiments/test_bench.py::test_reproduce_full_pipeline_small",): 280.0,
-    ("tests/dcmotor_env/test_env.py::test_no_nan_over_1e5_random_steps",): 140.0,
-    ("tests/dcmotor_env/test_kernel.py::test_cached_variants_do_not_collide",): 120.0,
+    ("tests/dcmotor_env/test_kernel.py::test_cached_variants_do_not_collide",): 110.0,  # compiles, cold
+    ("tests/experiments/test_bench.py::test_reproduce_full_pipeline_small",): 90.0,
     (  # paper_main_job and paper_bench_trials
         "tests/test_readme.py::test_bench_and_reproduce_agree_record_for_record",
         "tests/test_readme.py::test_readme_objective_table_is_the_main_jobs",
         "tests/test_readme.py::test_readme_table1_is_the_main_jobs",
     ): 85.0,
-    ("tests/dcmotor_env/test_procs.py::test_two_simultaneous_starts_one_writes_the_other_is_told_why",): 60.0,
-    ("tests/test_rl_zoo.py::test_rl_zoo_trains_with_the_repo_conf_file[sac]",): 56.0,
-    ("tests/agents/test_labeller.py::test_gain_table_without_the_library_records_it_and_labels_as_",): 56.0,
-    ("tests/agents/test_labeller.py::test_shipped_gain_table_is_a_bench_controller",): 52.0,
-    ("tests/experiments/test_label.py::test_kill_9_then_rerun_equals_uninterrupted",): 50.0,
-    ("tests/test_readme.py::test_readme_realistic_tables_are_the_main_jobs",): 48.0,
-    ("tests/agents/test_ga.py::test_ga_copes_with_mostly_diverging_population",): 45.0,
-    ("tests/dcmotor_env/test_procs.py::test_a_killed_label_run_leaves_no_worker_alive",): 49.0,
-    ("tests/agents/test_controllers.py::test_fixed_controller_reproduces_simulate",): 36.0,
-    ("tests/experiments/test_label.py::test_dask_local_cluster_equals_loky",): 34.0,
-    ("tests/dcmotor_env/test_procs.py::test_ctrl_c_prints_one_line_and_keeps_the_finished_shards",): 31.0,
-    ("tests/agents/test_sb3.py::test_smoke_training_writes_zip_metadata_and_logs",): 29.0,
-    ("tests/dcmotor_env/test_procs.py::test_a_second_writer_is_refused_before_it_touches_the_folder",): 26.0,
-    ("tests/studies/test_fragility.py::test_the_oracle_is_the_benchmarks_on_the_drive_too",): 25.0,
-    ("tests/agents/test_ga.py::test_fitness_scores_each_point_as_its_own_simulation",): 24.0,
+    ("tests/dcmotor_env/test_env.py::test_no_nan_over_1e5_random_steps",): 80.0,
+    ("tests/test_readme.py::test_readme_realistic_tables_are_the_main_jobs",): 72.0,
+    ("tests/experiments/test_label.py::test_kill_9_then_rerun_equals_uninterrupted",): 47.0,
+    ("tests/test_rl_zoo.py::test_rl_zoo_trains_with_the_repo_conf_file[sac]",): 45.0,
+    ("tests/dcmotor_env/test_procs.py::test_two_simultaneous_starts_one_writes_the_other_is_told_why",): 42.0,
+    ("tests/dcmotor_env/test_procs.py::test_a_killed_label_run_leaves_no_worker_alive",): 35.0,
+    ("tests/dcmotor_env/test_procs.py::test_a_second_writer_is_refused_before_it_touches_the_folder",): 29.0,
+    ("tests/dcmotor_env/test_procs.py::test_ctrl_c_prints_one_line_and_keeps_the_finished_shards",): 23.0,
     ("tests/test_rl_zoo.py::test_rl_zoo_trains_with_the_repo_conf_file[ppo]",): 23.0,
-    ("tests/dcmotor_env/test_procs.py::test_an_interrupt_between_shards_stops_the_pool_at_once_and_",): 22.0,
+    ("tests/agents/test_sb3.py::test_smoke_training_writes_zip_metadata_and_logs",): 22.0,
+    ("tests/agents/test_labeller.py::test_gain_table_without_the_library_records_it_and_labels_as_",): 18.0,
+    ("tests/dcmotor_env/test_procs.py::test_an_interrupt_between_shards_stops_the_pool_at_once_and_",): 13.0,
+    ("tests/experiments/test_label.py::test_dask_local_cluster_equals_loky",): 12.0,
 }
 
 
-def pytest_collection_modifyitems(session: pytest.Session, config: pytest.Config, items: list) -> None:
-    entries: dict[tuple[str, ...], list] = {key: [] for key in LONG_TESTS}
-    rest = []
+def pytest_collection_modifyitems(
+    session: pytest.Session, config: pytest.Config, items: list[pytest.Item]
+) -> None:
+    entries: dict[tuple[str, ...], list[pytest.Item]] = {key: [] for key in LONG_TESTS}
+    rest: list[pytest.Item] = []
     for item in items:
         key = next((k for k in LONG_TESTS if item.nodeid.startswith(k)), None)
         (entries[key] if key is not None else rest).append(item)
-    lanes: list[list] = [[], []]
+    lanes: list[list[pytest.Item]] = [[], []]
     load = [0.0, 0.0]
     for key in sorted(LONG_TESTS, key=LONG_TESTS.__getitem__, reverse=True):
         if entries[key]:
