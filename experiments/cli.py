@@ -414,6 +414,19 @@ def _progress(p: argparse.ArgumentParser, default: bool = True) -> None:
     )
 
 
+def _preset(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
+    p.add_argument("--preset", default=signature_default(fn, "preset"), choices=PRESETS, help="plant preset")
+
+
+def _workers(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=signature_default(fn, "workers"),
+        help="parallel workers (default: all cores)",
+    )
+
+
 def _controllers(p: argparse.ArgumentParser, default: list[str] | None) -> None:
     p.add_argument(
         "--controllers",
@@ -434,17 +447,29 @@ def parser() -> argparse.ArgumentParser:
         p.set_defaults(fn=fn)
         return p
 
+    from experiments import bench, gain_table, heldout, reproduce, robustness
+
+    # run options take their defaults from the function they are passed to: written once, there
     rp = add("reproduce", "the paper's three trials: tables, figures and results files", cmd_reproduce)
-    rp.add_argument("--out", default="results", help="output folder")
-    rp.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
-    rp.add_argument("--workers", type=int, default=1, help="parallel workers (0: all cores)")
+    rp.add_argument("--out", default=signature_default(reproduce.run, "out"), help="output folder")
+    _preset(rp, reproduce.run)
+    rp.add_argument(
+        "--workers",
+        type=int,
+        default=signature_default(reproduce.run, "workers"),
+        help="parallel workers (0: all cores)",
+    )
     rp.add_argument(
         "--full",
         action="store_true",
         help="regenerate everything from scratch into --work (label, train, SB3, trials; ~30 min)",
     )
-    rp.add_argument("--work", default="runs/full", help="with --full: the folder for every artifact")
-    _progress(rp, default=False)
+    rp.add_argument(
+        "--work",
+        default=signature_default(reproduce.full, "work"),
+        help="with --full: the folder for every artifact",
+    )
+    _progress(rp, signature_default(reproduce.run, "progress"))
 
     from experiments import label
     from experiments.sb3_config import PROGRESS as SB3_PROGRESS
@@ -506,17 +531,22 @@ def parser() -> argparse.ArgumentParser:
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
     _controllers(bn, None)
     bn.add_argument("--scenarios", required=True, help="trials | heldout:N:SEED[:LO-HI] | FILE.json")
-    bn.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
+    _preset(bn, bench.run)
     bn.add_argument("--out", required=True, help="output folder")
-    bn.add_argument("--seed", type=int, default=0, help="the seed of every run (env and controller reset)")
+    bn.add_argument(
+        "--seed",
+        type=int,
+        default=signature_default(bench.run, "seed"),
+        help="the seed of every run (env and controller reset)",
+    )
     bn.add_argument(
         "--reference",
-        default=None,
+        default=signature_default(bench.run, "reference"),
         help="label whose objective is J_ref of the ratios (default: the file's reference_objective,"
         " else ga-oracle if present)",
     )
-    bn.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
-    _progress(bn)
+    _workers(bn, bench.run)
+    _progress(bn, signature_default(bench.run, "progress"))
 
     ho = add(
         "heldout", "controllers on a label dataset's test conditions, against its GA labels", cmd_heldout
@@ -524,23 +554,37 @@ def parser() -> argparse.ArgumentParser:
     ho.add_argument("--data", required=True, help="a `dcmotor label` folder")
     _controllers(ho, ["lstm", "ann"])
     ho.add_argument(
-        "--n-fit", type=int, default=100, help="training conditions to pick the best fixed PID on"
+        "--n-fit",
+        type=int,
+        default=signature_default(heldout.run, "n_fit"),
+        help="training conditions to pick the best fixed PID on",
     )
-    ho.add_argument("--split-seed", type=int, default=0, help="the dataset split's seed")
-    ho.add_argument("--workers", type=int, default=None, help="parallel workers (default: all cores)")
-    ho.add_argument("--out", default=None, help="folder for heldout.json and heldout.md")
-    _progress(ho)
+    ho.add_argument(
+        "--split-seed",
+        type=int,
+        default=signature_default(heldout.run, "split_seed"),
+        help="the dataset split's seed",
+    )
+    _workers(ho, heldout.run)
+    ho.add_argument(
+        "--out", default=signature_default(heldout.run, "out"), help="folder for heldout.json and heldout.md"
+    )
+    _progress(ho)  # on at the command line (the library's default is off)
 
     rb = add("robustness", "motor constants +-20 %%, sensor noise and a load step", cmd_robustness)
     _controllers(rb, ["fixed", "ga-oracle", "lstm"])
-    rb.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
-    rb.add_argument("--out", default=None, help="folder for robustness.md")
-    _progress(rb, default=False)
+    _preset(rb, robustness.run)
+    rb.add_argument(
+        "--out", default=signature_default(robustness.run, "out"), help="folder for robustness.md"
+    )
+    _progress(rb, signature_default(robustness.run, "progress"))
 
     gt = add("gain-table", "label a grid of conditions: the gain-scheduling baseline's table", cmd_gain_table)
     gt.add_argument("--out", required=True, help="folder for table.json")
-    gt.add_argument("--preset", default="paper", choices=PRESETS, help="plant preset")
-    gt.add_argument("--seed", type=int, default=0, help="labeller seed")
+    _preset(gt, gain_table.run)
+    gt.add_argument(
+        "--seed", type=int, default=signature_default(gain_table.run, "seed"), help="labeller seed"
+    )
     gt.add_argument(
         "--no-library", action="store_true", help="the labeller without its library of eq. 21's basins"
     )

@@ -222,7 +222,6 @@ def run(
             )
             + " ms).",
         ]
-    head_end = len(md)
     for name in names:
         md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
     if robustness:
@@ -242,9 +241,11 @@ def run(
         ]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
-    print("\n".join(md[:head_end]))
+    # the summary: eq. 21 per controller and trial (the provenance, the ratios and the rest: report.md)
+    top = md.index("## Objective (eq. 21)") + 2
+    print("\n".join(md[top : top + 2 + len(names)]))
     print(
-        f"\nwrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
+        f"wrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
     )
     return recs
 

@@ -256,3 +256,41 @@ def test_the_first_compile_is_announced_once(
     monkeypatch.setattr(cli, "kernels_cached", lambda: True)
     assert cli.main(argv) == 2
     assert len(capsys.readouterr().err.splitlines()) == 1  # cached: the one-line error alone
+
+
+#: subcommands without a config dataclass: each flag that names a parameter of the function it is passed
+#: to takes that parameter's default (one source); the exceptions are the CLI's own choices
+RUN_OPTIONS = {
+    "reproduce": ("experiments.reproduce", "run"),
+    "bench": ("experiments.bench", "run"),
+    "heldout": ("experiments.heldout", "run"),
+    "robustness": ("experiments.robustness", "run"),
+    "gain-table": ("experiments.gain_table", "run"),
+}
+CLI_OWN = {("heldout", "progress"): True}  # a bar at the command line, none by default in the library
+
+
+@pytest.mark.parametrize("command", sorted(RUN_OPTIONS))
+def test_run_options_take_the_defaults_of_their_function(command: str) -> None:
+    import importlib
+    import inspect
+
+    mod, name = RUN_OPTIONS[command]
+    params = inspect.signature(getattr(importlib.import_module(mod), name)).parameters
+    checked = 0
+    for act in subparser(command)._actions:
+        dest = act.dest
+        if dest not in params or params[dest].default is inspect.Parameter.empty or act.required:
+            continue
+        want = CLI_OWN.get((command, dest), params[dest].default)
+        assert act.default == want, (command, dest, act.default, want)
+        checked += 1
+    assert checked, f"{command}: no flag matched a parameter of {mod}.{name}"
+
+
+def test_reproduce_ends_with_a_summary_of_at_most_ten_lines(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert cli.main(["reproduce", "--out", str(tmp_path / "r")]) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) <= 10 and "report.md" in out[-1], out
