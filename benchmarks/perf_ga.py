@@ -6,8 +6,8 @@ Conditions/s of pop 50 x 50 generations through the real pipeline (``experiments
 written) on 1 and 2 workers, for both engines, and in the same run pygad with a do-nothing fitness (its
 own bookkeeping). Goal: total <= 2x the do-nothing run, and 1,000 conditions in <= 2 minutes on 2 cores.
 Then the labeller (``dcmotor label``'s search, its shards of 25, 2 workers, with and without its library
-and stability check) and its time per condition over the pygad GA's, measured in the same run. Goal
-(issue 10): 1,000 labels in <= 60 s.
+and stability check, and on the realistic drive) and its time per condition over the pygad GA's, measured
+in the same run. Goals: 1,000 labels in <= 60 s (issue 10), 1,000 realistic labels in <= 90 s (issue 30).
 """
 
 from __future__ import annotations
@@ -42,11 +42,12 @@ def pygad_do_nothing(n: int, cfg: GAConfig) -> float:
 
 
 def pipeline_rate(
-    n: int, engine: str, workers: int, ga: GAConfig | None = None, shard_size: int = 0
+    n: int, engine: str, workers: int, ga: GAConfig | None = None, shard_size: int = 0, preset: str = "paper"
 ) -> float:
     cfg = dataset.LabelConfig(
         n=n,
         seed=123,
+        preset=preset,
         ga=ga or GAConfig(engine=engine),
         shard_size=shard_size or max(1, n // (4 * workers)),
     )
@@ -83,10 +84,13 @@ def main(argv: list[str] | None = None) -> None:
             )
     print(f"== the labeller (dcmotor label), {args.labeller_n} conditions in shards of 25, 2 workers ==")
     plain = replace(LABELLER, seed_points=(), stable_only=False)
-    for name, cfg in (("default (library, stable only)", LABELLER), ("--no-library --allow-unstable", plain)):
-        rate = pipeline_rate(
-            args.labeller_n, "vectorized", 2, cfg, dataset.LabelConfig(n=1, seed=0).shard_size
-        )
+    shard = dataset.LabelConfig(n=1, seed=0).shard_size
+    for name, cfg, preset in (
+        ("default (library, stable only)", LABELLER, "paper"),
+        ("--no-library --allow-unstable", plain, "paper"),
+        ("--preset realistic", LABELLER, "realistic"),  # issue 30's goal: 1,000 in <= 90 s
+    ):
+        rate = pipeline_rate(args.labeller_n, "vectorized", 2, cfg, shard, preset)
         print(
             f"{name:>30}: {rate:6.1f} cond/s, 1000 labels in {1000 / rate:5.1f} s,"
             f" {rates['pygad', 2] / rate:.2f}x the pygad GA's time (50 x 50)"
