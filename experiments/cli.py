@@ -469,7 +469,7 @@ def parser() -> argparse.ArgumentParser:
         default=signature_default(reproduce.full, "work"),
         help="with --full: the folder for every artifact",
     )
-    _progress(rp, signature_default(reproduce.run, "progress"))
+    _progress(rp)  # on at the command line (the library's default is off)
 
     from experiments import label
     from experiments.sb3_config import PROGRESS as SB3_PROGRESS
@@ -577,7 +577,7 @@ def parser() -> argparse.ArgumentParser:
     rb.add_argument(
         "--out", default=signature_default(robustness.run, "out"), help="folder for robustness.md"
     )
-    _progress(rb, signature_default(robustness.run, "progress"))
+    _progress(rb)  # on at the command line (the library's default is off)
 
     gt = add("gain-table", "label a grid of conditions: the gain-scheduling baseline's table", cmd_gain_table)
     gt.add_argument("--out", required=True, help="folder for table.json")

@@ -267,7 +267,8 @@ RUN_OPTIONS = {
     "robustness": ("experiments.robustness", "run"),
     "gain-table": ("experiments.gain_table", "run"),
 }
-CLI_OWN = {("heldout", "progress"): True}  # a bar at the command line, none by default in the library
+#: bars at the command line, none by default in the library
+CLI_OWN = {("heldout", "progress"): True, ("reproduce", "progress"): True, ("robustness", "progress"): True}
 
 
 @pytest.mark.parametrize("command", sorted(RUN_OPTIONS))
