@@ -162,8 +162,11 @@ def test_scenario_file_that_is_not_scenarios(
 
 
 def test_an_internal_error_keeps_its_traceback(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    import functools
+
     import experiments.bench as bench
 
+    @functools.wraps(bench.run)  # the CLI reads the run options' defaults from its signature
     def broken(*a, **k):
         raise ZeroDivisionError("a bug, not bad input")
 
