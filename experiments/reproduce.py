@@ -19,7 +19,7 @@ from agents.fixed import NOMINAL_GAINS
 from dcmotor_env import Scenario
 from dcmotor_env.files import atomic_write_text
 from experiments.records import write_records
-from experiments.summary import ratios
+from experiments.summary import drive_table, ratios
 
 #: the documented fixed gains (agents.fixed: a short GA's optimum on Trial 1), used for every trial
 FIXED_GAINS = NOMINAL_GAINS
@@ -208,6 +208,7 @@ def run(
                 + " | ".join(f"{x:.3g}" for x in ratios([r.objective for r in groups[name]], ref))
                 + " |"
             )
+    md += ["", "## Peak voltage and current", "", drive_table(runs)]
     bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
     if all(b is not None for b in bounds.values()):
         md += [

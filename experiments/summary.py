@@ -176,6 +176,42 @@ def markdown_tables(summary: Mapping[str, Mapping[str, Mapping[str, Any]]], ref_
     return note + "\n\n" + "\n".join(lines)
 
 
+def run_peak(metrics: Mapping[str, Any], key: str) -> float:
+    """A run's peak ``key`` (``peak_voltage_v``, ``peak_current_a``): the largest over its set-point
+    segments (a profile's own metrics hold their mean)."""
+    segs = metrics.get("segments")
+    return max(float(x[key]) for x in segs) if segs else float(metrics[key])
+
+
+def drive_table(runs: Sequence[Run]) -> str:
+    """What each controller's results cost: peak |V| and |I| over each run (median and maximum over the
+    runs), and the share of runs beyond the realistic drive's supply and current limit."""
+    from dcmotor_env.params import get_preset
+
+    drive = get_preset("realistic")
+    vmax, imax = float(drive.voltage_limit_v or math.inf), float(drive.current_limit_a or math.inf)
+    lines = [
+        f"| controller | runs | peak V median | peak V max | peak A median | peak A max | beyond {vmax:g} V"
+        f" | beyond {imax:g} A |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, rs in by_controller(runs).items():
+        v = np.array([run_peak(r.metrics, "peak_voltage_v") for r in rs])
+        i = np.array([run_peak(r.metrics, "peak_current_a") for r in rs])
+        over_v = float(np.mean(v > vmax * (1 + 1e-9)))  # a drive at its limit is not beyond it
+        over_i = float(np.mean(i > imax * (1 + 1e-9)))
+        lines.append(
+            f"| `{md_cell(label, code=True)}` | {len(rs)} | {_g(float(np.median(v)))} | {_g(float(v.max()))}"
+            f" | {_g(float(np.median(i)))} | {_g(float(i.max()))} | {over_v:.0%} | {over_i:.0%} |"
+        )
+    note = (
+        f"Peaks over each run, against the realistic drive's {vmax:g} V supply and {imax:g} A current limit"
+        " (`--preset realistic`): the paper preset has neither, so a result that needs more is not one a"
+        " real drive can give."
+    )
+    return note + "\n\n" + "\n".join(lines)
+
+
 def metric_table(runs: Sequence[Run], keys: Sequence[str]) -> str:
     """Median [IQR] of each metric per controller, one row per metric (long; for report.md)."""
     groups = by_controller(runs)

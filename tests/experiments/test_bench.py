@@ -527,3 +527,29 @@ def test_reproduce_full_trains_the_rl_models_with_their_shipped_recipes() -> Non
                 preset,
                 algo,
             )
+
+
+def test_the_drive_table_takes_each_runs_peak_and_the_realistic_drives_limits() -> None:
+    from dcmotor_env.evaluation import Run
+    from experiments.summary import drive_table
+
+    def run(label: str, segs: list[tuple[float, float]]) -> Run:
+        seg = [{"peak_voltage_v": v, "peak_current_a": i} for v, i in segs]
+        metrics: dict = {"peak_voltage_v": float(np.mean([v for v, _ in segs])), "segments": seg}
+        return Run(label, label, Scenario.trial(1), 0, metrics, 0.0, np.zeros((1, 3)))
+
+    # a profile's peak is its largest segment's (its own metrics hold the mean); 24 V exactly is the limit
+    runs = [run("a", [(10.0, 5.0), (30.0, 90.0)]), run("a", [(24.0, 80.0)]), run("b", [(5.0, 1.0)])]
+    rows = [r for r in drive_table(runs).splitlines() if r.startswith("| `")]
+    assert rows[0] == "| `a` | 2 | 27 | 30 | 85 | 90 | 50% | 50% |"
+    assert rows[1] == "| `b` | 1 | 5 | 5 | 1 | 1 | 0% | 0% |"
+
+
+def test_no_run_on_the_realistic_drive_goes_beyond_its_limits() -> None:
+    from dcmotor_env.evaluation import evaluate
+    from experiments.summary import drive_table, run_peak
+
+    runs = evaluate(parse_specs("fixed,lstm"), [Scenario.trial(k) for k in (1, 2, 3)], "realistic")
+    assert max(run_peak(r.metrics, "peak_voltage_v") for r in runs) <= 24.0 * (1 + 1e-9)
+    assert max(run_peak(r.metrics, "peak_current_a") for r in runs) <= 80.0 * (1 + 1e-9)
+    assert all(r.endswith("| 0% | 0% |") for r in drive_table(runs).splitlines() if r.startswith("| `"))
