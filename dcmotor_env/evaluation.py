@@ -328,7 +328,8 @@ def _chunks(n: int, k: int) -> list[range]:
     return [range(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
 
 
-def is_batched(entry: Entry, plant: PlantConfig) -> bool:
+def is_batched(entry: Entry) -> bool:
+    """Whether ``entry`` acts on a vector env's batch (a factory says so itself)."""
     if not isinstance(entry, (tuple, list)):
         return entry.batched()
     return bool(getattr(entry[1], "batched", False))
@@ -393,8 +394,8 @@ def evaluate(
     every = range(len(scs))
     here = [ci for ci, e in enumerate(controllers) if isinstance(e, (tuple, list))]
     specs = [ci for ci, e in enumerate(controllers) if not isinstance(e, (tuple, list))]
-    here_b = [ci for ci in here if is_batched(controllers[ci], plant)]
-    specs_b = [ci for ci in specs if is_batched(controllers[ci], plant)]
+    here_b = [ci for ci in here if is_batched(controllers[ci])]
+    specs_b = [ci for ci in specs if is_batched(controllers[ci])]
     local: list[tuple[list[int], range]] = [([ci], every) for ci in here if ci not in here_b]
     if here_b:
         local.append((here_b, every))

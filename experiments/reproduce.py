@@ -188,11 +188,12 @@ def run(
         "",
         "## Objective (eq. 21)",
         "",
-        "| controller | Trial 1 | Trial 2 | Trial 3 |",
-        "|---|---|---|---|",
     ]
+    # eq. 21 per controller and trial: the report's first table and the command's summary
+    objective_table = ["| controller | Trial 1 | Trial 2 | Trial 3 |", "|---|---|---|---|"]
     for name in names:
-        md.append(f"| {name} | " + " | ".join(fmt(r.objective) for r in groups[name]) + " |")
+        objective_table.append(f"| {name} | " + " | ".join(fmt(r.objective) for r in groups[name]) + " |")
+    md += objective_table
     if "ga-oracle" in groups:
         ref = [r.objective for r in groups["ga-oracle"]]
         md += [
@@ -242,9 +243,7 @@ def run(
         ]
     md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
     atomic_write_text(out / "report.md", "\n".join(md))
-    # the summary: eq. 21 per controller and trial (the provenance, the ratios and the rest: report.md)
-    top = md.index("## Objective (eq. 21)") + 2
-    print("\n".join(md[top : top + 2 + len(names)]))
+    print("\n".join(objective_table))  # the rest (provenance, ratios, bounds) is in report.md
     print(
         f"wrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
     )
