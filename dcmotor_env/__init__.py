@@ -1,13 +1,15 @@
 """dcmotor_env: an exact DC-motor + discrete-PID simulator, the paper's metrics, and ``DCMotorPID-v0``.
 
 ``import dcmotor_env`` registers the Gymnasium env ``DCMotorPID-v0``. It needs numpy, numba, scipy and
-gymnasium only (no torch): the plant, the kernel, scenarios, metrics, the envs, the controller protocol
-and the evaluation harness (``evaluate``: controllers on scenarios -> run records).
+gymnasium only (no torch): the plant, the kernel, scenarios, metrics, the envs, the controller protocol,
+the evaluation harness (``evaluate``: controllers on scenarios -> run records) and the time-optimal bound of
+a step (``time_optimal``: the fastest admissible transfer, a reference for controllers).
 """
 
 from __future__ import annotations
 
 from dcmotor_env import metrics
+from dcmotor_env.bounds import TimeOptimal, time_optimal, time_optimal_objectives
 from dcmotor_env.controller import Controller, ControllerFactory, GainController, Task
 from dcmotor_env.env import DCMotorPIDEnv
 from dcmotor_env.evaluation import Run, evaluate
@@ -37,8 +39,11 @@ __all__ = [
     "Scenario",
     "SimResult",
     "Task",
+    "TimeOptimal",
     "evaluate",
     "get_preset",
     "metrics",
     "simulate",
+    "time_optimal",
+    "time_optimal_objectives",
 ]
