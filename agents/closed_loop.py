@@ -30,7 +30,7 @@ import numpy as np
 
 from dcmotor_env.evaluation import Run, evaluate
 from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY
-from dcmotor_env.scenario import LOAD_RANGE_NM, OMEGA0_RANGE_RPM, SETPOINT_RANGE_RPM, Scenario
+from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, random_profiles
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
@@ -155,34 +155,9 @@ EXTRA_VAL_FRACTION = 0.2
 def training_profiles(
     n: int, seed: int, segments: int = 3, segment_s: float = 0.5, change_rpm: float = 0.0
 ) -> list[Scenario]:
-    """``n`` random profiles over the paper's ranges: omega0, then ``segments`` set-points held
-    ``segment_s`` each, the load redrawn at every change (as in Trial 3). ``change_rpm = 0``: every
-    set-point drawn over the whole range; ``> 0``: the first so, each next one the last plus a uniform
-    change in ``±change_rpm``, reflected back into the range."""
-    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
-    lo, hi = SETPOINT_RANGE_RPM
-    out = []
-    for _ in range(n):
-        w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
-        if change_rpm > 0:
-            sp = [float(rng.uniform(lo, hi))]
-            for d in rng.uniform(-change_rpm, change_rpm, segments - 1):
-                v = sp[-1] + float(d)
-                v = 2 * lo - v if v < lo else 2 * hi - v if v > hi else v
-                sp.append(min(max(v, lo), hi))
-        else:
-            sp = [float(v) for v in rng.uniform(lo, hi, segments)]
-        tl = rng.uniform(*LOAD_RANGE_NM, segments)
-        t = [round(k * segment_s, 6) for k in range(segments)]
-        out.append(
-            Scenario(
-                w0,
-                [[tk, v] for tk, v in zip(t, sp, strict=True)],
-                [[tk, float(v)] for tk, v in zip(t, tl, strict=True)],
-                segments * segment_s,
-            )
-        )
-    return out
+    """``dcmotor_env.scenario.random_profiles``: the profiles of the closed-loop phase (seed 0 trains;
+    ``dcmotor bench --scenarios profiles:100:4242`` holds out another seed's)."""
+    return random_profiles(n, seed, segments, segment_s, change_rpm)
 
 
 def profile_references(profiles: Sequence[Scenario], preset: str, kind: str, seed: int) -> np.ndarray:
@@ -194,13 +169,13 @@ def profile_references(profiles: Sequence[Scenario], preset: str, kind: str, see
 
         return np.array([r.objective for r in evaluate([("fixed", FixedController())], profiles, preset)])
     import dcmotor_env
-    from agents.ga import GAOracleController, tune_many
+    from agents.ga import GAOracleController, labeller, tune_many
 
     scs = list(profiles)
     if len({s.duration_s for s in scs}) > 1:
         raise ValueError("profile_references: the profiles must share one duration")
     seeds = [np.random.SeedSequence([seed, 13, i]) for i in range(len(scs))]
-    res = tune_many(scs, seeds, preset, config=GAOracleController().config)
+    res = tune_many(scs, seeds, preset, config=labeller(preset))
     gains = GAOracleController.applied_gains(np.array([r.gains for r in res]))
     roll = dcmotor_env.simulate(scs, gains, preset=preset, batch=True, record="none", stats="objective")
     return np.asarray(roll.objective)

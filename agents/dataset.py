@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
-from agents.ga import LABELLER, GAConfig
+from agents.ga import GAConfig, labeller
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.files import atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
@@ -59,7 +59,8 @@ class LabelConfig:
     #: conditions per shard file
     shard_size: int = 25
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
-    ga: GAConfig = LABELLER
+    #: the GA's settings (None: the labeller of the preset's plant, ``agents.ga.labeller``)
+    ga: GAConfig | None = None
     duration_s: float = 1.5
     #: in [0, 1]: the share of the conditions whose set-point is drawn from ``low_setpoint_range_rpm``
     #: instead of the paper's whole range (the same omega0 and load draws): below about 20 rpm under a
@@ -79,6 +80,10 @@ class LabelConfig:
         if not isinstance(self.shard_size, int) or self.shard_size < 1:
             raise ValueError(f"LabelConfig.shard_size = {self.shard_size!r}: must be an int >= 1")
         get_preset(self.preset)
+        if self.ga is None:
+            object.__setattr__(self, "ga", labeller(self.preset))
+        elif not isinstance(self.ga, GAConfig):
+            raise ValueError(f"LabelConfig.ga = {self.ga!r}: must be a GAConfig or None (the labeller)")
         object.__setattr__(self, "weights", check_weights(self.weights))
         share = self.low_setpoint_share
         if isinstance(share, bool) or not isinstance(share, numbers.Real) or not 0.0 <= share <= 1.0:
@@ -95,6 +100,12 @@ class LabelConfig:
             )
         object.__setattr__(self, "low_setpoint_share", float(share))
         object.__setattr__(self, "low_setpoint_range_rpm", rng)
+
+    @property
+    def labeller(self) -> GAConfig:
+        """``ga``, resolved (never None after construction)."""
+        assert self.ga is not None
+        return self.ga
 
     @property
     def n_shards(self) -> int:
@@ -116,7 +127,7 @@ class LabelConfig:
             "gain_bounds": {"low": list(amap.bounds.low), "high": list(amap.bounds.high)},
             "search_space": {"kind": amap.kind, "decades": list(amap.decades)},
             "weights": list(self.weights),
-            "ga": self.ga.to_dict(),
+            "ga": self.labeller.to_dict(),
             "shard_size": self.shard_size,
             "duration_s": self.duration_s,
             "env_id": dcmotor_env.ENV_ID,

@@ -1,7 +1,10 @@
 """An optimiser independent of the labeller for constant gains: differential evolution, then Nelder-Mead.
 
 The yardstick of the labeller and the GA oracle (``dcmotor label``'s audit, ``benchmarks.label_quality``):
-the same objective and search space (the env's action box), a different search.
+the same objective and search space (the env's action box), a different search. Eq. 21's optima are
+narrow ridges (a 0.5 % change of one gain doubles J on a typical realistic step), so one run of
+differential evolution can end on the wrong one: the reference is the best of ``DE_SEEDS`` runs from
+independent seeds, polished by Nelder-Mead.
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ DE_SETTINGS: dict[str, Any] = {
     "updating": "deferred",
     "vectorized": True,
 }
+#: independent differential-evolution runs per condition (the best one is polished)
+DE_SEEDS = 2
 
 
 def reference_optimum(
@@ -35,9 +40,11 @@ def reference_optimum(
     seed: int,
     weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
     stable_only: bool = True,
+    seeds: int = DE_SEEDS,
 ) -> tuple[float, np.ndarray]:
-    """J_best and its gains: differential evolution over the env's action box, then Nelder-Mead; with
-    ``stable_only`` over the gains whose closed loop is stable (``GAConfig.stable_only``)."""
+    """J_best and its gains: the best of ``seeds`` differential-evolution runs over the env's action box
+    (seeds ``seed``, ``seed + 1_000_003``, ...), then Nelder-Mead from it; with ``stable_only`` over the
+    gains whose closed loop is stable (``GAConfig.stable_only``)."""
     from scipy.optimize import differential_evolution, minimize
 
     amap = ActionMap()
@@ -46,7 +53,13 @@ def reference_optimum(
     def many(u: np.ndarray) -> np.ndarray:  # scipy passes (3, S)
         return fit(np.ascontiguousarray(np.atleast_2d(np.asarray(u).T)))
 
-    de = differential_evolution(many, [(-1.0, 1.0)] * 3, seed=seed, **DE_SETTINGS)
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds = {seeds!r}: must be an int >= 1")
+    runs = [
+        differential_evolution(many, [(-1.0, 1.0)] * 3, seed=seed + 1_000_003 * k, **DE_SETTINGS)
+        for k in range(seeds)
+    ]
+    de = min(runs, key=lambda r: float(r.fun))
 
     def one(u: np.ndarray) -> float:
         return float(fit(np.clip(np.asarray(u, dtype=np.float64)[None], -1.0, 1.0))[0])
@@ -58,11 +71,18 @@ def reference_optimum(
 
 
 def reference_many(
-    scs: Sequence[Scenario], plant: PlantConfig, workers: int, stable_only: bool = True
+    scs: Sequence[Scenario],
+    plant: PlantConfig,
+    workers: int,
+    stable_only: bool = True,
+    seeds: int = DE_SEEDS,
 ) -> list[tuple[float, np.ndarray]]:
     from joblib import delayed
 
     par = parallel(workers)
     return list(
-        par(delayed(reference_optimum)(s, plant, i, stable_only=stable_only) for i, s in enumerate(scs))
+        par(
+            delayed(reference_optimum)(s, plant, i, stable_only=stable_only, seeds=seeds)
+            for i, s in enumerate(scs)
+        )
     )

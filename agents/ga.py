@@ -30,7 +30,7 @@ import random
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -249,6 +249,51 @@ LABELLER = GAConfig(
     seed_points=LABELLER_LIBRARY,
     stable_only=True,
 )
+
+
+#: A drive's basins (plants with a supply or current limit): the 24 k-means centres of the optima that
+#: differential evolution (the best of two seeds, polished) found on 100 realistic conditions of a
+#: ``--seed 780`` dataset, over any gains of the box. On a drive eq. 21's optima are narrow ridges (a
+#: 0.5 % change of one gain doubles J on a typical step) in several nearby basins, so the library is
+#: larger and the polish starts closer together (``polish_separation``) than on the ideal amplifier.
+#: Made by ``python -m benchmarks.label_quality --preset realistic --n 100 --seed 780 --library 24``.
+DRIVE_LIBRARY: tuple[tuple[float, float, float], ...] = (
+    (0.5914, 5.967, 0.001307),
+    (1.26, 9.549, 0.002111),
+    (0.4326, 9.732, 0.001064),
+    (0.6008, 7.146, 0.001251),
+    (0.7744, 7.944, 0.001662),
+    (0.2212, 8.772, 0.0008121),
+    (1.62e-06, 0.5026, 2.098e-07),
+    (0.2769, 9.89, 0.000877),
+    (0.7339, 4.668, 0.001567),
+    (0.3311, 9.862, 0.0009538),
+    (0.8334, 5.625, 0.001749),
+    (0.2635, 2.911, 0.0006686),
+    (0.1765, 9.919, 0.0006513),
+    (0.4651, 4.476, 0.001077),
+    (0.1307, 6.292, 0.0006588),
+    (0.6452, 8.156, 0.001444),
+    (0.5278, 9.872, 0.001181),
+    (0.5063, 7.686, 0.001207),
+    (0.2197, 9.942, 0.0007473),
+    (0.5677, 9.409, 0.001323),
+    (1.344, 9.886, 0.002607),
+    (0.161, 7.233, 0.0007125),
+    (1.052, 6.665, 0.00212),
+    (0.9077, 6.464, 0.001865),
+)
+
+#: The labeller on a drive (``labeller``): the same search from the drive's library, its polish from
+#: points 0.1 apart instead of 0.25.
+DRIVE_LABELLER = replace(LABELLER, seed_points=DRIVE_LIBRARY, polish_separation=0.1)
+
+
+def labeller(plant: str | PlantConfig) -> GAConfig:
+    """The labeller's settings for ``plant``: ``LABELLER`` on an ideal amplifier (no supply or current
+    limit), ``DRIVE_LABELLER`` on a drive. ``dcmotor label``, the ``ga-oracle`` and the schedule oracle
+    use it; ``python -m benchmarks.label_quality --preset P`` measures it on either."""
+    return LABELLER if limits_free(get_preset(plant)) else DRIVE_LABELLER
 
 
 def distinct_best(u: np.ndarray, j: np.ndarray, k: int, separation: float) -> list[int]:
@@ -670,6 +715,8 @@ class GAOracleController(GainController):
     action_dtype = np.float64
 
     def __init__(self, config: GAConfig | None = None, seed: int = 0) -> None:
+        #: None: the labeller of the episode's plant (``labeller``), chosen at each reset
+        self.settings = config
         self.config = config or LABELLER
         self.seed = seed
         self.result: GAResult | None = None
@@ -683,6 +730,7 @@ class GAOracleController(GainController):
     def reset(self, seed: int | None = None, task: Any = None) -> None:
         if task is None or task.scenario is None:
             raise ValueError("GAOracleController.reset needs task= with the scenario to tune for")
+        self.config = self.settings or labeller(task.plant)
         self.result = tune(
             task.scenario,
             task.plant,

@@ -1,7 +1,7 @@
 """Controllers by name, and the controller specs of a benchmark run.
 
-Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``lstm``, ``ann``, ``ppo``, ``sac``, ``td3``, ``a2c``,
-``recurrentppo``, or
+Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``schedule-oracle``, ``lstm``, ``ann``, ``ppo``,
+``sac``, ``td3``, ``a2c``, ``recurrentppo``, or
 ``module:Class`` for a user's own. A spec is ``[LABEL=]NAME[=ARG]``:
 
 * ``lstm`` - the shipped LSTM, labelled ``lstm``;
@@ -25,7 +25,19 @@ from typing import Any
 
 from agents.artifacts import base_preset
 
-NAMES = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac", "td3", "a2c", "recurrentppo")
+NAMES = (
+    "fixed",
+    "gain-table",
+    "ga-oracle",
+    "schedule-oracle",
+    "lstm",
+    "ann",
+    "ppo",
+    "sac",
+    "td3",
+    "a2c",
+    "recurrentppo",
+)
 SB3_NAMES = ("ppo", "sac", "td3", "a2c", "recurrentppo")
 _LABEL = re.compile(r"^[^\s=|`]+$")
 _NUMBER = re.compile(r"^[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
@@ -83,7 +95,7 @@ class ControllerSpec:
         """Whether it acts on a vector env's batch: the registry's controllers other than the GA oracle;
         a user's class says so itself (``batched = True``)."""
         if self.name in NAMES:
-            return self.name != "ga-oracle"
+            return self.name not in ("ga-oracle", "schedule-oracle")
         return bool(getattr(user_class(self.name), "batched", False))
 
     @classmethod
@@ -195,11 +207,17 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
 
         return GainTableController.load(arg, preset=base_preset(preset_name))
     if name == "ga-oracle":
-        from agents.ga import GAOracleController
+        from agents.ga import GAOracleController, labeller
 
         if arg:
             raise ValueError(f"controller {spec!r}: ga-oracle takes no argument")
-        return GAOracleController()
+        return GAOracleController(labeller(preset)) if preset is not None else GAOracleController()
+    if name == "schedule-oracle":
+        from agents.schedule import ScheduleOracleController
+
+        if arg:
+            raise ValueError(f"controller {spec!r}: schedule-oracle takes no argument")
+        return ScheduleOracleController()
     if name == "lstm":
         from agents.lstm import LSTMController
 

@@ -327,4 +327,37 @@ def as_scenario(s: Scenario | Mapping[str, Any] | str | int) -> Scenario:
     raise ValueError(f"scenario = {s!r}: must be a Scenario, a dict or a trial name")
 
 
-__all__ = ["Scenario", "as_scenario"]
+def random_profiles(
+    n: int, seed: int, segments: int = 3, segment_s: float = 0.5, change_rpm: float = 0.0
+) -> list[Scenario]:
+    """``n`` random profiles over the paper's ranges: omega0, then ``segments`` set-points held
+    ``segment_s`` each, the load redrawn at every change (as in Trial 3). ``change_rpm = 0``: every
+    set-point drawn over the whole range; ``> 0``: the first so, each next one the last plus a uniform
+    change in ``±change_rpm``, reflected back into the range."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    lo, hi = SETPOINT_RANGE_RPM
+    out = []
+    for _ in range(n):
+        w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
+        if change_rpm > 0:
+            sp = [float(rng.uniform(lo, hi))]
+            for d in rng.uniform(-change_rpm, change_rpm, segments - 1):
+                v = sp[-1] + float(d)
+                v = 2 * lo - v if v < lo else 2 * hi - v if v > hi else v
+                sp.append(min(max(v, lo), hi))
+        else:
+            sp = [float(v) for v in rng.uniform(lo, hi, segments)]
+        tl = rng.uniform(*LOAD_RANGE_NM, segments)
+        t = [round(k * segment_s, 6) for k in range(segments)]
+        out.append(
+            Scenario(
+                w0,
+                [[tk, v] for tk, v in zip(t, sp, strict=True)],
+                [[tk, float(v)] for tk, v in zip(t, tl, strict=True)],
+                segments * segment_s,
+            )
+        )
+    return out
+
+
+__all__ = ["Scenario", "as_scenario", "random_profiles"]

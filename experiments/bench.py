@@ -8,6 +8,10 @@ ratio summaries per controller and scenario kind, metric medians, for up to 5 sc
 Table 1 layout and one figure per scenario), DIR/profile.png (the Dolan-More performance profile) and
 prints the summary in 100 columns. The reference J_ref of the ratios is ``--reference LABEL`` when given,
 else the scenario file's ``reference_objective`` when it has one, else the ``ga-oracle`` of the run.
+``--references schedule,time-optimal`` adds the ratios to two more yardsticks (``REFERENCES``): the
+schedule oracle (``agents.schedule``: per scenario, the best gain schedule at the decision rate, started
+from the run's ga-oracle gains when it has one) and the time-optimal transfer within the drive's limits
+(``dcmotor_env.bounds``, on the scenarios where it is defined).
 """
 
 from __future__ import annotations
@@ -30,7 +34,7 @@ from dcmotor_env.evaluation import Run, by_controller, evaluate
 from dcmotor_env.files import atomic_write_text, loads_strict, output_folder
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
-from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario
+from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, random_profiles
 from experiments import summary as sm
 from experiments.records import dumps, write_csv, write_records
 
@@ -38,6 +42,15 @@ MAX_FIGURES = 5
 MAX_HELDOUT = 100_000
 REFERENCE_KEY = "reference_objective"
 
+
+#: the extra yardsticks ``--references`` adds (J / J_schedule, J / J_time-optimal per controller)
+REFERENCES = ("schedule", "time-optimal")
+REFERENCE_TITLES = {
+    "schedule": "the schedule oracle (`agents.schedule`: the best gain schedule per scenario, 3 gain sets"
+    " after each set-point change)",
+    "time-optimal": "the time-optimal transfer within the drive's limits (`dcmotor_env.bounds`, perfect"
+    " state, no overshoot; eq. 21 of that trajectory, on the scenarios where it is defined)",
+}
 
 #: the files a bench writes into --out (beside its figures)
 OUTPUTS = ("results.json", "results.csv", "summary.json", "report.md")
@@ -64,10 +77,24 @@ def _range(text: str) -> tuple[float, float]:
 
 
 def parse_scenarios(spec: str) -> ScenarioSet:
-    """``trials`` | ``heldout:N:SEED[:LO-HI]`` | a JSON file of scenario dicts (each may carry
-    ``reference_objective``, a J_ref for the ratio summaries)."""
+    """``trials`` | ``heldout:N:SEED[:LO-HI]`` | ``profiles:N:SEED`` | a JSON file of scenario dicts (each
+    may carry ``reference_objective``, a J_ref for the ratio summaries)."""
     if spec == "trials":
         return ScenarioSet([Scenario.trial(k) for k in (1, 2, 3)], "trials (the paper's Trials 1-3)")
+    if spec.startswith("profiles:"):
+        parts = spec.split(":")[1:]
+        try:
+            n, seed = (int(x) for x in parts)
+        except ValueError:
+            raise ValueError(
+                f"--scenarios {spec!r}: use profiles:N:SEED with integers N >= 1, SEED >= 0 (3-segment"
+                " set-point and load profiles, 0.5 s each)"
+            ) from None
+        if not (1 <= n <= MAX_HELDOUT and seed >= 0):
+            raise ValueError(
+                f"--scenarios {spec!r}: profiles:N:SEED needs 1 <= N <= {MAX_HELDOUT}, SEED >= 0"
+            )
+        return ScenarioSet(random_profiles(n, seed), f"{spec} (random_profiles({n}, {seed}))")
     if spec.startswith("heldout:"):
         parts = spec.split(":")
         try:
@@ -95,7 +122,8 @@ def parse_scenarios(spec: str) -> ScenarioSet:
         raise ValueError(f"--scenarios {spec[:80]!r}...: not a readable file ({e.strerror or e})") from None
     if not is_file:
         raise ValueError(
-            f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]' or an existing JSON file"
+            f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]', 'profiles:N:SEED' or an existing"
+            " JSON file"
         )
     try:
         data = loads_strict(path.read_text())
@@ -163,6 +191,56 @@ def reference_of(
     return None, None
 
 
+def check_references(names: Sequence[str]) -> tuple[str, ...]:
+    out = tuple(dict.fromkeys(names))
+    bad = [n for n in out if n not in REFERENCES]
+    if bad:
+        raise ValueError(f"--references {','.join(bad)}: must be among {', '.join(REFERENCES)}")
+    return out
+
+
+def extra_references(
+    names: Sequence[str], runs: Sequence[Run], scenarios: Sequence[Scenario], plant: PlantConfig, seed: int
+) -> dict[str, np.ndarray]:
+    """J per scenario of each yardstick in ``names`` (NaN where it is undefined)."""
+    out: dict[str, np.ndarray] = {}
+    scs = list(scenarios)
+    if "schedule" in names:
+        from agents.schedule import tune_schedules
+
+        oracle = [rs for rs in by_controller(runs).values() if rs[0].spec == "ga-oracle"]
+        start = np.array([r.gains[0] for r in oracle[0]]) if oracle else None
+        j = np.empty(len(scs))
+        groups: dict[float, list[int]] = {}
+        for i, s in enumerate(scs):  # searched together by duration; a result depends on its own seed only
+            groups.setdefault(s.duration_s, []).append(i)
+        for idx in groups.values():
+            res = tune_schedules(
+                [scs[i] for i in idx],
+                plant,
+                constant_gains=None if start is None else start[idx],
+                seeds=[np.random.SeedSequence([seed, 17, i]) for i in idx],
+            )
+            j[idx] = [r.objective for r in res]
+        out["schedule"] = j
+    if "time-optimal" in names:
+        from dcmotor_env.bounds import time_optimal_objectives
+
+        out["time-optimal"] = time_optimal_objectives(scs, plant)
+    return out
+
+
+def reference_summaries(runs: Sequence[Run], refs: dict[str, np.ndarray]) -> dict[str, Any]:
+    """``{name: summary}`` of every controller's J / J_name over the scenarios where J_name is defined."""
+    out: dict[str, Any] = {}
+    groups = by_controller(runs)
+    for name, j in refs.items():
+        keep = np.isfinite(j)
+        sub = [r for rs in groups.values() for r, k in zip(rs, keep, strict=True) if k]
+        out[name] = {"n_defined": int(keep.sum()), "controllers": sm.summarize(sub, j[keep]) if sub else {}}
+    return out
+
+
 def table1_layout(runs: Sequence[Run]) -> str:
     """Metric rows, one column per (scenario, controller): the paper's Table 1, for every controller."""
     groups = by_controller(runs)
@@ -212,11 +290,14 @@ def run(
     progress: bool = True,
     seed: int = 0,
     reference: str | None = None,
+    references: Sequence[str] = (),
 ) -> list[Run]:
-    """Evaluate, write results.json / results.csv / report.md / figures into ``out``; returns the runs."""
+    """Evaluate, write results.json / results.csv / report.md / figures into ``out``; returns the runs.
+    ``references``: extra yardsticks among ``REFERENCES``."""
     from experiments.figures import performance_profile_figure, scenario_figure
 
     specs_l = parse_specs(controllers)
+    extra = check_references(references)
     sset = (
         scenarios if isinstance(scenarios, ScenarioSet) else ScenarioSet(list(scenarios), "given scenarios")
     )
@@ -246,7 +327,11 @@ def run(
     write_csv(out / "results.csv", recs)
     ref, ref_name = reference_of(runs, sset, reference)
     summ = sm.summarize(runs, ref)
-    atomic_write_text(out / "summary.json", dumps({"reference": ref_name, "controllers": summ}))
+    refs = reference_summaries(runs, extra_references(extra, runs, sset.scenarios, plant, seed))
+    body: dict[str, Any] = {"reference": ref_name, "controllers": summ}
+    if refs:
+        body["references"] = {k: {"title": REFERENCE_TITLES[k], **v} for k, v in refs.items()}
+    atomic_write_text(out / "summary.json", dumps(body))
     groups = by_controller(runs)
     performance_profile_figure(
         out / "profile.png",
@@ -262,6 +347,18 @@ def run(
         "",
         sm.markdown_tables(summ, ref_name),
         "",
+        *[
+            line
+            for k, v in refs.items()
+            for line in (
+                f"## Against {REFERENCE_TITLES[k].split(' (')[0]}",
+                "",
+                f"{v['n_defined']} of {n} scenarios.",
+                "",
+                sm.markdown_tables(v["controllers"], REFERENCE_TITLES[k]) if v["controllers"] else "-",
+                "",
+            )
+        ],
         "## Performance profile (Dolan & More 2002)",
         "",
         "For each controller, the share of scenarios on which its J is within tau times the best J of any",
@@ -289,5 +386,8 @@ def run(
         md.append("")
     atomic_write_text(out / "report.md", "\n".join(md))
     print(sm.terminal_table(summ, ref_name))
+    for k, v in refs.items():
+        print(f"\nagainst the {k} reference ({v['n_defined']} of {n} scenarios where it is defined):")
+        print(sm.terminal_table(v["controllers"], k).split("\nJ/ref:")[0] if v["controllers"] else "-")
     print(f"wrote {out / 'results.json'}, results.csv, report.md, profile.png")
     return runs

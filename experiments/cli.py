@@ -64,7 +64,7 @@ def user_errors() -> tuple[type[BaseException], ...]:
 @cache
 def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
     from agents.dataset import LabelConfig
-    from agents.ga import ENGINES, GAConfig
+    from agents.ga import ENGINES, LABELLER, GAConfig
 
     label_args = DataclassArgs(
         LabelConfig,
@@ -74,7 +74,7 @@ def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
     ga_args = DataclassArgs(  # agents.ga documents no field of these: the help is given here
         GAConfig,
         only=("engine", "population", "generations", "polish", "restarts"),
-        base=field_default(LabelConfig, "ga"),  # the labeller, LABELLER
+        base=LABELLER,  # the labeller; cmd_label takes the preset's library and polish spacing
         metadata={"engine": {"choices": ENGINES}},
         help={
             "engine": "GA engine",
@@ -303,11 +303,14 @@ def cmd_label(a: argparse.Namespace) -> int:
             f"--low-setpoint-range {a.low_setpoint_range}: needs --low-setpoint-share > 0 (without it every"
             " set-point is drawn from the paper's range)"
         )
+    from agents.ga import labeller
+
     label_args, ga_args = _label_args()
-    base = ga_args.base
+    base = labeller(a.preset)  # the flags' defaults are the same on every plant; these two are not
     ga = ga_args.build(
         a,
         parents_mating=None,  # 40 % of the population given
+        polish_separation=base.polish_separation,
         seed_points=() if a.no_library else base.seed_points,
         stable_only=not a.allow_unstable,
     )
@@ -348,6 +351,15 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
     return 0
 
 
+def _reference_list(raw: str) -> tuple[str, ...]:
+    from experiments.bench import check_references
+
+    try:
+        return check_references([x.strip() for x in raw.split(",") if x.strip()])
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--references {raw}: ")) from None
+
+
 def cmd_bench(a: argparse.Namespace) -> int:
     from agents.registry import parse_specs
     from experiments import bench
@@ -363,6 +375,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
         progress=a.progress,
         seed=a.seed,
         reference=a.reference,
+        references=a.references,
     )
     return 0
 
@@ -544,6 +557,14 @@ def parser() -> argparse.ArgumentParser:
         default=signature_default(bench.run, "reference"),
         help="label whose objective is J_ref of the ratios (default: the file's reference_objective,"
         " else ga-oracle if present)",
+    )
+    bn.add_argument(
+        "--references",
+        type=_reference_list,
+        default=signature_default(bench.run, "references"),
+        metavar="NAME[,NAME]",
+        help="extra yardsticks, comma-separated: schedule (the schedule oracle: the best gain schedule per"
+        " scenario), time-optimal (the minimum-time transfer within the drive's limits)",
     )
     _workers(bn, bench.run)
     _progress(bn, signature_default(bench.run, "progress"))

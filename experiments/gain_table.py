@@ -45,7 +45,7 @@ def build(
     seed: int = 0,
     command: str = "",
 ) -> GainTable:
-    cfg = ga or LabelConfig(n=1, seed=seed).ga
+    cfg = ga or LabelConfig(n=1, seed=seed).labeller
     grid = [(w, s, t) for w in omega0_rpm for s in setpoint_rpm for t in load_torque_nm]
     shape = (len(omega0_rpm), len(setpoint_rpm), len(load_torque_nm), 3)
     scs = [Scenario(w, s, t, DEFAULT_DURATION_S) for w, s, t in grid]
@@ -90,7 +90,7 @@ def run(
 
     from dcmotor_env.files import output_folder
 
-    lab = LabelConfig(n=1, seed=seed).ga  # a bad seed is refused here, before --out is created
+    lab = LabelConfig(n=1, seed=seed).labeller  # a bad seed is refused here, before --out is created
     out = output_folder(out)
     cmd = (
         f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"

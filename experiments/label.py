@@ -64,7 +64,7 @@ def compute_shard(
     idx = np.array(cfg.shard_range(k), dtype=np.int64)
     conds = [cfg.condition(int(i)) for i in idx]
     scs = [c[0] for c in conds]
-    results = tune_many(scs, [c[1] for c in conds], cfg.preset, weights=cfg.weights, config=cfg.ga)
+    results = tune_many(scs, [c[1] for c in conds], cfg.preset, weights=cfg.weights, config=cfg.labeller)
     gains = np.array([r.gains for r in results])
     roll = dcmotor_env.simulate(scs, gains, preset=cfg.preset, batch=True, record="none", weights=cfg.weights)
     mets = roll.metrics
@@ -96,7 +96,9 @@ def prepare(out: Path, cfg: LabelConfig) -> None:
             raise DatasetError(f"{man}: unreadable manifest (not a JSON object)")
         if old.get("config_hash") != cfg.config_hash():
             diffs = settings_diff(old.get("settings", {}), cfg.settings())
-            predates = "stable_only" not in (old.get("settings") or {}).get("ga", {}) and cfg.ga.stable_only
+            predates = (
+                "stable_only" not in (old.get("settings") or {}).get("ga", {}) and cfg.labeller.stable_only
+            )
             hint = " (it predates the labeller's stability check: add --allow-unstable)" if predates else ""
             raise DatasetError(
                 f"refusing to resume into {out}: it was made with other settings ("
@@ -233,7 +235,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progr
     differential evolution + Nelder-Mead) and their J_label / J_best summarised; plus the labels' own
     statistics. Kept while the dataset's config hash is the same (a rerun does not redo it).
     ``progress``: the audit's elapsed time on stderr."""
-    from agents.de import DE_SETTINGS, reference_many
+    from agents.de import DE_SEEDS, DE_SETTINGS, reference_many
     from experiments.summary import ratio_figures
 
     path = out / "quality.json"
@@ -250,6 +252,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progr
                 old.get("config_hash") == h
                 and old.get("n_audit") == n_audit
                 and (not n_audit or ref == gains_kind)
+                and (not n_audit or old["audit"]["reference"].get("seeds", 1) == DE_SEEDS)
             ):
                 return path
         except ValueError:
@@ -282,6 +285,7 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progr
             "reference": {
                 "method": "scipy differential_evolution + Nelder-Mead",
                 "gains": gains_kind,
+                "seeds": DE_SEEDS,
                 **DE_SETTINGS,
             },
             "objective_label": obj[idx].tolist(),

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 import dcmotor_env
-from agents.ga import GAOracleController, tune_many
+from agents.ga import GAOracleController, labeller, tune_many
 from agents.registry import parse_specs
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.evaluation import by_controller, evaluate
@@ -136,7 +136,7 @@ def oracle_fragility(
     gains = np.empty((len(scs), 3))
     for idx in _duration_groups(scs):  # a condition's result does not depend on its group
         seeds = [oracle.seed_sequence(seed) for _ in idx]
-        res = tune_many([scs[i] for i in idx], seeds, preset, config=oracle.config)
+        res = tune_many([scs[i] for i in idx], seeds, preset, config=oracle.settings or labeller(preset))
         gains[idx] = [r.gains for r in res]
     gains = oracle.applied_gains(gains)  # J of the gains it acts with
     j = _objectives(scs, gains, preset)
