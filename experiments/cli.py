@@ -357,7 +357,7 @@ def _reference_list(raw: str) -> tuple[str, ...]:
     try:
         return check_references([x.strip() for x in raw.split(",") if x.strip()])
     except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e).removeprefix(f"--references {raw}: ")) from None
+        raise argparse.ArgumentTypeError(str(e).removeprefix("--references ")) from None
 
 
 def cmd_bench(a: argparse.Namespace) -> int:

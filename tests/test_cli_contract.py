@@ -472,7 +472,7 @@ def test_label_quality_refuses_bad_numbers_and_a_cache_of_other_conditions(
         err = capsys.readouterr().err.strip()
         assert e.value.code == 2 and "\n" not in err and needle in err, err
     (tmp_path / "c").mkdir()
-    (tmp_path / "c" / "reference-paper-stable-777-2.json").write_text(
+    (tmp_path / "c" / "reference-paper-stable-777-2-de2.json").write_text(
         '{"objective": [1e9], "gains": [[1, 2, 3]]}'
     )
     with pytest.raises(SystemExit) as e:

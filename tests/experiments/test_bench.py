@@ -12,6 +12,7 @@ import pytest
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.evaluation import evaluate, scenario_kind
+from dcmotor_env.params import get_preset
 from experiments import bench, summary
 from experiments.cli import main
 from experiments.records import read_records
@@ -361,6 +362,9 @@ def test_report_tables_keep_their_columns_and_a_reused_out_keeps_no_stale_figure
         ("fixed", "heldout:3:1:0-x"),
         ("fixed", "heldout:3:1:0-60:9"),
         ("fixed", "no-such-file.json"),
+        ("fixed", "profiles:3"),
+        ("fixed", "profiles:0:1"),
+        ("fixed", "profiles:3:x"),
     ],
 )
 def test_bench_cli_bad_input_is_one_line_exit_2(
@@ -370,6 +374,44 @@ def test_bench_cli_bad_input_is_one_line_exit_2(
     assert main([*argv, "--no-progress"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("dcmotor bench:") and "\n" not in err
+
+
+def test_profiles_spec_is_the_closed_loop_phases_profile_draw() -> None:
+    from agents.closed_loop import training_profiles
+
+    sset = bench.parse_scenarios("profiles:7:4242")
+    assert sset.scenarios == training_profiles(7, seed=4242)
+    assert all(len(s.setpoint_profile) == 3 and s.duration_s == 1.5 for s in sset.scenarios)
+
+
+def test_bench_references_schedule_and_time_optimal(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """J / J_schedule and J / J_time-optimal beside J / J_oracle. The schedule oracle starts from the
+    run's ga-oracle gains, so no oracle ratio to it is below 1; the time-optimal transfer is undefined on
+    the paper preset's ideal amplifier; a bad name is one line and exit 2."""
+    out = tmp_path / "r"
+    argv = ["bench", "--preset", "realistic", "--controllers", "fixed,ga-oracle", "--scenarios"]
+    argv += ["heldout:3:5", "--references", "schedule,time-optimal", "--out", str(out), "--no-progress"]
+    assert main([*argv, "--workers", "1"]) == 0
+    summ = _strict((out / "summary.json").read_text())
+    assert isinstance(summ, dict)
+    refs = summ["references"]
+    assert set(refs) == {"schedule", "time-optimal"} and refs["time-optimal"]["n_defined"] == 3
+    ga = refs["schedule"]["controllers"]["ga-oracle"]["all"]
+    assert ga["geomean_ratio"] >= 1.0 and ga["median_ratio"] >= 1.0
+    fixed = refs["time-optimal"]["controllers"]["fixed"]["all"]
+    assert fixed["geomean_ratio"] > 1.0  # the documented fixed PID is slower than the minimum-time transfer
+    report = (out / "report.md").read_text()
+    assert "## Against the schedule oracle" in report and "## Against the time-optimal transfer" in report
+    assert "against the schedule reference (3 of 3" in capsys.readouterr().out
+    j = bench.extra_references(["time-optimal"], [], Scenario.heldout(2, 5), get_preset("paper"), 0)
+    assert np.all(np.isnan(j["time-optimal"]))
+    with pytest.raises(SystemExit) as e:
+        main([*argv[:-3], "--references", "schedule,bogus", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "--references: bogus: must be among schedule, time-optimal" in err and "\n" not in err
 
 
 def test_heldout_spec_with_a_setpoint_range() -> None:
