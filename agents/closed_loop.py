@@ -34,6 +34,8 @@ from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, random_profiles
 
 HEAD_KEYS = ("head.weight", "head.bias")
 PROFILE_REFERENCES = ("fixed", "oracle")
+#: what the closed-loop phase optimises: the output layer, or every weight of the network
+TRAIN_PARTS = ("head", "all")
 #: the share of every minibatch drawn from ``ClosedLoopConfig.extra_data`` unless ``extra_share`` says
 EXTRA_SHARE = 0.1
 
@@ -86,6 +88,9 @@ class ClosedLoopConfig:
     #: (> D), and its settling term ramps from D up to the penalty with the time it settles there
     #: (0: off; 3-60; ``training_objectives``, only where the label settled)
     settle_horizon_s: float = 0.0
+    #: the weights CMA-ES searches: head (the output layer, a few hundred numbers) or all (every weight:
+    #: the hidden layers learn from the closed loop too; for small networks, CMA-ES scales with the size)
+    train: str = field(default="head", metadata={"choices": TRAIN_PARTS})
     # Eq. 21's penalty is flat in how nearly a step settles, and CMA-ES got no slope towards it; the
     # ramp is continuous at both ends. Validation and every reported figure are plain eq. 21.
 
@@ -107,6 +112,8 @@ class ClosedLoopConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not (isinstance(val, (int, float)) and 0.0 <= val <= hi):
                 raise ValueError(f"{o}.{name} = {val!r}: must be a number in [0, {hi:g}]")
+        if self.train not in TRAIN_PARTS:
+            raise ValueError(f"{o}.train = {self.train!r}: must be one of {TRAIN_PARTS}")
         if self.profile_reference not in PROFILE_REFERENCES:
             raise ValueError(
                 f"{o}.profile_reference = {self.profile_reference!r}: must be one of {PROFILE_REFERENCES}"
@@ -147,7 +154,12 @@ class ClosedLoopConfig:
 
 
 #: ``ClosedLoopConfig`` fields that ``to_dict`` records only when they are used (not this value)
-OPTIONAL_FIELDS: dict[str, Any] = {"extra_data": None, "extra_share": 0.0, "settle_horizon_s": 0.0}
+OPTIONAL_FIELDS: dict[str, Any] = {
+    "extra_data": None,
+    "extra_share": 0.0,
+    "settle_horizon_s": 0.0,
+    "train": "head",
+}
 #: the share of the extra dataset's conditions that joins validation (``ClosedLoopConfig.extra_data``)
 EXTRA_VAL_FRACTION = 0.2
 
@@ -236,21 +248,28 @@ def training_objectives(
     return j
 
 
-def head_vector(weights: dict[str, np.ndarray]) -> np.ndarray:
-    """The output layer of ``weights`` as one flat float64 vector (``HEAD_KEYS`` order)."""
-    return np.concatenate([np.asarray(weights[k], dtype=np.float64).ravel() for k in HEAD_KEYS])
+def trained_keys(weights: dict[str, np.ndarray], part: str = "head") -> tuple[str, ...]:
+    """The weights the closed-loop phase searches (``ClosedLoopConfig.train``), in a fixed order."""
+    return HEAD_KEYS if part == "head" else (*sorted(k for k in weights if k not in HEAD_KEYS), *HEAD_KEYS)
 
 
-def with_head(weights: dict[str, np.ndarray], theta: np.ndarray) -> dict[str, np.ndarray]:
-    """Inverse of :func:`head_vector`: ``weights`` with the output layer replaced by ``theta``."""
+def head_vector(weights: dict[str, np.ndarray], keys: Sequence[str] = HEAD_KEYS) -> np.ndarray:
+    """The weights ``keys`` (default: the output layer) as one flat float64 vector, in that order."""
+    return np.concatenate([np.asarray(weights[k], dtype=np.float64).ravel() for k in keys])
+
+
+def with_head(
+    weights: dict[str, np.ndarray], theta: np.ndarray, keys: Sequence[str] = HEAD_KEYS
+) -> dict[str, np.ndarray]:
+    """Inverse of :func:`head_vector`: ``weights`` with the weights ``keys`` replaced by ``theta``."""
     out = dict(weights)
     o = 0
-    for k in HEAD_KEYS:
+    for k in keys:
         n = weights[k].size
         out[k] = np.asarray(theta[o : o + n]).reshape(weights[k].shape).astype(weights[k].dtype)
         o += n
     if o != np.size(theta):
-        raise ValueError(f"head vector of {np.size(theta)} numbers, the model's head has {o}")
+        raise ValueError(f"vector of {np.size(theta)} numbers, the model's {len(keys)} tensors have {o}")
     return out
 
 
@@ -262,11 +281,12 @@ def head_objectives(
     preset: str,
     shape: Sequence[bool] = (),
     horizon_s: float = 0.0,
+    keys: Sequence[str] = HEAD_KEYS,
 ) -> list[np.ndarray]:
     """The eq.-21 objectives on ``scs`` of each head in ``thetas`` (one harness call: the heads share
     its vector envs, each still in blocks of the harness's size, so a head's objectives do not depend
     on the company): :func:`training_objectives`, plain eq. 21 unless ``horizon_s`` > 0."""
-    entries = [(f"candidate-{i}", make_controller(with_head(weights, t))) for i, t in enumerate(thetas)]
+    entries = [(f"candidate-{i}", make_controller(with_head(weights, t, keys))) for i, t in enumerate(thetas)]
     runs = evaluate(entries, scs, preset)
     n = len(scs)
     return [
@@ -292,7 +312,8 @@ def finetune_head(
     extra_ref: np.ndarray | None = None,
     progress: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """CMA-ES on the head of ``weights``; returns the best weights on validation and a summary.
+    """CMA-ES on the head of ``weights`` (every weight with ``cfg.train = "all"``); returns the best
+    weights on validation and a summary.
 
     ``starts``: other heads to start from (name -> ``HEAD_KEYS`` arrays), e.g. one that outputs constant
     gains; the search starts from whichever of them and the imitation head scores best on validation.
@@ -303,10 +324,12 @@ def finetune_head(
     references, the start heads, then one step per generation)."""
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers = {workers!r}: must be an int >= 1")
-    # the heads CMA-ES may start from, as flat vectors (checked before any rollout)
-    heads = {"imitation": head_vector(weights)}
+    # the heads CMA-ES may start from, as flat vectors (checked before any rollout); with train = all
+    # a start is the imitation network with that head
+    keys = trained_keys(weights, cfg.train)
+    heads = {"imitation": head_vector(weights, keys)}
     for name, head in (starts or {}).items():
-        heads[name] = head_vector(head)
+        heads[name] = head_vector({**weights, **head}, keys)
         if heads[name].shape != heads["imitation"].shape:
             raise ValueError(
                 f"start {name!r}: head of {heads[name].size} numbers, the model's has"
@@ -344,7 +367,7 @@ def finetune_head(
             bar.set_description_str(f"closed loop: {text}")
 
         def objective(theta: np.ndarray, scs: Sequence[Scenario]) -> np.ndarray:
-            return head_objectives(make_controller, weights, [theta], scs, preset)[0]
+            return head_objectives(make_controller, weights, [theta], scs, preset, keys=keys)[0]
 
         def val_score(theta: np.ndarray) -> float:
             return float(
@@ -416,6 +439,7 @@ def finetune_head(
                         preset,
                         shape,
                         cfg.settle_horizon_s,
+                        keys,
                     )
                     for grp in groups
                 )
@@ -441,6 +465,7 @@ def finetune_head(
             "generations_run": g,
             "seconds": round(time.perf_counter() - t0, 1),
             "start": start_name,
+            "searched": int(theta0.size),
             "start_val_geomean_ratio": start_scores,
             "val_geomean_ratio_before": start_val,
             "val_geomean_ratio_after": best_val,
@@ -451,4 +476,4 @@ def finetune_head(
             "n_val_profiles": n_prof_val,
             **({"n_train_extra": n_extra_tr, "n_val_extra": n_extra_val} if extra_scs else {}),
         }
-        return with_head(weights, best_theta), summary
+        return with_head(weights, best_theta, keys), summary

@@ -1,6 +1,6 @@
 """Controllers by name, and the controller specs of a benchmark run.
 
-Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``schedule-oracle``, ``lstm``, ``ann``, ``ppo``,
+Names: ``fixed``, ``gain-table``, ``ga-oracle``, ``schedule-oracle``, ``lstm``, ``ann``, ``phase``, ``ppo``,
 ``sac``, ``td3``, ``a2c``, ``recurrentppo``, or
 ``module:Class`` for a user's own. A spec is ``[LABEL=]NAME[=ARG]``:
 
@@ -32,6 +32,7 @@ NAMES = (
     "schedule-oracle",
     "lstm",
     "ann",
+    "phase",
     "ppo",
     "sac",
     "td3",
@@ -226,6 +227,10 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
         from agents.mlp import ANNController
 
         return ANNController.load(arg, preset=base_preset(preset_name))
+    if name == "phase":
+        from agents.phase import PhaseScheduler
+
+        return PhaseScheduler.load(arg, preset=base_preset(preset_name))
     if name in SB3_NAMES:
         from agents.sb3 import SB3Controller
 

@@ -52,6 +52,10 @@ REF_FLOOR_RPM = 1.0
 UNDEFINED_TERM_PENALTY = 1e3
 #: a diverged rollout (non-finite state or |w| past the plant's limit) costs this, whatever its metrics.
 DIVERGENCE_PENALTY = 1e6
+#: J below this counts as this in a ratio J / J_ref (docs/metrics.md): 1 ms, 0.001 % or 0.001 rpm is
+#: below what eq. 21 tells apart on a drive, and a step that starts inside the 2 % band scores ~1e-6
+#: with gains that do nothing, which made any other controller's ratio there 100-10,000x
+RATIO_FLOOR = 1e-3
 
 METRIC_KEYS = (
     "rise_time_s",

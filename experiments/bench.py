@@ -200,16 +200,25 @@ def check_references(names: Sequence[str]) -> tuple[str, ...]:
 
 
 def extra_references(
-    names: Sequence[str], runs: Sequence[Run], scenarios: Sequence[Scenario], plant: PlantConfig, seed: int
+    names: Sequence[str],
+    runs: Sequence[Run],
+    scenarios: Sequence[Scenario],
+    plant: PlantConfig,
+    seed: int,
+    constant_gains: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """J per scenario of each yardstick in ``names`` (NaN where it is undefined)."""
+    """J per scenario of each yardstick in ``names`` (NaN where it is undefined). The schedule search
+    starts from ``constant_gains`` (N, 3), by default the run's ``ga-oracle`` gains if it has one (else
+    the GA oracle is tuned for it)."""
     out: dict[str, np.ndarray] = {}
     scs = list(scenarios)
     if "schedule" in names:
         from agents.schedule import tune_schedules
 
         oracle = [rs for rs in by_controller(runs).values() if rs[0].spec == "ga-oracle"]
-        start = np.array([r.gains[0] for r in oracle[0]]) if oracle else None
+        start = constant_gains
+        if start is None and oracle:
+            start = np.array([r.gains[0] for r in oracle[0]])
         j = np.empty(len(scs))
         groups: dict[float, list[int]] = {}
         for i, s in enumerate(scs):  # searched together by duration; a result depends on its own seed only

@@ -123,6 +123,7 @@ def _train_args() -> tuple[DataclassArgs, DataclassArgs, DataclassArgs]:
             "extra_share",
             "settle_horizon_s",
             "cvar",
+            "train",
         ),
         prefix="closed-loop-",
         rename={
@@ -342,6 +343,34 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
+@cache
+def _phase_args() -> DataclassArgs:
+    from agents.phase import PhaseConfig
+
+    return DataclassArgs(PhaseConfig)
+
+
+def cmd_train_phase(a: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from agents.phase import train_phase
+    from dcmotor_env.files import folder_lock
+
+    cfg = _phase_args().build(a)
+    if not (Path(a.data) / "manifest.json").is_file():  # before --out exists
+        raise ValueError(f"--data {a.data}: no manifest.json (a `dcmotor label` folder)")
+    with folder_lock(a.out):
+        if (Path(a.out) / "checkpoint.json").exists() and not a.force:
+            raise ValueError(f"--out {a.out}: holds a finished checkpoint; pass --force to overwrite it")
+        res = train_phase(a.data, a.out, cfg, progress=a.progress, log=lambda s: print(s, file=sys.stderr))
+    print(
+        f"wrote {a.out}: validation geometric mean J / J_ref {res['val_geomean_ratio_before']:.4g}"
+        f" -> {res['val_geomean_ratio_after']:.4g} ({res['generations_run']} generations,"
+        f" {res['seconds']:.0f} s)"
+    )
+    return 0
+
+
 def cmd_train_sb3(a: argparse.Namespace) -> int:
     from experiments.train_sb3 import train_sb3
 
@@ -349,6 +378,17 @@ def cmd_train_sb3(a: argparse.Namespace) -> int:
     meta = train_sb3(cfg.algo, cfg.timesteps, a.out, progress=a.progress, force=a.force, **cfg.kwargs())
     _print_summary(sb3_summary(meta, a.out))
     return 0
+
+
+def _references(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
+    p.add_argument(
+        "--references",
+        type=_reference_list,
+        default=signature_default(fn, "references"),
+        metavar="NAME[,NAME]",
+        help="extra yardsticks, comma-separated: schedule (the schedule oracle: the best gain schedule per"
+        " scenario), time-optimal (the minimum-time transfer within the drive's limits)",
+    )
 
 
 def _reference_list(raw: str) -> tuple[str, ...]:
@@ -391,6 +431,7 @@ def cmd_heldout(a: argparse.Namespace) -> int:
         workers=a.workers,
         out=a.out,
         progress=a.progress,
+        references=a.references,
     )
     return 0
 
@@ -558,14 +599,7 @@ def parser() -> argparse.ArgumentParser:
         help="label whose objective is J_ref of the ratios (default: the file's reference_objective,"
         " else ga-oracle if present)",
     )
-    bn.add_argument(
-        "--references",
-        type=_reference_list,
-        default=signature_default(bench.run, "references"),
-        metavar="NAME[,NAME]",
-        help="extra yardsticks, comma-separated: schedule (the schedule oracle: the best gain schedule per"
-        " scenario), time-optimal (the minimum-time transfer within the drive's limits)",
-    )
+    _references(bn, bench.run)
     _workers(bn, bench.run)
     _progress(bn, signature_default(bench.run, "progress"))
 
@@ -586,6 +620,7 @@ def parser() -> argparse.ArgumentParser:
         default=signature_default(heldout.run, "split_seed"),
         help="the dataset split's seed",
     )
+    _references(ho, heldout.run)
     _workers(ho, heldout.run)
     ho.add_argument(
         "--out", default=signature_default(heldout.run, "out"), help="folder for heldout.json and heldout.md"
@@ -610,6 +645,17 @@ def parser() -> argparse.ArgumentParser:
         "--no-library", action="store_true", help="the labeller without its library of eq. 21's basins"
     )
     _allow_unstable(gt)
+
+    tp = add(
+        "train-phase",
+        "train the phase scheduler (agents/phase.py): gain schedules after each set-point change",
+        cmd_train_phase,
+    )
+    tp.add_argument("--data", required=True, help="a `dcmotor label` folder (its training split)")
+    tp.add_argument("--out", required=True, help="output folder (checkpoint.json, model.safetensors)")
+    tp.add_argument("--force", action="store_true", help="overwrite a finished checkpoint in --out")
+    _phase_args().add(tp)
+    _progress(tp)
 
     gd = add(
         "guard",

@@ -12,6 +12,7 @@ controllers in closed loop, all through the evaluation harness, summarised by ``
 from __future__ import annotations
 
 import argparse
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -80,7 +81,13 @@ def run(
     workers: int | None = None,
     out: str | Path | None = None,
     progress: bool = False,
+    references: Sequence[str] = (),
 ) -> dict[str, dict[str, dict[str, object]]]:
+    """The controllers' ratio summaries on the dataset's test conditions against its GA labels (and,
+    with ``references``, against the extra yardsticks of ``experiments.bench.REFERENCES``)."""
+    from experiments.bench import REFERENCE_TITLES, check_references, extra_references, reference_summaries
+
+    extra = check_references(references)
     for flag, val, lo in (("--n-fit", n_fit, 1), ("--split-seed", split_seed, 0)):
         if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
             raise ValueError(f"{flag} {val!r}: must be an int >= {lo}")
@@ -94,7 +101,7 @@ def run(
     fixed = ControllerSpec("fixed-best", "fixed", ",".join(repr(float(x)) for x in g))
     specs = [fixed, *parse_specs(controllers)]
     for spec in specs:
-        if spec.name not in ("lstm", "ann"):
+        if spec.name not in ("lstm", "ann", "phase"):
             continue
         meta = spec.build(ds.preset).meta
         k = training_overlap(meta, ds, test)
@@ -126,11 +133,30 @@ def run(
         for i, sc, j in zip(test, scs, ref, strict=True)
     ]
     summ = sm.summarize(oracle + runs, ref)
+    # the schedule search starts from the labels' gains (the GA oracle of these conditions)
+    refs = reference_summaries(
+        oracle + runs, extra_references(extra, runs, scs, plant, 0, constant_gains=ds.gains[test])
+    )
     print(f"held-out: {len(test)} test conditions of {data}; best single fixed gains {fixed.arg}")
     print(sm.terminal_table(summ, "the GA labels"))
+    md = [sm.markdown_tables(summ, "the GA labels"), ""]
+    for name, v in refs.items():
+        print(f"\nagainst the {name} reference ({v['n_defined']} of {len(test)} conditions where defined):")
+        print(sm.terminal_table(v["controllers"], name).split("\nJ/ref:")[0] if v["controllers"] else "-")
+        md += [
+            f"## Against {REFERENCE_TITLES[name].split(' (')[0]}",
+            "",
+            f"{v['n_defined']} of {len(test)} conditions.",
+            "",
+            sm.markdown_tables(v["controllers"], REFERENCE_TITLES[name]) if v["controllers"] else "-",
+            "",
+        ]
     if out_dir is not None:
-        atomic_write_text(out_dir / "heldout.json", dumps({"fixed_gains": g, "controllers": summ}))
-        atomic_write_text(out_dir / "heldout.md", sm.markdown_tables(summ, "the GA labels") + "\n")
+        body: dict[str, Any] = {"fixed_gains": g, "controllers": summ}
+        if refs:
+            body["references"] = {k: {"title": REFERENCE_TITLES[k], **v} for k, v in refs.items()}
+        atomic_write_text(out_dir / "heldout.json", dumps(body))
+        atomic_write_text(out_dir / "heldout.md", "\n".join(md))
     return summ
 
 

@@ -69,6 +69,21 @@ def table1(results: dict[str, dict[str, Any]], controller: str) -> str:
 
 
 CONTROLLERS = ("fixed", "gain-table", "ga-oracle", "lstm", "ann", "ppo", "sac")
+#: the trials' controllers per preset where they differ: the phase scheduler (agents/phase.py) is
+#: shipped for the realistic drive only
+PRESET_CONTROLLERS: dict[str, tuple[str, ...]] = {"realistic": (*CONTROLLERS, "phase")}
+#: the shipped phase scheduler's training settings per preset (``PhaseConfig`` fields; None: none shipped)
+SHIPPED_PHASE: dict[str, dict[str, Any] | None] = {
+    "paper": None,
+    "realistic": {"hidden": 8, "generations": 1850, "minutes": 60.0, "batch": 700},
+}
+
+
+def controllers_for(preset: str) -> tuple[str, ...]:
+    """The controllers ``dcmotor reproduce --preset PRESET`` runs the trials on."""
+    return PRESET_CONTROLLERS.get(preset, CONTROLLERS)
+
+
 #: closed-loop phase of the shipped LSTM and ANN per preset, and the action head's box where one was given
 #: (``gain_bounds`` = (low, high); otherwise the env's); their commands are in agents/checkpoints/README.md
 SHIPPED_CLOSED_LOOP: dict[str, dict[str, dict[str, Any]]] = {
@@ -126,14 +141,15 @@ def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
 def run(
     out: str | Path = "results",
     preset: str = "paper",
-    controllers: Sequence[str] = CONTROLLERS,
+    controllers: Sequence[str] | None = None,
     *,
     workers: int | None = 1,
     robustness: bool = True,
     progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """The three trials for ``controllers`` (registry specs) through the evaluation harness (seed 0, so
-    ``dcmotor bench --scenarios trials`` gives the same records); report, figures, results files."""
+    """The three trials for ``controllers`` (registry specs; default ``controllers_for(preset)``) through
+    the evaluation harness (seed 0, so ``dcmotor bench --scenarios trials`` gives the same records);
+    report, figures, results files."""
     from agents.checkpoint import CheckpointError
     from agents.registry import parse_specs
     from agents.sb3 import SB3LoadError
@@ -150,7 +166,7 @@ def run(
     t0 = time.perf_counter()
     plant = get_preset(preset)
     specs, ctrls, skipped = [], [], []
-    for spec in parse_specs(controllers):  # the shipped checkpoints are for one preset each
+    for spec in parse_specs(controllers or controllers_for(preset)):  # shipped: one preset each
         try:
             ctrls.append(spec.build(plant))
             specs.append(spec)
@@ -176,7 +192,8 @@ def run(
         "# dcmotor-pid: the paper's three trials",
         "",
         f"Controllers: `fixed` = constant gains {FIXED_GAINS}; `ga-oracle` = the GA tuned on each trial",
-        "itself (constant gains); `lstm` / `ann` / `ppo` / `sac` = the shipped checkpoints",
+        "itself (constant gains); `lstm` / `ann` / `ppo` / `sac` (and `phase`, the phase scheduler,",
+        "realistic only) = the shipped checkpoints",
         "(agents/checkpoints/). Metrics: docs/metrics.md; Trial 3 is the mean over its five set-point",
         "segments. Objective: eq. 21 with unit weights (lower is better). Records: results.json (strict",
         "JSON, undefined metrics as null) and results.csv.",
@@ -255,8 +272,9 @@ def full(
 ) -> list[dict]:
     """Everything from scratch, as the shipped artifacts were made (agents/checkpoints/README.md): label
     1,000 conditions, the gain table, the LSTM and the ANN (adaptive recipe: imitation, then CMA-ES on the
-    closed loop), PPO and SAC, then the trials on those artifacts. Each step is skipped when its output
-    exists (labelling resumes by itself). ``scale`` shrinks the steps (tests)."""
+    closed loop), the phase scheduler (realistic only), PPO and SAC, then the trials on those artifacts.
+    Each step is skipped when its output exists (labelling resumes by itself). ``scale`` shrinks the
+    steps (tests)."""
     from dataclasses import replace
 
     from dcmotor_env.files import output_folder
@@ -333,6 +351,14 @@ def full(
         if kind in SHIPPED_GUARD[preset] and ck.load(work / kind)[1]["target_space"].get("guard") is None:
             attach(work / kind, work / kind, IntegralGuard())
         print(f"[full] {kind}: {time.perf_counter() - t0:.0f} s")
+    phase = SHIPPED_PHASE.get(preset)
+    if phase is not None:
+        from agents.phase import PhaseConfig, train_phase
+
+        if not (work / "phase" / "checkpoint.json").exists():
+            kw = {**phase, **({"generations": sc["phase"]} if "phase" in sc else {})}
+            train_phase(data, work / "phase", PhaseConfig(**kw))
+        print(f"[full] phase: {time.perf_counter() - t0:.0f} s")
     for algo in ("ppo", "sac"):
         if not (work / algo / "model.json").exists():
             recipe = dict(SHIPPED_RECIPE[preset][algo])
@@ -344,6 +370,7 @@ def full(
         "fixed",
         "ga-oracle",
         *(f"{k}={k}={work / k}" for k in ("gain-table", "lstm", "ann", "ppo", "sac")),
+        *([f"phase=phase={work / 'phase'}"] if phase is not None else []),
     ]
     recs = run(work / "results", preset, ctrls)
     print(f"[full] done in {time.perf_counter() - t0:.0f} s")

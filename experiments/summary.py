@@ -17,12 +17,14 @@ from typing import Any
 import numpy as np
 
 from dcmotor_env.evaluation import Run, by_controller, scenario_kind
+from dcmotor_env.metrics import RATIO_FLOOR
 
 KINDS = ("up", "down", "profile")
 WITHIN = 1.1
-#: J below this counts as this in a ratio: J = 0 is possible (a response that starts and stays on its
-#: set-point), and J / 0 or 0 / J would put 0 or inf into every geometric mean
-J_FLOOR = 1e-12
+#: J below this counts as this in a ratio (``dcmotor_env.metrics.RATIO_FLOOR``, 1e-3): J = 0 is possible
+#: (a response that starts and stays on its set-point), and a step that starts inside the 2 % band scores
+#: ~1e-6 by doing nothing; below the floor eq. 21 no longer tells controllers apart
+J_FLOOR = RATIO_FLOOR
 
 
 def ratios(j: Sequence[float] | np.ndarray, j_ref: Sequence[float] | np.ndarray) -> np.ndarray:

@@ -599,3 +599,13 @@ def test_train_closed_loop_options_bad_input(
     argv = ["train", "--model", "lstm", "--recipe", "adaptive", "--data", str(data), "--out", str(out)]
     one_line_exit_2([*argv, "--closed-loop-generations", "1", *extra], capsys, needle)
     assert not out.exists()  # refused before the imitation phase
+
+
+def test_schedule_quality_refuses_bad_numbers(capsys: pytest.CaptureFixture[str]) -> None:
+    from benchmarks import schedule_quality
+
+    for argv, needle in ((["--n", "0"], "--n 0"), (["--workers", "0"], "--workers 0")):
+        with pytest.raises(SystemExit) as e:
+            schedule_quality.main(argv)
+        err = capsys.readouterr().err.strip()
+        assert e.value.code == 2 and "\n" not in err and needle in err, err

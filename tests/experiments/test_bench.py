@@ -282,6 +282,23 @@ def test_a_reference_of_zero_does_not_zero_every_geometric_mean() -> None:
             summary.ratios(j, ref)
 
 
+def test_steps_inside_the_band_count_alike_for_every_controller() -> None:
+    """A step that starts inside the 2 % band: the GA's do-nothing gains score J ~ 1e-6, a PID that
+    moves the motor at all ~1e-4; the ratio was 100-10,000x and made the worst case of every controller.
+    Both J are floored at RATIO_FLOOR (1e-3) now."""
+    from agents.fixed import FixedController
+    from dcmotor_env.metrics import RATIO_FLOOR
+
+    plant = get_preset("realistic")
+    sc = Scenario(2847.0, 2836.0, 0.295)
+    idle = simulate(sc, (0.0, 0.4764, 0.0), preset=plant, record="none").objective
+    pid = evaluate([("f", FixedController((0.236, 9.09, 0.00084)))], [sc], plant)[0].objective
+    assert idle < 1e-5 and pid / idle > 100  # the raw ratio
+    assert summary.ratios([pid], [idle]).tolist() == [pytest.approx(max(pid, RATIO_FLOOR) / RATIO_FLOOR)]
+    assert summary.ratios([pid], [idle])[0] < 1.1
+    assert summary.ratios([0.02], [idle]).tolist() == [pytest.approx(0.02 / RATIO_FLOOR)]
+
+
 def test_bench_cli_writes_strict_files_ratios_and_profile(tmp_path: Path) -> None:
     out = tmp_path / "b"
     argv = ["bench", "--controllers", "fixed=2.05,10,0.009", "--controllers", "ga-oracle,lstm"]

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -519,3 +520,48 @@ def test_closed_loop_extra_conditions_train_and_validate(data: Path, tmp_path: P
             progress=False,
         )
     assert not (tmp_path / "z" / "checkpoint.json").exists()
+
+
+def test_closed_loop_of_the_whole_network_moves_every_weight(data: Path, tmp_path: Path) -> None:
+    from agents import checkpoint as ck
+    from agents.closed_loop import ClosedLoopConfig, head_vector, trained_keys, with_head
+
+    cl = ClosedLoopConfig(generations=2, batch=4, popsize=4, val_every=1, n_val=2, profile_share=0.0)
+    base = TrainConfig(recipe="adaptive", kind="ann", closed_loop=cl, **SMALL)
+    train(data, tmp_path / "head", base, progress=False)
+    whole = dataclasses.replace(base, closed_loop=dataclasses.replace(cl, train="all"))
+    train(data, tmp_path / "all", whole, progress=False)
+    w_head, m_head = ck.load(tmp_path / "head")
+    w_all, m_all = ck.load(tmp_path / "all")
+    rec_all, rec_head = (m["results"]["closed_loop"] for m in (m_all, m_head))
+    assert rec_all["config"]["train"] == "all" and "train" not in rec_head["config"]  # old records stay
+    # CMA-ES searched every weight, against the output layer alone
+    assert rec_all["searched"] == sum(v.size for v in w_all.values())
+    assert rec_head["searched"] == w_head["head.weight"].size + w_head["head.bias"].size
+    body = [k for k in w_all if not k.startswith("head.")]
+    summ = json.loads((tmp_path / "all" / "closed_loop.json").read_text())
+    if summ["val_geomean_ratio_after"] < min(summ["start_val_geomean_ratio"].values()):
+        # a generation's mean was kept: the hidden layers moved too (the head phase leaves them alone)
+        assert any(not np.array_equal(w_head[k], w_all[k]) for k in body)
+    keys = trained_keys(w_all, "all")
+    assert set(keys) == set(w_all) and keys[-2:] == ("head.weight", "head.bias")
+    theta = head_vector(w_all, keys)
+    assert theta.size == sum(v.size for v in w_all.values())
+    back = with_head(w_all, theta, keys)
+    assert all(np.array_equal(back[k], w_all[k]) for k in w_all)
+    with pytest.raises(ValueError, match=r"ClosedLoopConfig\.train = 'body': must be one of"):
+        ClosedLoopConfig(train="body")
+
+
+def test_heldout_against_the_schedule_and_time_optimal_references(data: Path, tmp_path: Path) -> None:
+    from experiments.cli import main
+
+    argv = ["heldout", "--data", str(data), "--controllers", "fixed", "--n-fit", "4", "--out", str(tmp_path)]
+    assert main([*argv, "--references", "schedule,time-optimal", "--workers", "1"]) == 0
+    body = json.loads((tmp_path / "heldout.json").read_text())
+    sched = body["references"]["schedule"]
+    # the schedule search starts from the labels' gains and keeps them unless it does better
+    assert sched["n_defined"] == body["controllers"]["ga-oracle"]["all"]["n"]
+    assert sched["controllers"]["ga-oracle"]["all"]["geomean_ratio"] >= 1.0
+    assert "## Against the schedule oracle" in (tmp_path / "heldout.md").read_text()
+    assert "time-optimal" in body["references"]
