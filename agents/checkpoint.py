@@ -106,6 +106,26 @@ def load(
     return weights, meta
 
 
+def load_shipped(
+    kind: str, path: str | os.PathLike[str] | None = None, preset: str | None = None
+) -> tuple[dict[str, np.ndarray], dict[str, Any], Path]:
+    """A checkpoint of model kind ``kind`` from ``path`` (None: the one shipped for ``preset``), with
+    ``load``'s checks; ``preset`` refuses one made for another, and one made under an earlier definition
+    of the preset it records is refused whether or not the caller named one. Also returns its folder."""
+    from agents.artifacts import SHIPPED_ROOT, shipped_artifact
+    from dcmotor_env.params import plant_mismatch
+
+    d = Path(path if path is not None else shipped_artifact(kind, preset) or SHIPPED_ROOT / kind)
+    expect: dict[str, Any] = {"model_kind": kind}
+    if preset is not None:
+        expect["preset"] = preset
+    weights, meta = load(d, expect=expect)
+    stale = plant_mismatch(meta.get("plant"), str(meta.get("preset", "paper")))
+    if stale:
+        raise CheckpointError(f"{d}: {stale}")
+    return weights, meta, d
+
+
 def _read(d: Path, fmt: str, note: str = "") -> tuple[dict[str, Any], bytes]:
     """The folder's metadata (a JSON object of format ``fmt``) and its weights file's bytes."""
     meta_path, w_path = d / META, d / WEIGHTS

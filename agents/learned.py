@@ -16,12 +16,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents import checkpoint as ck
-from agents.artifacts import SHIPPED_ROOT, shipped_artifact
+from agents.artifacts import SHIPPED_ROOT
 from agents.guard import GuardState, IntegralGuard
 from agents.models import ModelConfig, NumpyLSTM, NumpyMLP, StackedNets, numpy_model
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import GainController, Task
-from dcmotor_env.params import RAD_S_PER_RPM, GainBounds, plant_mismatch
+from dcmotor_env.params import RAD_S_PER_RPM, GainBounds
 
 #: Inputs a checkpoint may be trained on. "paper": the paper's three PID features. "extended": those plus
 #: the set-point and the speed (rad/s), which say which operating condition the gains are for.
@@ -165,15 +165,7 @@ class LearnedGainController(GainController):
         preset: str | None = None,
     ) -> LearnedGainController:
         """Load a checkpoint folder (None: the shipped one). ``preset`` refuses one made for another."""
-        d = Path(path if path is not None else shipped_artifact(cls.kind, preset) or SHIPPED / cls.kind)
-        expect: dict[str, Any] = {"model_kind": cls.kind}
-        if preset is not None:
-            expect["preset"] = preset
-        weights, meta = ck.load(d, expect=expect)
-        # checked against the preset the checkpoint records, whether or not the caller named one
-        stale = plant_mismatch(meta.get("plant"), str(meta.get("preset", "paper")))
-        if stale:
-            raise ck.CheckpointError(f"{d}: {stale}")
+        weights, meta, d = ck.load_shipped(cls.kind, path, preset)
         return cls(weights, meta, d)
 
     @property

@@ -35,11 +35,10 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents import checkpoint as ck
-from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import GainController, Task
 from dcmotor_env.metrics import RATIO_FLOOR
-from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, PlantConfig, get_preset, plant_mismatch
+from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, PlantConfig, get_preset
 from dcmotor_env.scenario import LOAD_RANGE_NM, SETPOINT_RANGE_RPM, Scenario
 
 KIND = "phase"
@@ -204,14 +203,7 @@ class PhaseScheduler(GainController):
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None, *, preset: str | None = None) -> PhaseScheduler:
-        d = Path(path if path is not None else shipped_artifact(KIND, preset) or SHIPPED_ROOT / KIND)
-        expect: dict[str, Any] = {"model_kind": KIND}
-        if preset is not None:
-            expect["preset"] = preset
-        weights, meta = ck.load(d, expect=expect)
-        stale = plant_mismatch(meta.get("plant"), str(meta.get("preset", "paper")))
-        if stale:
-            raise ck.CheckpointError(f"{d}: {stale}")
+        weights, meta, d = ck.load_shipped(KIND, path, preset)
         return cls(weights, meta, d)
 
     @classmethod
