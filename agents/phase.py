@@ -378,18 +378,97 @@ def log_ratios(j: np.ndarray, ref: np.ndarray, clip: float) -> np.ndarray:
     return np.clip(np.log(np.maximum(j, J_FLOOR) / np.maximum(ref, J_FLOOR)), -clip, clip)
 
 
+def _score(
+    scenarios: Sequence[Scenario], plant: PlantConfig, cfg: PhaseConfig, thetas: np.ndarray
+) -> np.ndarray:
+    """``PhaseFitness(scenarios, plant, cfg)(thetas)``, made where it runs (a worker process)."""
+    return PhaseFitness(scenarios, plant, cfg)(thetas)
+
+
+class _Pool:
+    """Where a generation's candidates are scored: here (``workers = 1``), in ``workers`` local processes
+    (loky), or on Dask (a ``LocalCluster`` of ``workers`` processes, or the scheduler at ``scheduler``).
+    A candidate's objectives depend on it alone (its motors are rows of their own), so the weights do
+    not depend on where or in how many groups the candidates are scored."""
+
+    @staticmethod
+    def check(workers: int, backend: str, scheduler: str | None) -> None:
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"--workers {workers!r}: must be an int >= 1")
+        if backend not in ("loky", "dask"):
+            raise ValueError(f"--backend {backend!r}: must be 'loky' or 'dask'")
+        if scheduler and backend != "dask":
+            raise ValueError(f"--scheduler {scheduler}: needs --backend dask")
+
+    def __init__(self, workers: int, backend: str, scheduler: str | None) -> None:
+        self.check(workers, backend, scheduler)
+        self.workers, self.backend = workers, backend
+        self.client: Any = None
+        self.cluster: Any = None
+        self.loky: Any = None
+        if backend == "dask":
+            from distributed import Client, LocalCluster
+
+            if scheduler:
+                try:
+                    self.client = Client(scheduler, timeout="10s")
+                except (OSError, TimeoutError, ValueError, TypeError) as e:
+                    raise ValueError(
+                        f"--scheduler {scheduler}: cannot reach a dask scheduler there within 10 s"
+                        f" ({type(e).__name__}: {str(e)[:120]})"
+                    ) from None
+                self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+            else:
+                from dcmotor_env.procs import die_with_parent
+
+                self.cluster = LocalCluster(
+                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
+                )
+                self.client = Client(self.cluster)
+                self.client.run(die_with_parent)  # our own workers die with us
+        elif workers > 1:
+            from dcmotor_env.procs import parallel
+
+            self.loky = parallel(workers).__enter__()  # one pool for every generation
+
+    def score(self, fit: PhaseFitness, thetas: np.ndarray) -> np.ndarray:
+        groups = [g for g in np.array_split(np.arange(len(thetas)), self.workers) if g.size]
+        if self.client is None and self.loky is None:
+            return fit(thetas)
+        args = (fit.scenarios, fit.plant, fit.cfg)
+        if self.client is not None:
+            futures = [self.client.submit(_score, *args, thetas[g], pure=False) for g in groups]
+            parts = self.client.gather(futures)
+        else:
+            from joblib import delayed
+
+            parts = self.loky(delayed(_score)(*args, thetas[g]) for g in groups)
+        return np.concatenate(parts, axis=0)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        if self.loky is not None:
+            self.loky.__exit__(None, None, None)
+
+
 def train_phase(
     data: str | os.PathLike[str],
     out: str | os.PathLike[str],
     cfg: PhaseConfig | None = None,
     *,
-    workers: int = 2,
+    workers: int = 1,
+    backend: str = "loky",
+    scheduler: str | None = None,
     progress: bool = False,
     log: Callable[[str], None] = print,
 ) -> dict[str, Any]:
     """Train a phase scheduler on the training split of label dataset ``data`` (its split seed 0; the
     test split is never seen); writes ``out``: the checkpoint and ``closed_loop.json``. Returns the
-    results it records."""
+    results it records. ``workers`` / ``backend`` / ``scheduler``: where a generation's candidates are
+    scored (``_Pool``; the weights do not depend on it)."""
     import cma
 
     from agents.closed_loop import profile_references
@@ -398,6 +477,7 @@ def train_phase(
     from dcmotor_env.scenario import random_profiles
 
     cfg = cfg or PhaseConfig()
+    _Pool.check(workers, backend, scheduler)  # bad arguments before any work
     ds = LabelDataset.load(data)
     out_dir = output_folder(out)
     plant = get_preset(ds.preset)
@@ -423,7 +503,7 @@ def train_phase(
 
     def scores(name: str, thetas: np.ndarray) -> np.ndarray:
         """(k, n) log-ratios of the candidates on one set."""
-        return log_ratios(fits[name](thetas), sets[name][1], cfg.clip_log_ratio)
+        return log_ratios(pool.score(fits[name], thetas), sets[name][1], cfg.clip_log_ratio)
 
     def fitness(thetas: np.ndarray) -> np.ndarray:
         parts = [scores(n, thetas) for n in ("train_steps", "train_profiles") if n in fits]
@@ -435,26 +515,29 @@ def train_phase(
 
     median = np.median(ActionMap().to_action(ds.gains[fit_idx], np.float64), axis=0)
     theta0 = start_vector(cfg, ActionMap().to_gains(median), rng)
-    best_theta, best_val = theta0.copy(), validation(theta0)
-    start_val = best_val
-    history: list[tuple[int, float]] = [(0, best_val)]
-    es = cma.CMAEvolutionStrategy(
-        theta0, cfg.sigma, {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
-    )
-    g = 0
-    t1 = time.perf_counter()
-    while g < cfg.generations and time.perf_counter() - t1 < 60.0 * cfg.minutes:
-        g += 1
-        cands = np.asarray(es.ask())
-        f = fitness(cands)
-        es.tell(list(cands), f.tolist())
-        if g % cfg.val_every == 0 or g == cfg.generations:
-            v = validation(np.asarray(es.mean))
-            history.append((g, v))
-            if v < best_val:
-                best_val, best_theta = v, np.asarray(es.mean).copy()
-            if progress:
-                log(f"generation {g}: fitness {np.mean(f):.4f}, validation {v:.4f} (best {best_val:.4f})")
+    pool = _Pool(workers, backend, scheduler)
+    try:
+        best_theta, best_val = theta0.copy(), validation(theta0)
+        start_val = best_val
+        history: list[tuple[int, float]] = [(0, best_val)]
+        opts = {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
+        es = cma.CMAEvolutionStrategy(theta0, cfg.sigma, opts)
+        g = 0
+        t1 = time.perf_counter()
+        while g < cfg.generations and time.perf_counter() - t1 < 60.0 * cfg.minutes:
+            g += 1
+            cands = np.asarray(es.ask())
+            f = fitness(cands)
+            es.tell(list(cands), f.tolist())
+            if g % cfg.val_every == 0 or g == cfg.generations:
+                v = validation(np.asarray(es.mean))
+                history.append((g, v))
+                if v < best_val:
+                    best_val, best_theta = v, np.asarray(es.mean).copy()
+                if progress:
+                    log(f"generation {g}: fitness {np.mean(f):.4f}, validation {v:.4f} (best {best_val:.4f})")
+    finally:
+        pool.close()
     seconds = time.perf_counter() - t1
     results = {
         "generations_run": g,

@@ -362,7 +362,16 @@ def cmd_train_phase(a: argparse.Namespace) -> int:
     with folder_lock(a.out):
         if (Path(a.out) / "checkpoint.json").exists() and not a.force:
             raise ValueError(f"--out {a.out}: holds a finished checkpoint; pass --force to overwrite it")
-        res = train_phase(a.data, a.out, cfg, progress=a.progress, log=lambda s: print(s, file=sys.stderr))
+        res = train_phase(
+            a.data,
+            a.out,
+            cfg,
+            workers=a.workers,
+            backend=a.backend,
+            scheduler=a.scheduler,
+            progress=a.progress,
+            log=lambda s: print(s, file=sys.stderr),
+        )
     print(
         f"wrote {a.out}: validation geometric mean J / J_ref {res['val_geomean_ratio_before']:.4g}"
         f" -> {res['val_geomean_ratio_after']:.4g} ({res['generations_run']} generations,"
@@ -654,6 +663,15 @@ def parser() -> argparse.ArgumentParser:
     tp.add_argument("--data", required=True, help="a `dcmotor label` folder (its training split)")
     tp.add_argument("--out", required=True, help="output folder (checkpoint.json, model.safetensors)")
     tp.add_argument("--force", action="store_true", help="overwrite a finished checkpoint in --out")
+    tp.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="processes (or Dask workers) that score a generation's candidates (the weights do not"
+        " depend on it)",
+    )
+    tp.add_argument("--backend", default="loky", choices=["loky", "dask"], help="parallel backend")
+    tp.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
     _phase_args().add(tp)
     _progress(tp)
 

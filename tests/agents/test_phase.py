@@ -138,3 +138,21 @@ def test_train_phase_uses_only_the_training_split(data: Path, tmp_path: Path) ->
     ds = dataset.LabelDataset.load(data)
     split = ds.split(0)
     assert res["n_train_conditions"] + res["n_val_conditions"] == split.train.size
+
+
+def test_candidates_scored_on_dask_give_the_same_weights(data: Path, tmp_path: Path) -> None:
+    pytest.importorskip("distributed")
+    from agents import checkpoint as ck
+
+    cfg = PhaseConfig(
+        hidden=2, generations=2, popsize=4, n_val=3, val_every=1, n_profiles=2, n_val_profiles=1
+    )
+    train_phase(data, tmp_path / "one", cfg, log=lambda s: None)
+    train_phase(data, tmp_path / "dask", cfg, workers=2, backend="dask", log=lambda s: None)
+    train_phase(data, tmp_path / "loky", cfg, workers=2, log=lambda s: None)
+    a = ck.load(tmp_path / "one")[0]
+    for other in ("dask", "loky"):
+        b = ck.load(tmp_path / other)[0]
+        assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a), other
+    with pytest.raises(ValueError, match="--scheduler tcp://x:1: needs --backend dask"):
+        train_phase(data, tmp_path / "x", cfg, scheduler="tcp://x:1")
