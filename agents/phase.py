@@ -407,25 +407,11 @@ class _Pool:
         self.cluster: Any = None
         self.loky: Any = None
         if backend == "dask":
-            from distributed import Client, LocalCluster
+            from dcmotor_env.procs import dask_client
 
+            self.client, self.cluster = dask_client(workers, scheduler)
             if scheduler:
-                try:
-                    self.client = Client(scheduler, timeout="10s")
-                except (OSError, TimeoutError, ValueError, TypeError) as e:
-                    raise ValueError(
-                        f"--scheduler {scheduler}: cannot reach a dask scheduler there within 10 s"
-                        f" ({type(e).__name__}: {str(e)[:120]})"
-                    ) from None
                 self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
-            else:
-                from dcmotor_env.procs import die_with_parent
-
-                self.cluster = LocalCluster(
-                    n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
-                )
-                self.client = Client(self.cluster)
-                self.client.run(die_with_parent)  # our own workers die with us
         elif workers > 1:
             from dcmotor_env.procs import parallel
 

@@ -48,6 +48,26 @@ def parallel(n_jobs: int, **kwargs: Any) -> Any:
     return Parallel(n_jobs=n_jobs, backend="loky", initializer=die_with_parent, **kwargs)
 
 
+def dask_client(workers: int, scheduler: str | None) -> tuple[Any, Any]:
+    """A Dask client and the cluster it started: on the scheduler at ``scheduler`` (its workers are not
+    ours; cluster None), else on a ``LocalCluster`` of ``workers`` single-threaded processes that die with
+    this process. An unreachable scheduler is a ``ValueError`` (one line). Close both when done."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError, TypeError) as e:
+            raise ValueError(
+                f"--scheduler {scheduler}: cannot reach a dask scheduler there within 10 s"
+                f" ({type(e).__name__}: {str(e)[:120]})"
+            ) from None
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
+    client = Client(cluster)
+    client.run(die_with_parent)
+    return client, cluster
+
+
 def close_quietly(results: Any) -> None:
     """Close a generator of pool results now, whatever ended its loop (an interrupt above all).
 

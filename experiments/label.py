@@ -150,27 +150,16 @@ def _indexed(settings: dict[str, Any], k: int, threads: int | None) -> tuple[int
 def _run_dask(
     settings: dict[str, Any], todo: list[int], workers: int, scheduler: str | None
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import as_completed
 
-    if scheduler:
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError, ValueError, TypeError) as e:
-            raise DatasetError(
-                f"--scheduler {scheduler}: cannot reach a dask scheduler there within 10 s"
-                f" ({type(e).__name__}: {str(e)[:120]})"
-            ) from None
-        cluster = None
-        threads = None
-    else:
-        cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None
-        )
-        client = Client(cluster)
-        from dcmotor_env.procs import die_with_parent
+    from dcmotor_env.procs import dask_client
 
-        client.run(die_with_parent)  # our own workers die with us; a remote cluster's are not ours
-        threads = max(1, (os.cpu_count() or 1) // workers)
+    try:
+        client, cluster = dask_client(workers, scheduler)
+    except ValueError as e:
+        raise DatasetError(str(e)) from None
+    # a remote cluster's workers take the machine's threads as they are; our own share the cores
+    threads = None if scheduler else max(1, (os.cpu_count() or 1) // workers)
     try:
         futures = client.map(_indexed, [settings] * len(todo), todo, [threads] * len(todo), pure=False)
         for fut in as_completed(futures):
