@@ -393,16 +393,15 @@ class _Pool:
 
     @staticmethod
     def check(workers: int, backend: str, scheduler: str | None) -> None:
+        from dcmotor_env.procs import check_backend
+
         if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
             raise ValueError(f"--workers {workers!r}: must be an int >= 1")
-        if backend not in ("loky", "dask"):
-            raise ValueError(f"--backend {backend!r}: must be 'loky' or 'dask'")
-        if scheduler and backend != "dask":
-            raise ValueError(f"--scheduler {scheduler}: needs --backend dask")
+        check_backend(backend, scheduler)
 
     def __init__(self, workers: int, backend: str, scheduler: str | None) -> None:
         self.check(workers, backend, scheduler)
-        self.workers, self.backend = workers, backend
+        self.workers = workers
         self.client: Any = None
         self.cluster: Any = None
         self.loky: Any = None

@@ -48,6 +48,14 @@ def parallel(n_jobs: int, **kwargs: Any) -> Any:
     return Parallel(n_jobs=n_jobs, backend="loky", initializer=die_with_parent, **kwargs)
 
 
+def check_backend(backend: str, scheduler: str | None) -> None:
+    """A pool's ``backend`` (loky or dask) and Dask ``scheduler``, refused before any work."""
+    if backend not in ("loky", "dask"):
+        raise ValueError(f"backend = {backend!r}: must be 'loky' or 'dask'")
+    if scheduler and backend != "dask":  # it would be ignored: the run would go to local processes
+        raise ValueError(f"--scheduler {scheduler}: needs --backend dask")
+
+
 def dask_client(workers: int, scheduler: str | None) -> tuple[Any, Any]:
     """A Dask client and the cluster it started: on the scheduler at ``scheduler`` (its workers are not
     ours; cluster None), else on a ``LocalCluster`` of ``workers`` single-threaded processes that die with

@@ -481,6 +481,13 @@ def _preset(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
     p.add_argument("--preset", default=signature_default(fn, "preset"), choices=PRESETS, help="plant preset")
 
 
+def _backend(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
+    """``--backend`` and ``--scheduler`` of a command that runs on loky or Dask (``fn``'s defaults)."""
+    backend, scheduler = signature_default(fn, "backend"), signature_default(fn, "scheduler")
+    p.add_argument("--backend", default=backend, choices=["loky", "dask"], help="parallel backend")
+    p.add_argument("--scheduler", default=scheduler, help="address of an existing Dask scheduler")
+
+
 def _workers(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
     p.add_argument(
         "--workers",
@@ -510,6 +517,7 @@ def parser() -> argparse.ArgumentParser:
         p.set_defaults(fn=fn)
         return p
 
+    from agents.phase import train_phase
     from experiments import bench, gain_table, heldout, reproduce, robustness
 
     # run options take their defaults from the function they are passed to: written once, there
@@ -544,17 +552,7 @@ def parser() -> argparse.ArgumentParser:
     label_args.add(lb)
     workers = signature_default(label.run, "workers")
     lb.add_argument("--workers", type=int, default=workers, help="parallel workers (default: all cores)")
-    lb.add_argument(
-        "--backend",
-        default=signature_default(label.run, "backend"),
-        choices=["loky", "dask"],
-        help="parallel backend",
-    )
-    lb.add_argument(
-        "--scheduler",
-        default=signature_default(label.run, "scheduler"),
-        help="address of an existing Dask scheduler",
-    )
+    _backend(lb, label.run)
     ga_args.add(lb)
     lb.add_argument(
         "--no-library",
@@ -666,12 +664,11 @@ def parser() -> argparse.ArgumentParser:
     tp.add_argument(
         "--workers",
         type=int,
-        default=1,
+        default=signature_default(train_phase, "workers"),
         help="processes (or Dask workers) that score a generation's candidates (the weights do not"
         " depend on it)",
     )
-    tp.add_argument("--backend", default="loky", choices=["loky", "dask"], help="parallel backend")
-    tp.add_argument("--scheduler", default=None, help="address of an existing Dask scheduler")
+    _backend(tp, train_phase)
     _phase_args().add(tp)
     _progress(tp)
 

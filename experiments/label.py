@@ -43,6 +43,7 @@ from agents.ga import tune_many
 from dcmotor_env.files import LOCK_NAME, atomic_write_text, loads_strict
 from dcmotor_env.params import GainBounds, get_preset
 from dcmotor_env.plant import limits_free, unstable_count
+from dcmotor_env.procs import check_backend
 
 #: conditions ``dcmotor label`` re-optimises by differential evolution for DIR/quality.json unless
 #: ``--audit`` says (``run``'s ``audit``; 0: the labels' statistics only)
@@ -298,10 +299,7 @@ def run(
 ) -> Path:
     """Label ``cfg.n`` conditions into ``out`` (resuming what exists). Returns the path of labels.csv."""
     out = Path(out)
-    if backend not in ("loky", "dask"):
-        raise ValueError(f"backend = {backend!r}: must be 'loky' or 'dask'")
-    if scheduler and backend != "dask":  # it was ignored: the run went to local processes
-        raise ValueError(f"--scheduler {scheduler}: needs --backend dask")
+    check_backend(backend, scheduler)
     w = workers or os.cpu_count() or 1
     if w < 1:
         raise ValueError(f"workers = {workers!r}: must be >= 1")
