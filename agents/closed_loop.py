@@ -311,6 +311,8 @@ def finetune_head(
     extra_scs: Sequence[Scenario] = (),
     extra_ref: np.ndarray | None = None,
     progress: bool = False,
+    backend: str = "loky",
+    scheduler: str | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights`` (every weight with ``cfg.train = "all"``); returns the best
     weights on validation and a summary.
@@ -318,12 +320,14 @@ def finetune_head(
     ``starts``: other heads to start from (name -> ``HEAD_KEYS`` arrays), e.g. one that outputs constant
     gains; the search starts from whichever of them and the imitation head scores best on validation.
     An imitation head that diverges on most conditions gives CMA-ES a flat, clipped landscape; constant
-    stable gains give it a slope to descend. ``workers``: processes that score a generation's candidates
-    (the result does not depend on it). ``extra_scs`` / ``extra_ref``: the conditions and label J of
+    stable gains give it a slope to descend. ``workers`` / ``backend`` / ``scheduler``: where a
+    generation's candidates are scored (``dcmotor_env.procs.CandidatePool``: local processes or Dask; the
+    result does not depend on it). ``extra_scs`` / ``extra_ref``: the conditions and label J of
     ``cfg.extra_data`` (its first 80 % train, the rest validate). ``progress``: a bar on stderr (the
     references, the start heads, then one step per generation)."""
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers = {workers!r}: must be an int >= 1")
+    from dcmotor_env.procs import CandidatePool
+
+    CandidatePool.check(workers, backend, scheduler)
     # the heads CMA-ES may start from, as flat vectors (checked before any rollout); with train = all
     # a start is the imitation network with that head
     keys = trained_keys(weights, cfg.train)
@@ -359,9 +363,6 @@ def finetune_head(
         disable=not progress,
     ) as bar:
         import cma
-        from joblib import delayed
-
-        from dcmotor_env.procs import parallel
 
         def stage(text: str) -> None:
             bar.set_description_str(f"closed loop: {text}")
@@ -414,7 +415,7 @@ def finetune_head(
         n_prof = round(cfg.profile_share * cfg.batch) if tr_profiles else 0
         n_extra = min(max(1, round(extra_share * cfg.batch)), n_extra_tr) if tr_extra else 0
         stage(f"CMA-ES from {start_name} (at most {cfg.minutes:g} min)")
-        with parallel(workers) as pool:
+        with CandidatePool(workers, backend, scheduler) as pool:
             while g < cfg.generations and time.perf_counter() - t0 < 60.0 * cfg.minutes:
                 g += 1
                 pick = rng.choice(n_steps, size=min(cfg.batch - n_prof - n_extra, n_steps), replace=False)
@@ -429,9 +430,8 @@ def finetune_head(
                 # look better than a reference that pays the whole penalty for the same failure
                 shape = list(ref < UNDEFINED_TERM_PENALTY)
                 cands = es.ask()
-                groups = np.array_split(np.arange(len(cands)), min(workers, len(cands)))
-                parts = pool(
-                    delayed(head_objectives)(
+                calls = [
+                    (
                         make_controller,
                         weights,
                         [np.asarray(cands[i]) for i in grp],
@@ -441,8 +441,9 @@ def finetune_head(
                         cfg.settle_horizon_s,
                         keys,
                     )
-                    for grp in groups
-                )
+                    for grp in pool.groups(len(cands))
+                ]
+                parts = pool.map(head_objectives, calls)
                 fit = [
                     fitness_of(log_ratios(j, ref, cfg.clip_log_ratio), cfg.cvar)
                     for j in itertools.chain.from_iterable(parts)

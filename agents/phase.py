@@ -39,6 +39,7 @@ from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import GainController, Task
 from dcmotor_env.metrics import RATIO_FLOOR
 from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, PlantConfig, get_preset
+from dcmotor_env.procs import CandidatePool
 from dcmotor_env.scenario import LOAD_RANGE_NM, SETPOINT_RANGE_RPM, Scenario
 
 KIND = "phase"
@@ -78,6 +79,11 @@ class PhaseConfig:
     #: on beside the steps, and how many of them validate
     n_profiles: int = 150
     n_val_profiles: int = 30
+    #: random set-point steps with a load step at an unchanged set-point
+    #: (``dcmotor_env.scenario.load_steps``, seed ``seed``; J_ref: the GA oracle's constant gains for
+    #: each), so that the held gains also reject a disturbance, and how many of them validate
+    n_load_steps: int = 100
+    n_val_load_steps: int = 20
     #: log(J / J_ref) is clipped to +-this (a diverging run does not drown the rest)
     clip_log_ratio: float = math.log(1000.0)
     #: seeds the validation split, the profiles and CMA-ES
@@ -95,6 +101,8 @@ class PhaseConfig:
             ("val_every", 1),
             ("n_profiles", 0),
             ("n_val_profiles", 0),
+            ("n_load_steps", 0),
+            ("n_val_load_steps", 0),
             ("seed", 0),
         )
         for name, lo in ints:
@@ -104,6 +112,11 @@ class PhaseConfig:
         if self.n_val_profiles > self.n_profiles:
             raise ValueError(
                 f"{o}.n_val_profiles = {self.n_val_profiles!r}: must be <= n_profiles ({self.n_profiles})"
+            )
+        if self.n_val_load_steps > self.n_load_steps:
+            raise ValueError(
+                f"{o}.n_val_load_steps = {self.n_val_load_steps!r}: must be <= n_load_steps"
+                f" ({self.n_load_steps})"
             )
         for name in ("minutes", "sigma", "clip_log_ratio"):
             val = getattr(self, name)
@@ -385,58 +398,14 @@ def _score(
     return PhaseFitness(scenarios, plant, cfg)(thetas)
 
 
-class _Pool:
-    """Where a generation's candidates are scored: here (``workers = 1``), in ``workers`` local processes
-    (loky), or on Dask (a ``LocalCluster`` of ``workers`` processes, or the scheduler at ``scheduler``).
-    A candidate's objectives depend on it alone (its motors are rows of their own), so the weights do
-    not depend on where or in how many groups the candidates are scored."""
-
-    @staticmethod
-    def check(workers: int, backend: str, scheduler: str | None) -> None:
-        from dcmotor_env.procs import check_backend
-
-        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-            raise ValueError(f"--workers {workers!r}: must be an int >= 1")
-        check_backend(backend, scheduler)
-
-    def __init__(self, workers: int, backend: str, scheduler: str | None) -> None:
-        self.check(workers, backend, scheduler)
-        self.workers = workers
-        self.client: Any = None
-        self.cluster: Any = None
-        self.loky: Any = None
-        if backend == "dask":
-            from dcmotor_env.procs import dask_client
-
-            self.client, self.cluster = dask_client(workers, scheduler)
-            if scheduler:
-                self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
-        elif workers > 1:
-            from dcmotor_env.procs import parallel
-
-            self.loky = parallel(workers).__enter__()  # one pool for every generation
-
-    def score(self, fit: PhaseFitness, thetas: np.ndarray) -> np.ndarray:
-        groups = [g for g in np.array_split(np.arange(len(thetas)), self.workers) if g.size]
-        if self.client is None and self.loky is None:
-            return fit(thetas)
-        args = (fit.scenarios, fit.plant, fit.cfg)
-        if self.client is not None:
-            futures = [self.client.submit(_score, *args, thetas[g], pure=False) for g in groups]
-            parts = self.client.gather(futures)
-        else:
-            from joblib import delayed
-
-            parts = self.loky(delayed(_score)(*args, thetas[g]) for g in groups)
-        return np.concatenate(parts, axis=0)
-
-    def close(self) -> None:
-        if self.client is not None:
-            self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-        if self.loky is not None:
-            self.loky.__exit__(None, None, None)
+def score(pool: CandidatePool, fit: PhaseFitness, thetas: np.ndarray) -> np.ndarray:
+    """``fit(thetas)``, the candidates scored in groups where ``pool`` runs them. A candidate's objectives
+    depend on it alone (its motors are rows of their own), so the weights of a search do not depend on
+    where or in how many groups the candidates are scored."""
+    if pool.inline:
+        return fit(thetas)
+    calls = [(fit.scenarios, fit.plant, fit.cfg, thetas[g]) for g in pool.groups(len(thetas))]
+    return np.concatenate(pool.map(_score, calls), axis=0)
 
 
 def train_phase(
@@ -453,16 +422,16 @@ def train_phase(
     """Train a phase scheduler on the training split of label dataset ``data`` (its split seed 0; the
     test split is never seen); writes ``out``: the checkpoint and ``closed_loop.json``. Returns the
     results it records. ``workers`` / ``backend`` / ``scheduler``: where a generation's candidates are
-    scored (``_Pool``; the weights do not depend on it)."""
+    scored (``dcmotor_env.procs.CandidatePool``; the weights do not depend on it)."""
     import cma
 
     from agents.closed_loop import profile_references
     from agents.dataset import LabelDataset
     from dcmotor_env.files import atomic_write_text, output_folder
-    from dcmotor_env.scenario import random_profiles
+    from dcmotor_env.scenario import load_steps, random_profiles
 
     cfg = cfg or PhaseConfig()
-    _Pool.check(workers, backend, scheduler)  # bad arguments before any work
+    CandidatePool.check(workers, backend, scheduler)  # bad arguments before any work
     ds = LabelDataset.load(data)
     out_dir = output_folder(out)
     plant = get_preset(ds.preset)
@@ -476,31 +445,38 @@ def train_phase(
     t0 = time.perf_counter()
     profiles = random_profiles(cfg.n_profiles, cfg.seed) if cfg.n_profiles else []
     prof_ref = profile_references(profiles, ds.preset, "oracle", cfg.seed) if profiles else np.zeros(0)
-    log(f"phase scheduler: J_ref of {len(profiles)} profiles in {time.perf_counter() - t0:.0f} s")
-    nvp = cfg.n_val_profiles
+    disturbed = load_steps(cfg.n_load_steps, cfg.seed) if cfg.n_load_steps else []
+    dist_ref = profile_references(disturbed, ds.preset, "oracle", cfg.seed) if disturbed else np.zeros(0)
+    log(
+        f"phase scheduler: J_ref of {len(profiles)} profiles and {len(disturbed)} load steps in"
+        f" {time.perf_counter() - t0:.0f} s"
+    )
+    nvp, nvl = cfg.n_val_profiles, cfg.n_val_load_steps
     sets = {
         "train_steps": (ds.scenarios(fit_idx), j_label[fit_idx]),
         "train_profiles": (profiles[nvp:], prof_ref[nvp:]),
+        "train_load_steps": (disturbed[nvl:], dist_ref[nvl:]),
         "val_steps": (ds.scenarios(val_idx), j_label[val_idx]),
         "val_profiles": (profiles[:nvp], prof_ref[:nvp]),
+        "val_load_steps": (disturbed[:nvl], dist_ref[:nvl]),
     }
     fits = {k: PhaseFitness(s, plant, cfg) for k, (s, _) in sets.items() if s}
 
     def scores(name: str, thetas: np.ndarray) -> np.ndarray:
         """(k, n) log-ratios of the candidates on one set."""
-        return log_ratios(pool.score(fits[name], thetas), sets[name][1], cfg.clip_log_ratio)
+        return log_ratios(score(pool, fits[name], thetas), sets[name][1], cfg.clip_log_ratio)
 
     def fitness(thetas: np.ndarray) -> np.ndarray:
-        parts = [scores(n, thetas) for n in ("train_steps", "train_profiles") if n in fits]
+        parts = [scores(n, thetas) for n in fits if n.startswith("train_")]
         return np.concatenate(parts, axis=1).mean(axis=1)
 
     def validation(theta: np.ndarray) -> float:
-        parts = [scores(n, theta[None])[0] for n in ("val_steps", "val_profiles") if n in fits]
+        parts = [scores(n, theta[None])[0] for n in fits if n.startswith("val_")]
         return float(np.exp(np.mean(np.concatenate(parts))))
 
     median = np.median(ActionMap().to_action(ds.gains[fit_idx], np.float64), axis=0)
     theta0 = start_vector(cfg, ActionMap().to_gains(median), rng)
-    pool = _Pool(workers, backend, scheduler)
+    pool = CandidatePool(workers, backend, scheduler)
     try:
         best_theta, best_val = theta0.copy(), validation(theta0)
         start_val = best_val
@@ -532,6 +508,8 @@ def train_phase(
         "n_train_profiles": len(profiles) - nvp,
         "n_val_conditions": int(val_idx.size),
         "n_val_profiles": nvp,
+        "n_train_load_steps": len(disturbed) - nvl,
+        "n_val_load_steps": nvl,
         "val_geomean_ratio_before": start_val,
         "val_geomean_ratio_after": best_val,
     }

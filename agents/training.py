@@ -563,13 +563,16 @@ def closed_loop(
     extra: LabelDataset | None = None,
     *,
     workers: int = 1,
+    backend: str = "loky",
+    scheduler: str | None = None,
     log: Log = _no_log,
     progress: bool = False,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """CMA-ES on the head of ``weights`` (``agents.closed_loop.finetune_head``), from the imitation head
     or a constant-gain one (``CONSTANT_STARTS``); ``extra``: the dataset of
     ``ClosedLoopConfig.extra_data``, if any. Returns the best weights on validation and the phase's
-    summary. ``workers``: processes that score a generation (the weights do not depend on it);
+    summary. ``workers`` / ``backend`` / ``scheduler``: where a generation is scored (local processes or
+    Dask; the weights do not depend on it);
     ``progress``: a bar of the generations on stderr."""
     cfg, ds, fit_idx = p.cfg, p.ds, p.fit_idx
     ref = ds.arrays["objective"]
@@ -596,6 +599,8 @@ def closed_loop(
         log=log,
         starts=starts,
         workers=workers,
+        backend=backend,
+        scheduler=scheduler,
         extra_scs=extra_scs,
         extra_ref=extra_ref,
         progress=progress,

@@ -76,6 +76,70 @@ def dask_client(workers: int, scheduler: str | None) -> tuple[Any, Any]:
     return client, cluster
 
 
+class CandidatePool:
+    """Where an optimiser scores a generation's candidates: in this process (``workers = 1`` on loky), in
+    ``workers`` local loky processes, or on Dask (a ``LocalCluster`` of ``workers`` processes, or the
+    scheduler at ``scheduler``, whose workers then set the number of groups). One pool serves every
+    generation; close it (or use it as a context manager). The caller's results must not depend on how
+    the candidates are grouped, so that the same search gives the same result wherever it runs."""
+
+    @staticmethod
+    def check(workers: int, backend: str, scheduler: str | None) -> None:
+        """The arguments, refused before any work."""
+        if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+            raise ValueError(f"--workers {workers!r}: must be an int >= 1")
+        check_backend(backend, scheduler)
+
+    def __init__(self, workers: int = 1, backend: str = "loky", scheduler: str | None = None) -> None:
+        self.check(workers, backend, scheduler)
+        self.workers = workers
+        self.client: Any = None
+        self.cluster: Any = None
+        self.loky: Any = None
+        if backend == "dask":
+            self.client, self.cluster = dask_client(workers, scheduler)
+            if scheduler:
+                self.workers = max(1, len(self.client.scheduler_info().get("workers", {})))
+        elif workers > 1:
+            self.loky = parallel(workers).__enter__()
+
+    @property
+    def inline(self) -> bool:
+        """Whether the calls run in this process."""
+        return self.client is None and self.loky is None
+
+    def groups(self, n: int) -> list[Any]:
+        """``range(n)`` in at most ``workers`` contiguous, non-empty index arrays."""
+        import numpy as np
+
+        return [g for g in np.array_split(np.arange(n), min(self.workers, max(n, 1))) if g.size]
+
+    def map(self, fn: Callable[..., Any], calls: list[tuple[Any, ...]]) -> list[Any]:
+        """``[fn(*args) for args in calls]``, the calls run where the pool runs them."""
+        if self.client is not None:
+            return list(self.client.gather([self.client.submit(fn, *c, pure=False) for c in calls]))
+        if self.loky is not None:
+            from joblib import delayed
+
+            return list(self.loky(delayed(fn)(*c) for c in calls))
+        return [fn(*c) for c in calls]
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+        if self.loky is not None:
+            self.loky.__exit__(None, None, None)
+        self.client = self.cluster = self.loky = None
+
+    def __enter__(self) -> CandidatePool:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def close_quietly(results: Any) -> None:
     """Close a generator of pool results now, whatever ended its loop (an interrupt above all).
 

@@ -360,4 +360,25 @@ def random_profiles(
     return out
 
 
-__all__ = ["Scenario", "as_scenario", "random_profiles"]
+def load_steps(
+    n: int, seed: int, duration_s: float = 1.5, window_s: tuple[float, float] = (0.4, 1.1)
+) -> list[Scenario]:
+    """``n`` random set-point steps with a load step: omega0, set-point and the first load over the paper's
+    ranges, then at a time uniform in ``window_s`` (on the 1e-4 s grid) the load jumps to a second draw.
+    A drive must reject the disturbance with the set-point unchanged (the robustness suite's load step
+    is one such scenario)."""
+    lo, hi = window_s
+    if not 0.0 < lo < hi < duration_s:
+        raise ValueError(f"window_s = {window_s!r}: must satisfy 0 < lo < hi < duration_s ({duration_s})")
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 13]))
+    out = []
+    for _ in range(n):
+        w0 = float(rng.uniform(*OMEGA0_RANGE_RPM))
+        sp = float(rng.uniform(*SETPOINT_RANGE_RPM))
+        tl0, tl1 = (float(v) for v in rng.uniform(*LOAD_RANGE_NM, 2))
+        t_d = round(float(rng.uniform(lo, hi)), 4)
+        out.append(Scenario(w0, sp, [[0.0, tl0], [t_d, tl1]], duration_s))
+    return out
+
+
+__all__ = ["Scenario", "as_scenario", "load_steps", "random_profiles"]

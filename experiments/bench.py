@@ -34,7 +34,7 @@ from dcmotor_env.evaluation import Run, by_controller, evaluate
 from dcmotor_env.files import atomic_write_text, loads_strict, output_folder
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
-from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, random_profiles
+from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, load_steps, random_profiles
 from experiments import summary as sm
 from experiments.records import dumps, write_csv, write_records
 
@@ -77,24 +77,28 @@ def _range(text: str) -> tuple[float, float]:
 
 
 def parse_scenarios(spec: str) -> ScenarioSet:
-    """``trials`` | ``heldout:N:SEED[:LO-HI]`` | ``profiles:N:SEED`` | a JSON file of scenario dicts (each
-    may carry ``reference_objective``, a J_ref for the ratio summaries)."""
+    """``trials`` | ``heldout:N:SEED[:LO-HI]`` | ``profiles:N:SEED`` | ``load-steps:N:SEED`` | a JSON file
+    of scenario dicts (each may carry ``reference_objective``, a J_ref for the ratio summaries)."""
     if spec == "trials":
         return ScenarioSet([Scenario.trial(k) for k in (1, 2, 3)], "trials (the paper's Trials 1-3)")
-    if spec.startswith("profiles:"):
+    for prefix, make, what in (
+        ("profiles", random_profiles, "3-segment set-point and load profiles, 0.5 s each"),
+        ("load-steps", load_steps, "a set-point step, then a load step at 0.4-1.1 s"),
+    ):
+        if not spec.startswith(prefix + ":"):
+            continue
         parts = spec.split(":")[1:]
         try:
             n, seed = (int(x) for x in parts)
         except ValueError:
             raise ValueError(
-                f"--scenarios {spec!r}: use profiles:N:SEED with integers N >= 1, SEED >= 0 (3-segment"
-                " set-point and load profiles, 0.5 s each)"
+                f"--scenarios {spec!r}: use {prefix}:N:SEED with integers N >= 1, SEED >= 0 ({what})"
             ) from None
         if not (1 <= n <= MAX_HELDOUT and seed >= 0):
             raise ValueError(
-                f"--scenarios {spec!r}: profiles:N:SEED needs 1 <= N <= {MAX_HELDOUT}, SEED >= 0"
+                f"--scenarios {spec!r}: {prefix}:N:SEED needs 1 <= N <= {MAX_HELDOUT}, SEED >= 0"
             )
-        return ScenarioSet(random_profiles(n, seed), f"{spec} (random_profiles({n}, {seed}))")
+        return ScenarioSet(make(n, seed), f"{spec} ({make.__name__}({n}, {seed}))")
     if spec.startswith("heldout:"):
         parts = spec.split(":")
         try:
@@ -122,8 +126,8 @@ def parse_scenarios(spec: str) -> ScenarioSet:
         raise ValueError(f"--scenarios {spec[:80]!r}...: not a readable file ({e.strerror or e})") from None
     if not is_file:
         raise ValueError(
-            f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]', 'profiles:N:SEED' or an existing"
-            " JSON file"
+            f"--scenarios {spec!r}: not 'trials', 'heldout:N:SEED[:LO-HI]', 'profiles:N:SEED',"
+            " 'load-steps:N:SEED' or an existing JSON file"
         )
     try:
         data = loads_strict(path.read_text())

@@ -337,7 +337,15 @@ def cmd_train(a: argparse.Namespace) -> int:
     kw = train_args.values(a)  # --hidden first, then the box, then the closed loop (each checks itself)
     cfg = TrainConfig(**kw, gain_bounds=box_args.build(a), closed_loop=cl_args.build(a))
     res = train(
-        a.data, a.out, cfg, resume=a.resume, progress=a.progress, force=a.force, workers=a.workers or None
+        a.data,
+        a.out,
+        cfg,
+        resume=a.resume,
+        progress=a.progress,
+        force=a.force,
+        workers=a.workers or None,
+        backend=a.backend,
+        scheduler=a.scheduler,
     )
     _print_summary(train_summary(res, a.out))
     return 0
@@ -579,6 +587,7 @@ def parser() -> argparse.ArgumentParser:
         default=signature_default(train, "workers"),
         help="processes of the closed-loop phase (default: all cores; the weights do not depend on it)",
     )
+    _backend(tr, train)
     tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tr.add_argument("--force", action="store_true", help="overwrite a finished checkpoint in --out")
     _progress(tr, signature_default(train, "progress"))
@@ -591,7 +600,11 @@ def parser() -> argparse.ArgumentParser:
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
     _controllers(bn, None)
-    bn.add_argument("--scenarios", required=True, help="trials | heldout:N:SEED[:LO-HI] | FILE.json")
+    bn.add_argument(
+        "--scenarios",
+        required=True,
+        help="trials | heldout:N:SEED[:LO-HI] | profiles:N:SEED | load-steps:N:SEED | FILE.json",
+    )
     _preset(bn, bench.run)
     bn.add_argument("--out", required=True, help="output folder")
     bn.add_argument(

@@ -57,15 +57,21 @@ def train(
     stop_after: int | None = None,
     force: bool = False,
     workers: int | None = None,
+    backend: str = "loky",
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
     """Train and write the checkpoint into ``out``; returns the training results.
 
-    ``workers``: processes of the closed-loop phase (None: all cores); the weights do not depend on it.
+    ``workers``: processes of the closed-loop phase (None: all cores); ``backend`` / ``scheduler``: local
+    processes (loky) or Dask (a ``LocalCluster`` of ``workers``, or the scheduler at that address). The
+    weights do not depend on them.
 
     ``stop_after`` ends the run after that many epochs as an interruption would (tests of ``resume``).
     """
     from dcmotor_env.files import folder_lock
+    from dcmotor_env.procs import check_backend
 
+    check_backend(backend, scheduler)
     out = Path(out)
     for flag, folder in (("--data", data), ("--closed-loop-extra", cfg.closed_loop.extra_data)):
         if folder is not None and not (Path(folder) / "manifest.json").is_file():  # before --out exists
@@ -81,7 +87,7 @@ def train(
         w = cpu_count() if workers is None else workers
         if isinstance(w, bool) or not isinstance(w, int) or w < 1:
             raise ValueError(f"workers = {workers!r}: must be an int >= 1 (or None: all cores)")
-        return _train_locked(data, out, cfg, resume, progress, stop_after, w)
+        return _train_locked(data, out, cfg, resume, progress, stop_after, w, backend, scheduler)
 
 
 def _as_saved(value: Any) -> Any:
@@ -98,6 +104,8 @@ def _train_locked(
     progress: bool,
     stop_after: int | None,
     workers: int,
+    backend: str = "loky",
+    scheduler: str | None = None,
 ) -> dict[str, Any]:
     import torch
     from torch.utils.tensorboard import SummaryWriter
@@ -166,7 +174,15 @@ def _train_locked(
             atomic_write_text(out / "dagger.json", json.dumps(summary) + "\n")
         if cfg.closed_loop.generations and not (out / "closed_loop.json").exists():
             weights, summary = training.closed_loop(
-                p, weights, meta, extra, workers=workers, log=log, progress=progress
+                p,
+                weights,
+                meta,
+                extra,
+                workers=workers,
+                backend=backend,
+                scheduler=scheduler,
+                log=log,
+                progress=progress,
             )
             cl = {k: v for k, v in summary.items() if k != "history"}
             meta = {**meta, "results": {**meta["results"], "closed_loop": cl}}

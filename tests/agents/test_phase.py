@@ -26,7 +26,7 @@ from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import Task
 from dcmotor_env.evaluation import evaluate
 from dcmotor_env.params import get_preset
-from dcmotor_env.scenario import Scenario, random_profiles
+from dcmotor_env.scenario import Scenario, load_steps, random_profiles
 from experiments import label
 
 PLANT = get_preset("realistic")
@@ -45,6 +45,7 @@ def test_fitness_is_the_harness_objective_on_steps_and_profiles() -> None:
     for scs in (
         [Scenario(1000, 2000, 0.1, duration_s=0.8), Scenario(2500, 300, 0.4, duration_s=0.8)],
         random_profiles(3, 5, segment_s=0.3),
+        load_steps(3, 2, duration_s=0.8, window_s=(0.2, 0.6)),  # the load changes between decisions
         [odd, odd],
     ):
         j = PhaseFitness(scs, PLANT, cfg)(th)
@@ -91,6 +92,8 @@ def test_weights_and_config_are_checked() -> None:
         ({"phases": 0}, "PhaseConfig.phases = 0: must be an int >= 1"),
         ({"sigma": -1.0}, "PhaseConfig.sigma = -1.0: must be a finite number > 0"),
         ({"n_val_profiles": 5, "n_profiles": 2}, "PhaseConfig.n_val_profiles = 5: must be <= n_profiles"),
+        ({"n_val_load_steps": 5, "n_load_steps": 2}, "n_val_load_steps = 5: must be <= n_load_steps"),
+        ({"n_load_steps": -1}, "PhaseConfig.n_load_steps = -1: must be an int >= 0"),
     ):
         with pytest.raises(ValueError, match=needle):
             PhaseConfig(**kw)
@@ -115,8 +118,10 @@ def test_train_phase_writes_a_checkpoint_the_bench_loads(data: Path, tmp_path: P
 
     argv = ["train-phase", "--data", str(data), "--out", str(tmp_path / "p"), "--no-progress"]
     small = ["--generations", "3", "--popsize", "4", "--n-val", "3", "--val-every", "1", "--hidden", "2"]
-    assert main([*argv, *small, "--n-profiles", "2", "--n-val-profiles", "1"]) == 0
+    few = ["--n-profiles", "2", "--n-val-profiles", "1", "--n-load-steps", "3", "--n-val-load-steps", "1"]
+    assert main([*argv, *small, *few]) == 0
     summ = json.loads((tmp_path / "p" / "closed_loop.json").read_text())
+    assert (summ["n_train_load_steps"], summ["n_val_load_steps"]) == (2, 1)
     assert summ["generations_run"] == 3 and summ["searched"] == 7 * 2 + 2 + 2 * 9 + 9
     # the kept weights are the best on validation, the start (a constant PID) included
     assert summ["val_geomean_ratio_after"] == min(v for _, v in summ["history"])
@@ -129,11 +134,13 @@ def test_train_phase_writes_a_checkpoint_the_bench_loads(data: Path, tmp_path: P
     with pytest.raises(Exception, match="made for preset"):
         PhaseScheduler.load(tmp_path / "p", preset="paper")
     # a finished checkpoint is not overwritten without --force
-    assert main([*argv, *small]) == 2
+    assert main([*argv, *small, *few]) == 2
 
 
 def test_train_phase_uses_only_the_training_split(data: Path, tmp_path: Path) -> None:
-    cfg = PhaseConfig(generations=1, popsize=4, n_val=3, n_profiles=0, n_val_profiles=0)
+    cfg = PhaseConfig(
+        generations=1, popsize=4, n_val=3, n_profiles=0, n_val_profiles=0, n_load_steps=0, n_val_load_steps=0
+    )
     res = train_phase(data, tmp_path / "p", cfg, log=lambda s: None)
     ds = dataset.LabelDataset.load(data)
     split = ds.split(0)
@@ -145,7 +152,15 @@ def test_candidates_scored_on_dask_give_the_same_weights(data: Path, tmp_path: P
     from agents import checkpoint as ck
 
     cfg = PhaseConfig(
-        hidden=2, generations=2, popsize=4, n_val=3, val_every=1, n_profiles=2, n_val_profiles=1
+        hidden=2,
+        generations=2,
+        popsize=4,
+        n_val=3,
+        val_every=1,
+        n_profiles=2,
+        n_val_profiles=1,
+        n_load_steps=2,
+        n_val_load_steps=1,
     )
     train_phase(data, tmp_path / "one", cfg, log=lambda s: None)
     train_phase(data, tmp_path / "dask", cfg, workers=2, backend="dask", log=lambda s: None)

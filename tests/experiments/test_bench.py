@@ -382,6 +382,8 @@ def test_report_tables_keep_their_columns_and_a_reused_out_keeps_no_stale_figure
         ("fixed", "profiles:3"),
         ("fixed", "profiles:0:1"),
         ("fixed", "profiles:3:x"),
+        ("fixed", "load-steps:3"),
+        ("fixed", "load-steps:0:1"),
     ],
 )
 def test_bench_cli_bad_input_is_one_line_exit_2(
@@ -399,6 +401,19 @@ def test_profiles_spec_is_the_closed_loop_phases_profile_draw() -> None:
     sset = bench.parse_scenarios("profiles:7:4242")
     assert sset.scenarios == training_profiles(7, seed=4242)
     assert all(len(s.setpoint_profile) == 3 and s.duration_s == 1.5 for s in sset.scenarios)
+
+
+def test_load_steps_hold_the_set_point_and_step_the_load_once() -> None:
+    from dcmotor_env.scenario import load_steps
+
+    sset = bench.parse_scenarios("load-steps:50:4242")
+    assert sset.scenarios == load_steps(50, 4242) and sset.scenarios != load_steps(50, 0)
+    for s in sset.scenarios:
+        assert s.is_step and s.duration_s == 1.5
+        (t0, tl0), (t1, tl1) = s.load_profile
+        assert t0 == 0.0 and 0.4 <= t1 <= 1.1 and round(t1, 4) == t1 and 0.0 <= min(tl0, tl1) <= 0.5
+    with pytest.raises(ValueError, match=r"window_s = \(0.5, 2.0\): must satisfy 0 < lo < hi < duration_s"):
+        load_steps(3, 0, window_s=(0.5, 2.0))
 
 
 def test_bench_references_schedule_and_time_optimal(

@@ -245,11 +245,15 @@ def test_closed_loop_weights_do_not_depend_on_the_workers(data: Path, tmp_path: 
     cfg = TrainConfig(recipe="adaptive", closed_loop=cl, **SMALL)
     train(data, tmp_path / "one", cfg, progress=False, workers=1)
     train(data, tmp_path / "two", cfg, progress=False, workers=2)
+    train(data, tmp_path / "dask", cfg, progress=False, workers=2, backend="dask")  # a LocalCluster
     w1, _ = ck.load(tmp_path / "one")
-    w2, _ = ck.load(tmp_path / "two")
-    assert all(np.array_equal(w1[k], w2[k]) for k in w1)
     h1 = json.loads((tmp_path / "one" / "closed_loop.json").read_text())["history"]
-    assert h1 == json.loads((tmp_path / "two" / "closed_loop.json").read_text())["history"]
+    for other in ("two", "dask"):
+        w2, _ = ck.load(tmp_path / other)
+        assert all(np.array_equal(w1[k], w2[k]) for k in w1), other
+        assert h1 == json.loads((tmp_path / other / "closed_loop.json").read_text())["history"]
+    with pytest.raises(ValueError, match="--scheduler tcp://x:1: needs --backend dask"):
+        train(data, tmp_path / "bad", cfg, progress=False, scheduler="tcp://x:1")
     with pytest.raises(ValueError, match="workers = 0"):
         train(data, tmp_path / "bad", cfg, progress=False, workers=0)
     # a forced start: CMA-ES starts from the fixed-PID head; the kept head is still the best on validation
