@@ -30,6 +30,7 @@ import numpy as np
 
 from dcmotor_env.evaluation import Run, evaluate
 from dcmotor_env.metrics import UNDEFINED_TERM_PENALTY
+from dcmotor_env.params import PlantConfig
 from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, random_profiles
 
 HEAD_KEYS = ("head.weight", "head.bias")
@@ -172,7 +173,9 @@ def training_profiles(
     return random_profiles(n, seed, segments, segment_s, change_rpm)
 
 
-def profile_references(profiles: Sequence[Scenario], preset: str, kind: str, seed: int) -> np.ndarray:
+def profile_references(
+    profiles: Sequence[Scenario], preset: str | PlantConfig, kind: str, seed: int
+) -> np.ndarray:
     """J_ref of each profile (``ClosedLoopConfig.profile_reference``): the documented fixed gains', or
     the GA oracle's (the bench's ``ga-oracle`` settings, seeded per profile from ``seed``; J of the gains
     as the env applies them, through a float64 action as the oracle's)."""
@@ -219,7 +222,11 @@ def settling_ramp(settle_s: float, duration_s: float, horizon_s: float) -> float
 
 
 def training_objectives(
-    ctrl: Any, runs: Sequence[Run], shape: Sequence[bool], horizon_s: float, preset: str = "paper"
+    ctrl: Any,
+    runs: Sequence[Run],
+    shape: Sequence[bool],
+    horizon_s: float,
+    preset: str | PlantConfig = "paper",
 ) -> np.ndarray:
     """The fitness's J of ``ctrl``'s ``runs``: eq. 21, except that each step run with ``shape[k]`` that has
     not settled is run on to ``horizon_s`` and pays :func:`settling_ramp` of the time it settles there
@@ -278,7 +285,7 @@ def head_objectives(
     weights: dict[str, np.ndarray],
     thetas: Sequence[np.ndarray],
     scs: Sequence[Scenario],
-    preset: str,
+    preset: str | PlantConfig,
     shape: Sequence[bool] = (),
     horizon_s: float = 0.0,
     keys: Sequence[str] = HEAD_KEYS,
@@ -298,7 +305,7 @@ def head_objectives(
 def finetune_head(
     make_controller: Callable[[dict[str, np.ndarray]], Any],
     weights: dict[str, np.ndarray],
-    preset: str,
+    preset: str | PlantConfig,
     train_scs: Sequence[Scenario],
     train_ref: np.ndarray,
     val_scs: Sequence[Scenario],

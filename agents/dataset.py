@@ -32,7 +32,7 @@ from agents.ga import GAConfig, labeller
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.files import atomic_write, atomic_write_text, loads_strict
 from dcmotor_env.metrics import METRIC_KEYS, check_weights
-from dcmotor_env.params import PRESETS, GainBounds, get_preset
+from dcmotor_env.params import PRESETS, GainBounds, PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario, check_setpoint_range
 
 FORMAT_VERSION = 1
@@ -54,8 +54,8 @@ class LabelConfig:
     n: int
     #: dataset seed (condition i depends on it and i)
     seed: int
-    #: plant preset
-    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
+    #: plant preset, or a ``PlantConfig`` (``dcmotor label --plant FILE``); the manifest records the plant
+    preset: str | PlantConfig = field(default="paper", metadata={"choices": tuple(PRESETS)})
     #: conditions per shard file
     shard_size: int = 25
     weights: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
@@ -114,15 +114,19 @@ class LabelConfig:
     def shard_range(self, k: int) -> range:
         return range(k * self.shard_size, min(self.n, (k + 1) * self.shard_size))
 
+    @property
+    def plant(self) -> PlantConfig:
+        return get_preset(self.preset)
+
     def settings(self) -> dict[str, Any]:
         """The hashed part of the manifest."""
-        plant = get_preset(self.preset)
-        amap = ActionMap(GainBounds())
+        plant = self.plant
+        amap = ActionMap(plant.box)
         return {
             "format_version": FORMAT_VERSION,
             "n": self.n,
             "seed": self.seed,
-            "preset": self.preset,
+            "preset": plant.name,
             "plant": plant.to_dict(),
             "gain_bounds": {"low": list(amap.bounds.low), "high": list(amap.bounds.high)},
             "search_space": {"kind": amap.kind, "decades": list(amap.decades)},
@@ -156,7 +160,7 @@ class LabelConfig:
         return cls(
             n=s["n"],
             seed=s["seed"],
-            preset=s["preset"],
+            preset=settings_plant(s),
             shard_size=s["shard_size"],
             weights=tuple(s["weights"]),
             ga=GAConfig(**s["ga"]),
@@ -170,6 +174,20 @@ class LabelConfig:
                 else {}
             ),
         )
+
+
+def settings_plant(s: dict[str, Any]) -> str | PlantConfig:
+    """The plant a manifest's settings record: the preset's name where the recorded plant is that preset
+    (or none is recorded), else the recorded ``PlantConfig``."""
+    name, rec = s["preset"], s.get("plant")
+    if name in PRESETS and (rec is None or rec == get_preset(name).to_dict()):
+        return str(name)
+    try:
+        if not isinstance(rec, dict):
+            raise ValueError("must be a JSON object (PlantConfig.to_dict())")
+        return PlantConfig.from_dict(rec)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"manifest settings: plant = {rec!r:.80}: {e}") from None
 
 
 def settings_hash(settings: dict[str, Any]) -> str:
@@ -226,8 +244,11 @@ def write_shard(path: Path, arrays: dict[str, np.ndarray], config_hash: str) -> 
     atomic_write(path, lambda f: np.savez(f, **members))
 
 
-def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndarray]:
-    """Load and check one shard; any problem is a ``DatasetError`` naming the file."""
+def read_shard(
+    path: Path, config_hash: str, expect: range, bounds: GainBounds | None = None
+) -> dict[str, np.ndarray]:
+    """Load and check one shard (its gains within ``bounds``, the plant's box; None: the paper's); any
+    problem is a ``DatasetError`` naming the file."""
     try:
         with open(path, "rb") as f:
             blob = f.read()
@@ -243,11 +264,11 @@ def read_shard(path: Path, config_hash: str, expect: range) -> dict[str, np.ndar
     if not np.array_equal(data["index"], np.arange(expect.start, expect.stop)):
         raise DatasetError(f"{path}: holds conditions {data['index'][:3]}..., expected {expect}")
     del data["config_hash"]
-    check_shard(path, data)
+    check_shard(path, data, bounds)
     return data
 
 
-def check_shard(path: Path, data: dict[str, np.ndarray]) -> None:
+def check_shard(path: Path, data: dict[str, np.ndarray], bounds: GainBounds | None = None) -> None:
     """Shapes, types and values a shard must have to be trained on; a ``DatasetError`` naming the file,
     the entry and the rule otherwise (a rewritten or damaged shard never reaches training)."""
     n = data["index"].size
@@ -276,7 +297,8 @@ def check_shard(path: Path, data: dict[str, np.ndarray]) -> None:
         if bad.any():
             row = int(data["index"][np.argwhere(bad)[0][0]])
             raise DatasetError(f"{path}: {key} of condition {row} is not finite; delete the shard and rerun")
-    low, high = np.asarray(GainBounds().low), np.asarray(GainBounds().high)
+    box = bounds or GainBounds()
+    low, high = np.asarray(box.low), np.asarray(box.high)
     out = (data["gains"] < low - 1e-9) | (data["gains"] > high + 1e-9)
     if out.any():
         i, j = np.argwhere(out)[0]
@@ -352,7 +374,7 @@ class LabelDataset:
                 raise DatasetError(
                     f"{p}: missing; rerun the same `dcmotor label` command to finish the dataset"
                 )
-            parts.append(read_shard(p, stored_hash, cfg.shard_range(k)))
+            parts.append(read_shard(p, stored_hash, cfg.shard_range(k), cfg.plant.box))
         arrays = {key: np.concatenate([d[key] for d in parts]) for key in parts[0]}
         return cls(root, manifest, arrays)
 
@@ -362,7 +384,13 @@ class LabelDataset:
 
     @property
     def preset(self) -> str:
+        """The name of the plant the labels were made on (a preset's, or a plant file's)."""
         return str(self.manifest["settings"]["preset"])
+
+    @property
+    def plant(self) -> PlantConfig:
+        """The plant the labels were made on."""
+        return get_preset(settings_plant(self.manifest["settings"]))
 
     def __len__(self) -> int:
         return int(self.arrays["index"].size)

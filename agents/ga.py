@@ -595,6 +595,35 @@ def _tune_vectorized(fit: Fitness, cfg: GAConfig, seeds: Sequence[np.random.Seed
     return [GAResult(fit.action_map.to_gains(best_u[i]), float(best_j[i]), h[i], per) for i in range(c)]
 
 
+GAIN_NAMES = ("Kp", "Ki", "Kd")
+
+
+class GainBoxWarning(UserWarning):
+    """An optimum lies on a bound of the gain box: the box may be too small for the plant."""
+
+
+def on_bounds(gains: np.ndarray, bounds: GainBounds) -> np.ndarray:
+    """(..., 3) whether each gain lies on the box's upper bound, or on a lower bound above 0 (a gain of 0
+    is a choice: no integral, no derivative; a bound above it is a limit)."""
+    g = np.asarray(gains, dtype=np.float64)
+    lo, hi = np.asarray(bounds.low), np.asarray(bounds.high)
+    return (g >= hi * (1 - 1e-9)) | ((lo > 0) & (g <= lo * (1 + 1e-9)))
+
+
+def warn_on_bounds(gains: Sequence[np.ndarray], bounds: GainBounds, where: str) -> None:
+    """Warn (``GainBoxWarning``, once per message) which gains of the optima ``gains`` lie on the box."""
+    import warnings
+
+    hit = on_bounds(np.atleast_2d(np.asarray(gains, dtype=np.float64)), bounds).any(axis=0)
+    for j in np.nonzero(hit)[0]:
+        warnings.warn(
+            f"{where}: an optimum has {GAIN_NAMES[j]} on a bound of the gain box ({bounds.low[j]:g},"
+            f" {bounds.high[j]:g}); the best gains may lie outside it: widen PlantConfig.gain_bounds",
+            GainBoxWarning,
+            stacklevel=3,
+        )
+
+
 def tune(
     scenario: Scenario | dict | str,
     preset: str | PlantConfig = "paper",
@@ -607,11 +636,14 @@ def tune(
 ) -> GAResult:
     """GA-optimal constant gains for one scenario (eq. 21, lower is better)."""
     cfg = config or GAConfig()
-    amap = action_map or ActionMap(bounds or GainBounds())
+    plant = get_preset(preset)
+    amap = action_map or ActionMap(bounds or plant.box)
     sc = as_scenario(scenario)
     ss = _seed_sequence(seed)
-    fit = Fitness([sc], get_preset(preset), amap, weights, cfg.population)
-    return _search([fit], cfg, [ss])[0]
+    fit = Fitness([sc], plant, amap, weights, cfg.population)
+    res = _search([fit], cfg, [ss])[0]
+    warn_on_bounds([res.gains], amap.bounds, "agents.ga.tune")
+    return res
 
 
 def tune_many(
@@ -626,8 +658,8 @@ def tune_many(
     """``tune`` for many conditions; the vectorized engine runs them together, pygad one by one.
     Condition i's result depends only on (scenarios[i], seeds[i], settings), never on the grouping."""
     cfg = config or GAConfig()
-    amap = action_map or ActionMap()
     plant = get_preset(preset)
+    amap = action_map or ActionMap(plant.box)
     if len(scenarios) != len(seeds):
         raise ValueError(f"got {len(scenarios)} scenarios and {len(seeds)} seeds")
     if cfg.engine == "pygad":

@@ -166,8 +166,10 @@ class GainTableController(GainController):
         self.path = path
         self.meta = {"sha256": sha256_file(path)} if path is not None else {}
         self.action_map = ActionMap()
-        plant = get_preset(table.preset)
-        self._plant = plant
+        from agents.artifacts import recorded_plant
+
+        # the plant it was made for (its load estimate); an env's reset gives the run's
+        self._plant = recorded_plant(table.meta.get("plant"), table.preset) or get_preset("paper")
         self._sp: np.ndarray | None = None
         self._gains: np.ndarray | None = None
         self._fresh: np.ndarray | None = None  # envs whose next condition is a step from rest

@@ -11,8 +11,11 @@ and quiet afterwards; the phases give it that, and the condition features let it
 It is trained by CMA-ES on the closed loop alone, every weight of the network (there is no imitation
 phase: the labels are constant gains, and interpolating them is worse than one constant PID,
 docs/results/adaptive.md): the fitness is the mean over the training conditions (and random
-set-point/load profiles) of ``log(J / J_ref)``, eq. 21 against the GA labels (the profiles' J_ref: the
-GA oracle's constant gains per profile), both floored at ``J_FLOOR``. The candidates are scored by
+set-point/load profiles, and steps whose load jumps while the set-point holds) of ``log(J / J_ref)``,
+eq. 21 against the GA labels (the profiles' and load steps' J_ref: the GA oracle's constant gains for
+each), both floored at ``J_FLOOR``. The load steps teach the held gains to reject a disturbance: trained
+without them, the scheduler's quiet last phase let a 0.3 N m load step overshoot 4.4 % (eq. 21 5.2, a
+constant PID's 1.1). The candidates are scored by
 ``PhaseFitness``, the env's step loop on one ``MotorBatch`` (what the vector env does, without its
 bookkeeping), whose objectives equal the evaluation harness's (a test). The weights with the best
 validation score are kept; test conditions are never seen.
@@ -38,7 +41,7 @@ from agents import checkpoint as ck
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import GainController, Task
 from dcmotor_env.metrics import RATIO_FLOOR
-from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, PlantConfig, get_preset
+from dcmotor_env.params import RPM_PER_RAD_S, MotorParams, PlantConfig, get_preset
 from dcmotor_env.procs import CandidatePool
 from dcmotor_env.scenario import LOAD_RANGE_NM, SETPOINT_RANGE_RPM, Scenario
 
@@ -51,6 +54,10 @@ FEATURES = ("speed", "setpoint", "load", "step", "step_size", "direction", "in_b
 #: scores ~1e-6 with the GA's gains)
 J_FLOOR = RATIO_FLOOR
 BAND = 0.02
+#: the motor constants a scheduler for a family of motors (``agents.family``) may also read, from the
+#: plant the env gives at reset (the run's plant file): ``log(c / c0) / scale`` each, c0 the nominal
+#: motor's (recorded in the checkpoint's ``model["motor"]``; a scheduler without it reads none)
+MOTOR_CONSTANTS = ("j", "ra", "la")
 
 
 @dataclass(frozen=True)
@@ -129,9 +136,10 @@ class PhaseConfig:
         return asdict(self)
 
 
-def weight_shapes(phases: int, hidden: int) -> dict[str, tuple[int, ...]]:
-    """The network's tensors: ``w`` / ``b`` (linear), or ``w1``, ``b1``, ``w2``, ``b2`` (one tanh layer)."""
-    n_in, n_out = len(FEATURES), 3 * phases
+def weight_shapes(phases: int, hidden: int, n_motor: int = 0) -> dict[str, tuple[int, ...]]:
+    """The network's tensors: ``w`` / ``b`` (linear), or ``w1``, ``b1``, ``w2``, ``b2`` (one tanh layer);
+    its inputs: ``FEATURES``, then ``n_motor`` motor features (``motor_features``)."""
+    n_in, n_out = len(FEATURES) + n_motor, 3 * phases
     if hidden == 0:
         return {"w": (n_in, n_out), "b": (n_out,)}
     return {"w1": (n_in, hidden), "b1": (hidden,), "w2": (hidden, n_out), "b2": (n_out,)}
@@ -143,10 +151,11 @@ def features(
     """(B, len(FEATURES)) from what the drive measures at a change (the load from the current)."""
     lo, hi = SETPOINT_RANGE_RPM
     span = hi - lo
-    m = plant.motor
+    from dcmotor_env.motor import load_estimate_nm
+
     w = np.asarray(speed_rpm, dtype=np.float64)
     sp = np.asarray(setpoint_rpm, dtype=np.float64)
-    load = m.kt * np.asarray(current_a, dtype=np.float64) - m.b * w * RAD_S_PER_RPM
+    load = load_estimate_nm(plant, w, np.asarray(current_a, dtype=np.float64))
     d = (sp - w) / span
     return np.column_stack(
         [
@@ -159,6 +168,30 @@ def features(
             (np.abs(sp - w) <= BAND * np.abs(sp)).astype(np.float64),
         ]
     )
+
+
+def check_motor_spec(spec: Any) -> dict[str, Any]:
+    """A checkpoint's ``model["motor"]``: ``{"constants": [names of MOTOR_CONSTANTS], "nominal": [c0 of
+    each], "scale": s}``; ``ValueError`` naming what is wrong."""
+    if not isinstance(spec, dict) or set(spec) != {"constants", "nominal", "scale"}:
+        raise ValueError("motor must hold constants, nominal and scale")
+    names, c0, scale = list(spec["constants"]), list(spec["nominal"]), spec["scale"]
+    if not names or len(set(names)) != len(names) or not set(names) <= set(MOTOR_CONSTANTS):
+        raise ValueError(f"motor.constants = {names!r}: must be distinct names of {MOTOR_CONSTANTS}")
+    for name, x in (*zip(["nominal"] * len(c0), c0, strict=True), ("scale", scale)):
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not (math.isfinite(x) and x > 0):
+            raise ValueError(f"motor.{name} = {x!r}: must be finite numbers > 0")
+    if len(c0) != len(names):
+        raise ValueError(f"motor.nominal = {c0!r}: must give one value per constant ({names})")
+    return {"constants": names, "nominal": [float(x) for x in c0], "scale": float(scale)}
+
+
+def motor_features(motors: Sequence[object], spec: dict[str, Any]) -> np.ndarray:
+    """(B, len(spec["constants"])): ``log(c / c0) / scale`` of each motor's constants (scalar arithmetic,
+    so that a motor's features are the same numbers whichever rows it shares a batch with)."""
+    pairs = list(zip(spec["constants"], spec["nominal"], strict=True))
+    rows = [[math.log(float(getattr(m, k)) / c0) / spec["scale"] for k, c0 in pairs] for m in motors]
+    return np.array(rows, dtype=np.float64).reshape(len(rows), len(pairs))
 
 
 def schedule(weights: dict[str, np.ndarray], x: np.ndarray, phases: int) -> np.ndarray:
@@ -193,9 +226,12 @@ class PhaseScheduler(GainController):
             self.phases, self.hidden = int(model["phases"]), int(model["hidden"])
             if self.phases < 1 or self.hidden < 0 or list(model.get("features", [])) != list(FEATURES):
                 raise ValueError("phases >= 1, hidden >= 0 and the features of this version")
+            # a scheduler for a family of motors also reads the motor's constants (agents.family)
+            self.motor_spec = check_motor_spec(model["motor"]) if "motor" in model else None
         except (KeyError, TypeError, ValueError) as e:
             raise ck.CheckpointError(f"{path}: field model = {model!r} is invalid ({e})") from None
-        shapes = weight_shapes(self.phases, self.hidden)
+        self.n_motor = len(self.motor_spec["constants"]) if self.motor_spec else 0
+        shapes = weight_shapes(self.phases, self.hidden, self.n_motor)
         stacked = {k: np.asarray(v, dtype=np.float64) for k, v in weights.items()}
         if set(stacked) != set(shapes):
             raise ck.CheckpointError(f"{path}: weights {sorted(stacked)}, the model needs {sorted(shapes)}")
@@ -209,10 +245,18 @@ class PhaseScheduler(GainController):
             raise ck.CheckpointError(f"{path}: weights must be finite")
         self.target_map = ActionMap()
         self.action_map = ActionMap()
-        self.plant: PlantConfig = get_preset(str(meta.get("preset", "paper")))
+        from agents.artifacts import recorded_plant
+
+        # the plant it was made for (its features' scale); an env's reset gives the run's
+        self.plant: PlantConfig = recorded_plant(meta.get("plant"), str(meta.get("preset"))) or get_preset(
+            "paper"
+        )
         self._sp: np.ndarray | None = None
         self._u = np.zeros((0, self.phases, 3))
         self._age = np.zeros(0, dtype=np.int64)
+        #: (B, n_motor) motor features per row, set after ``reset`` by a fitness whose rows are motors of
+        #: their own (``PhaseFitness``); None: those of ``self.plant``'s motor for every row
+        self.motor_x: np.ndarray | None = None
 
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None, *, preset: str | None = None) -> PhaseScheduler:
@@ -224,7 +268,9 @@ class PhaseScheduler(GainController):
         """One scheduler acting for ``ctrls`` side by side (network ``j`` on the ``j``-th share)."""
         c0 = ctrls[0]
         if len(ctrls) < 2 or any(
-            type(c) is not cls or (c.phases, c.hidden, c.k, c.plant) != (c0.phases, c0.hidden, 1, c0.plant)
+            type(c) is not cls
+            or (c.phases, c.hidden, c.k, c.plant, c.motor_spec)
+            != (c0.phases, c0.hidden, 1, c0.plant, c0.motor_spec)
             for c in ctrls
         ):
             return None
@@ -237,6 +283,7 @@ class PhaseScheduler(GainController):
             self.action_map = task.action_map
             self.plant = task.plant
         self._sp = None
+        self.motor_x = None
 
     def decide_gains(self, obs: np.ndarray, info: dict[str, Any]) -> np.ndarray:
         sp = np.atleast_1d(np.asarray(info["setpoint_rpm"], dtype=np.float64))
@@ -254,7 +301,15 @@ class PhaseScheduler(GainController):
             changed = sp != self._sp
         self._sp = sp.copy()
         if changed.any():
-            x = features(w, sp, i_a, self.plant).reshape(self.k, n // self.k, -1)
+            x = features(w, sp, i_a, self.plant)
+            if self.motor_spec is not None:
+                mx = (
+                    self.motor_x
+                    if self.motor_x is not None
+                    else motor_features([self.plant.motor], self.motor_spec)
+                )
+                x = np.hstack([x, np.broadcast_to(mx, (n, self.n_motor))])
+            x = x.reshape(self.k, n // self.k, -1)
             u = schedule(self.weights, x, self.phases).reshape(n, self.phases, 3)
             self._u[changed] = u[changed]
             self._age[changed] = 0
@@ -265,21 +320,36 @@ class PhaseScheduler(GainController):
 
 
 def meta_for(
-    cfg: PhaseConfig, plant: PlantConfig, results: dict[str, Any], dataset: dict[str, Any]
+    cfg: PhaseConfig,
+    plant: PlantConfig,
+    results: dict[str, Any],
+    dataset: dict[str, Any],
+    motor: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """The checkpoint's metadata; ``motor`` (``check_motor_spec``): the motor features of a scheduler for
+    a family of motors (None: none, as every scheduler before them)."""
     import dcmotor_env
 
     am = ActionMap()
+    model: dict[str, Any] = {
+        "kind": KIND,
+        "phases": cfg.phases,
+        "hidden": cfg.hidden,
+        "features": list(FEATURES),
+    }
+    names = list(FEATURES)
+    source = "info['measured_omega_rpm'], info['setpoint_rpm'], info['current_a'] at each change"
+    if motor is not None:
+        model["motor"] = check_motor_spec(motor)
+        names += [f"log_{c}" for c in model["motor"]["constants"]]
+        source += "; the motor's constants of the plant given at reset"
     return {
         "env_id": "DCMotorPID-v0",
         "preset": plant.name,
         "plant": plant.to_dict(),
         "model_kind": KIND,
-        "model": {"kind": KIND, "phases": cfg.phases, "hidden": cfg.hidden, "features": list(FEATURES)},
-        "feature_spec": {
-            "names": list(FEATURES),
-            "source": "info['measured_omega_rpm'], info['setpoint_rpm'], info['current_a'] at each change",
-        },
+        "model": model,
+        "feature_spec": {"names": names, "source": source},
         "normalization": {
             "setpoint_range_rpm": list(SETPOINT_RANGE_RPM),
             "load_range_nm": list(LOAD_RANGE_NM),
@@ -302,14 +372,43 @@ def meta_for(
 class PhaseFitness:
     """Eq. 21 of ``k`` candidate networks on ``scenarios`` (all of one duration): the env's step loop on
     one ``MotorBatch`` (candidate ``j`` on rows ``j * n`` to ``(j + 1) * n``), the scheduler acting on the
-    info the env would give it, its gains mapped through the env's action as the env maps them."""
+    info the env would give it, its gains mapped through the env's action as the env maps them.
 
-    def __init__(self, scenarios: Sequence[Scenario], plant: PlantConfig, cfg: PhaseConfig) -> None:
+    ``motors`` (one per scenario): row i's motor constants (``MotorBatch.reset``'s ``motor_params``; each
+    with the plant's kt and b, which the load estimate reads), i.e. scenario i on
+    ``plant.replace(motor=motors[i])``; ``motor_spec``: the networks also read the motor features
+    (``check_motor_spec``) of each row's motor."""
+
+    def __init__(
+        self,
+        scenarios: Sequence[Scenario],
+        plant: PlantConfig,
+        cfg: PhaseConfig,
+        motors: Sequence[MotorParams] | None = None,
+        motor_spec: dict[str, Any] | None = None,
+    ) -> None:
         from dcmotor_env.batch import MotorBatch
 
         self.scenarios = list(scenarios)
         self.plant = plant
         self.cfg = cfg
+        self.motors = None if motors is None else list(motors)
+        self.motor_spec = None if motor_spec is None else check_motor_spec(motor_spec)
+        if self.motors is not None:
+            if len(self.motors) != len(self.scenarios):
+                raise ValueError(
+                    f"PhaseFitness: {len(self.motors)} motors for {len(self.scenarios)} scenarios"
+                )
+            m0 = plant.motor
+            if any(not isinstance(m, MotorParams) or (m.kt, m.b) != (m0.kt, m0.b) for m in self.motors):
+                raise ValueError("PhaseFitness: motors must be MotorParams with the plant's kt and b")
+        n_motor = len(self.motor_spec["constants"]) if self.motor_spec else 0
+        self.n_motor = n_motor
+        self.motor_x = (
+            motor_features(self.motors or [plant.motor] * len(self.scenarios), self.motor_spec)
+            if self.motor_spec
+            else None
+        )
         grids = {s.grid(plant)[0] for s in self.scenarios}
         if len(grids) != 1:
             raise ValueError("PhaseFitness: the scenarios must share one duration")
@@ -318,8 +417,8 @@ class PhaseFitness:
 
         self.cols = np.stack([columns(s, plant, cfg.phases) for s in self.scenarios])
         self._start = MotorBatch(plant, len(self.scenarios), stats="objective")
-        self._start.reset(self.scenarios)
-        self.meta = meta_for(cfg, plant, {}, {})
+        self._start.reset(self.scenarios, motor_params=self.motors)
+        self.meta = meta_for(cfg, plant, {}, {}, self.motor_spec)
 
     def __call__(self, thetas: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
         """(k, n) objectives of the candidates ``thetas`` (k, D) (flat weights, ``unflatten``) on the
@@ -328,12 +427,16 @@ class PhaseFitness:
 
         rows = np.arange(len(self.scenarios)) if rows is None else np.asarray(rows, dtype=np.int64)
         k, n = len(thetas), rows.size
-        ctrl = PhaseScheduler(unflatten(np.asarray(thetas), self.cfg), self.meta)
+        ctrl = PhaseScheduler(unflatten(np.asarray(thetas), self.cfg, self.n_motor), self.meta)
         amap = ActionMap()
         ctrl.reset(task=Task(None, self.plant, amap))
+        if self.motor_x is not None:
+            ctrl.motor_x = self.motor_x[np.tile(rows, k)]
         mb = MotorBatch(self.plant, k * n, stats="objective")
         if mb.noisy:
-            mb.reset([self.scenarios[i] for i in np.tile(rows, k)])
+            tiled = np.tile(rows, k)
+            mps = None if self.motors is None else [self.motors[i] for i in tiled]
+            mb.reset([self.scenarios[i] for i in tiled], motor_params=mps)
         else:
             mb.restart_from(self._start, np.tile(rows, k))
         per = self.plant.substeps_per_control
@@ -357,12 +460,12 @@ class PhaseFitness:
         return mb.objective().reshape(k, n)
 
 
-def unflatten(thetas: np.ndarray, cfg: PhaseConfig) -> dict[str, np.ndarray]:
+def unflatten(thetas: np.ndarray, cfg: PhaseConfig, n_motor: int = 0) -> dict[str, np.ndarray]:
     """Flat weight vectors (k, D) -> the network's tensors with a leading axis k (``weight_shapes``
-    order)."""
+    order; ``n_motor`` motor features)."""
     t = np.atleast_2d(thetas)
     out, o = {}, 0
-    for name, shape in weight_shapes(cfg.phases, cfg.hidden).items():
+    for name, shape in weight_shapes(cfg.phases, cfg.hidden, n_motor).items():
         size = int(np.prod(shape))
         out[name] = t[:, o : o + size].reshape(t.shape[0], *shape)
         o += size
@@ -372,12 +475,12 @@ def unflatten(thetas: np.ndarray, cfg: PhaseConfig) -> dict[str, np.ndarray]:
 
 
 def start_vector(
-    cfg: PhaseConfig, gains: Sequence[float] | np.ndarray, rng: np.random.Generator
+    cfg: PhaseConfig, gains: Sequence[float] | np.ndarray, rng: np.random.Generator, n_motor: int = 0
 ) -> np.ndarray:
     """The start: every phase at ``gains`` whatever the features (a constant PID), hidden units random."""
     u = ActionMap().to_action(np.asarray(gains, dtype=np.float64), np.float64)
     parts = []
-    for name, shape in weight_shapes(cfg.phases, cfg.hidden).items():
+    for name, shape in weight_shapes(cfg.phases, cfg.hidden, n_motor).items():
         if name in ("b", "b2"):
             parts.append(np.tile(u, cfg.phases))
         elif name == "w1":
@@ -392,10 +495,16 @@ def log_ratios(j: np.ndarray, ref: np.ndarray, clip: float) -> np.ndarray:
 
 
 def _score(
-    scenarios: Sequence[Scenario], plant: PlantConfig, cfg: PhaseConfig, thetas: np.ndarray
+    scenarios: Sequence[Scenario],
+    plant: PlantConfig,
+    cfg: PhaseConfig,
+    thetas: np.ndarray,
+    motors: Sequence[MotorParams] | None = None,
+    motor_spec: dict[str, Any] | None = None,
 ) -> np.ndarray:
-    """``PhaseFitness(scenarios, plant, cfg)(thetas)``, made where it runs (a worker process)."""
-    return PhaseFitness(scenarios, plant, cfg)(thetas)
+    """``PhaseFitness(scenarios, plant, cfg, motors, motor_spec)(thetas)``, made where it runs (a worker
+    process)."""
+    return PhaseFitness(scenarios, plant, cfg, motors, motor_spec)(thetas)
 
 
 def score(pool: CandidatePool, fit: PhaseFitness, thetas: np.ndarray) -> np.ndarray:
@@ -404,7 +513,10 @@ def score(pool: CandidatePool, fit: PhaseFitness, thetas: np.ndarray) -> np.ndar
     where or in how many groups the candidates are scored."""
     if pool.inline:
         return fit(thetas)
-    calls = [(fit.scenarios, fit.plant, fit.cfg, thetas[g]) for g in pool.groups(len(thetas))]
+    calls = [
+        (fit.scenarios, fit.plant, fit.cfg, thetas[g], fit.motors, fit.motor_spec)
+        for g in pool.groups(len(thetas))
+    ]
     return np.concatenate(pool.map(_score, calls), axis=0)
 
 
@@ -434,7 +546,7 @@ def train_phase(
     CandidatePool.check(workers, backend, scheduler)  # bad arguments before any work
     ds = LabelDataset.load(data)
     out_dir = output_folder(out)
-    plant = get_preset(ds.preset)
+    plant = ds.plant
     split = ds.split(0)
     rng = np.random.default_rng(np.random.SeedSequence([cfg.seed, 31]))
     train_idx = rng.permutation(split.train)
@@ -444,9 +556,9 @@ def train_phase(
     j_label = ds.arrays["objective"]
     t0 = time.perf_counter()
     profiles = random_profiles(cfg.n_profiles, cfg.seed) if cfg.n_profiles else []
-    prof_ref = profile_references(profiles, ds.preset, "oracle", cfg.seed) if profiles else np.zeros(0)
+    prof_ref = profile_references(profiles, plant, "oracle", cfg.seed) if profiles else np.zeros(0)
     disturbed = load_steps(cfg.n_load_steps, cfg.seed) if cfg.n_load_steps else []
-    dist_ref = profile_references(disturbed, ds.preset, "oracle", cfg.seed) if disturbed else np.zeros(0)
+    dist_ref = profile_references(disturbed, plant, "oracle", cfg.seed) if disturbed else np.zeros(0)
     log(
         f"phase scheduler: J_ref of {len(profiles)} profiles and {len(disturbed)} load steps in"
         f" {time.perf_counter() - t0:.0f} s"

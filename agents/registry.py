@@ -56,6 +56,9 @@ class ControllerSpec:
     label: str
     name: str
     arg: str | None = None
+    #: run a learned artifact on a plant other than the one it was made for (``--allow-plant-mismatch``;
+    #: the built controller's ``plant_mismatch`` lists the fields)
+    allow_plant_mismatch: bool = False
 
     def __post_init__(self) -> None:
         if not _is_name(self.name):
@@ -90,7 +93,7 @@ class ControllerSpec:
         return ":" in self.name
 
     def build(self, preset: Any = "paper") -> Any:
-        return make_controller(self.spec, preset)
+        return make_controller(self.spec, preset, allow_plant_mismatch=self.allow_plant_mismatch)
 
     def batched(self) -> bool:
         """Whether it acts on a vector env's batch: the registry's controllers other than the GA oracle;
@@ -178,10 +181,29 @@ def parse_specs(values: str | Iterable[str | ControllerSpec]) -> list[Controller
     return specs
 
 
-def make_controller(spec: str, preset: Any = "paper") -> Any:
-    """Build the controller ``NAME[=ARG]`` stands for (``preset``: refuse artifacts made for another)."""
+#: the registry's names whose controllers are artifacts made for one plant
+LEARNED = ("gain-table", "lstm", "ann", "phase", *SB3_NAMES)
+
+
+def make_controller(spec: str, preset: Any = "paper", *, allow_plant_mismatch: bool = False) -> Any:
+    """Build the controller ``NAME[=ARG]`` stands for on the plant ``preset`` (a preset name or a
+    ``PlantConfig``). A learned artifact (``LEARNED``; without ARG the one shipped for the preset closest
+    to the plant, ``artifacts.artifact_preset``) is refused with ``PlantMismatch`` when the plant it
+    records differs from this one in any field but the name, unless ``allow_plant_mismatch``; the
+    controller's ``plant_mismatch`` then lists the fields. ``preset`` None: no plant check."""
     name, _, path = spec.partition("=")
     arg = path or None
+    if name in LEARNED and preset is not None:
+        from agents.artifacts import artifact_preset, plant_check
+        from dcmotor_env.params import get_preset
+
+        plant = get_preset(preset)
+        # an artifact given by path is judged by its recorded plant alone, not by its preset's name
+        ctrl = _learned(name, arg, None if arg else artifact_preset(plant))
+        record, made_for = artifact_plant(ctrl)
+        where = f"controller {spec!r}" + ("" if arg else f" (shipped for {made_for!r})")
+        ctrl.plant_mismatch = plant_check(where, record, made_for, plant, allow_plant_mismatch)
+        return ctrl
     preset_name = preset if isinstance(preset, str) else getattr(preset, "name", None)
     if name == "fixed":
         from agents.fixed import NOMINAL_GAINS, FixedController
@@ -194,19 +216,17 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
             if len(gains) != 3:
                 raise ValueError(f"controller {spec!r}: fixed=Kp,Ki,Kd takes three numbers, got {arg!r}")
             from agents.fixed import check_in_bounds
-            from dcmotor_env.params import GainBounds
+            from dcmotor_env.params import get_preset
 
-            try:  # the bench's env has the default gain box
+            try:  # the bench's env has the plant's gain box
                 ctrl = FixedController(gains)
-                check_in_bounds(ctrl.gains, GainBounds())
+                check_in_bounds(ctrl.gains, get_preset(preset if preset is not None else "paper").box)
             except ValueError as e:
                 raise ValueError(f"controller {spec!r}: {e}") from None
             return ctrl
         return FixedController(NOMINAL_GAINS)
-    if name == "gain-table":
-        from agents.gain_table import GainTableController
-
-        return GainTableController.load(arg, preset=base_preset(preset_name))
+    if name in LEARNED:
+        return _learned(name, arg, base_preset(preset_name))
     if name == "ga-oracle":
         from agents.ga import GAOracleController, labeller
 
@@ -219,22 +239,6 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
         if arg:
             raise ValueError(f"controller {spec!r}: schedule-oracle takes no argument")
         return ScheduleOracleController()
-    if name == "lstm":
-        from agents.lstm import LSTMController
-
-        return LSTMController.load(arg, preset=base_preset(preset_name))
-    if name == "ann":
-        from agents.mlp import ANNController
-
-        return ANNController.load(arg, preset=base_preset(preset_name))
-    if name == "phase":
-        from agents.phase import PhaseScheduler
-
-        return PhaseScheduler.load(arg, preset=base_preset(preset_name))
-    if name in SB3_NAMES:
-        from agents.sb3 import SB3Controller
-
-        return SB3Controller.load(arg, algo=name, preset=base_preset(preset_name))
     if ":" in name:
         cls = name.partition(":")[2]
         obj = user_class(name)
@@ -247,6 +251,40 @@ def make_controller(spec: str, preset: Any = "paper") -> Any:
                 raise ValueError(f"controller {spec!r}: has no {method}() method")
         return ctrl
     raise ValueError(f"controller {spec!r}: must be one of {', '.join(NAMES)}, NAME=PATH, or module:Class")
+
+
+def _learned(name: str, arg: str | None, preset: str | None) -> Any:
+    """The artifact ``name`` at ``arg`` (None: the one shipped for ``preset``)."""
+    if name == "gain-table":
+        from agents.gain_table import GainTableController
+
+        return GainTableController.load(arg, preset=preset)
+    if name == "lstm":
+        from agents.lstm import LSTMController
+
+        return LSTMController.load(arg, preset=preset)
+    if name == "ann":
+        from agents.mlp import ANNController
+
+        return ANNController.load(arg, preset=preset)
+    if name == "phase":
+        from agents.phase import PhaseScheduler
+
+        return PhaseScheduler.load(arg, preset=preset)
+    from agents.sb3 import SB3Controller
+
+    return SB3Controller.load(arg, algo=name, preset=preset)
+
+
+def artifact_plant(ctrl: Any) -> tuple[Any, str]:
+    """(the plant record, the preset name) a learned controller's artifact carries."""
+    table = getattr(ctrl, "table", None)
+    if table is not None:  # a gain table
+        return table.meta.get("plant"), str(table.preset)
+    meta = ctrl.meta
+    if "env_kwargs" in meta:  # an SB3 model
+        return meta.get("plant"), str(meta["env_kwargs"].get("preset", "paper"))
+    return meta.get("plant"), str(meta.get("preset", "paper"))
 
 
 def user_class(name: str) -> type:

@@ -26,7 +26,7 @@ import numpy as np
 from agents.artifacts import SHIPPED_ROOT, shipped_artifact
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.files import loads_strict, sha256_file
-from dcmotor_env.params import PRESETS, plant_mismatch
+from dcmotor_env.params import PRESETS, get_preset, plant_mismatch
 
 if TYPE_CHECKING:
     from agents.gain_table import GainTableController
@@ -221,10 +221,17 @@ class SB3Controller:
                 raise SB3LoadError(f"{meta_p}: {key} = {meta.get(key)!r}: must be a JSON {typ.__name__}")
         if meta["algo"] not in ALGOS:
             raise SB3LoadError(f"{meta_p}: algo = {meta['algo']!r}: must be one of {ALGOS}")
-        recorded = meta["env_kwargs"].get("preset", "paper")
-        if recorded not in PRESETS:
+        rec = meta["env_kwargs"].get("preset", "paper")
+        if isinstance(rec, dict):  # a plant file's plant (train-sb3 --plant)
+            try:
+                recorded = get_preset(rec).name
+            except (TypeError, ValueError) as e:
+                raise SB3LoadError(f"{meta_p}: env_kwargs preset = {rec!r:.60}: {e}") from None
+        elif rec in PRESETS:
+            recorded = str(rec)
+        else:
             raise SB3LoadError(
-                f"{meta_p}: env_kwargs preset = {recorded!r}: must be one of {sorted(PRESETS)}"
+                f"{meta_p}: env_kwargs preset = {rec!r}: must be one of {sorted(PRESETS)} or a plant"
             )
         digest = sha256_file(p)
         if meta.get("sha256") != digest:

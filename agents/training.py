@@ -37,7 +37,7 @@ from agents.dataset import LabelDataset, Split
 from agents.learned import FEATURE_SPECS
 from agents.models import KINDS, ModelConfig, build_torch
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, GainBounds, get_preset
+from dcmotor_env.params import NOMINAL_GAINS, RAD_S_PER_RPM, GainBounds, PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 
 RECIPES = ("paper", "extended", "adaptive")
@@ -136,7 +136,14 @@ class TrainConfig:
             )
 
 
-def rollout(ctrl: Any, scenarios: list[Scenario], preset: str) -> tuple[np.ndarray, np.ndarray]:
+def meta_plant(meta: dict[str, Any]) -> PlantConfig:
+    """The plant a model's metadata records (its dataset's), by its settings, not its name."""
+    from agents.artifacts import recorded_plant
+
+    return recorded_plant(meta.get("plant"), str(meta["preset"])) or get_preset(str(meta["preset"]))
+
+
+def rollout(ctrl: Any, scenarios: list[Scenario], preset: str | PlantConfig) -> tuple[np.ndarray, np.ndarray]:
     """Closed-loop runs of ``ctrl`` on ``scenarios`` through the evaluation harness: the raw inputs it saw
     at each decision (N, T, n) and each run's objective. After a divergence the last inputs are repeated."""
     from agents.learned import INFO_KEYS, feature_rows
@@ -160,7 +167,7 @@ def closed_loop_objective(
     """Median closed-loop objective of the model with ``weights`` on ``scs``."""
     from dcmotor_env.evaluation import evaluate
 
-    runs = evaluate([("validation", controller(kind, weights, meta))], scs, meta["preset"])
+    runs = evaluate([("validation", controller(kind, weights, meta))], scs, meta_plant(meta))
     return float(np.median([r.objective for r in runs]))
 
 
@@ -197,9 +204,9 @@ def label_rollout_inputs(ds: LabelDataset, spec: str, progress: bool = False) ->
     scs = ds.scenarios(np.arange(len(ds)))
     keys = INFO_KEYS[spec]
     runs = evaluate(
-        [("labels", LabelSchedule(scs, ds.gains))], scs, ds.preset, trace_keys=keys, progress=progress
+        [("labels", LabelSchedule(scs, ds.gains))], scs, ds.plant, trace_keys=keys, progress=progress
     )
-    t_steps = scs[0].grid(get_preset(ds.preset))[0]
+    t_steps = scs[0].grid(ds.plant)[0]
     out = np.empty((len(runs), t_steps, len(FEATURE_SPECS[spec]["names"])))
     for k, r in enumerate(runs):
         f = feature_rows({key: r.trace[key] for key in keys}, spec)
@@ -353,7 +360,7 @@ def prepare(cfg: TrainConfig, ds: LabelDataset, data: str, progress: bool = Fals
             "n_test": int(split.test.size),
         },
         "preset": ds.preset,
-        "plant": get_preset(ds.preset).to_dict(),
+        "plant": ds.plant.to_dict(),
         "env_id": dcmotor_env.ENV_ID,
         "package_version": dcmotor_env.__version__,
         "train_config": {**asdict(cfg), "hidden": list(cfg.hidden)},
@@ -511,7 +518,7 @@ def dagger(
 
     cfg, model, opt, gen = p.cfg, p.model, p.opt, p.gen
     fit_idx, y, s = p.fit_idx, p.y, p.s
-    preset = meta["preset"]
+    preset = meta_plant(meta)
     fit_scs = p.ds.scenarios(fit_idx)
     val_scs = p.ds.scenarios(p.val_idx)
     best_j, best_round = closed_loop_objective(cfg.kind, weights, meta, val_scs), 0
@@ -589,7 +596,7 @@ def closed_loop(
     best, summary = finetune_head(
         lambda w: controller(cfg.kind, w, meta),
         weights,
-        meta["preset"],
+        meta_plant(meta),
         ds.scenarios(fit_idx),
         ref[fit_idx],
         ds.scenarios(val),

@@ -7,7 +7,7 @@ gains. This layer only turns scenarios into the kernel's arrays and reads result
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,6 +16,9 @@ from dcmotor_env import metrics as mt
 from dcmotor_env.motor import make_plant
 from dcmotor_env.params import RAD_S_PER_RPM, RPM_PER_RAD_S, MotorParams, PlantConfig
 from dcmotor_env.scenario import Profile, Scenario
+
+if TYPE_CHECKING:
+    from dcmotor_env.two_mass import TwoMassParams
 
 
 def feature_rows(x: np.ndarray, model: Any) -> np.ndarray:
@@ -57,7 +60,8 @@ def accepted_substeps(s: Scenario, plant: PlantConfig) -> int:
 class MotorBatch:
     """State, profiles and accumulators of ``n`` motors simulated under one ``PlantConfig``.
 
-    ``motor_params`` may differ per motor (robustness studies); the rest of the plant config is shared.
+    ``motor_params`` may differ per motor (robustness studies; of the plant's type: ``TwoMassParams`` on a
+    two-mass drive); the rest of the plant config is shared.
     ``stats`` picks how much the kernel accumulates (``STATS_LEVELS``). ``model`` is the plant the kernel
     runs (``motor.make_plant``: its coefficients, state and substep); the read-outs below go through it
     and the kernel's accessors, never the state's layout.
@@ -108,7 +112,7 @@ class MotorBatch:
         self,
         scenarios: Sequence[Scenario],
         idx: np.ndarray | Sequence[int] | None = None,
-        motor_params: Sequence[MotorParams] | None = None,
+        motor_params: Sequence[MotorParams] | Sequence[TwoMassParams] | None = None,
         noise_keys: np.ndarray | None = None,
     ) -> None:
         """(Re)start motors ``idx`` (default: all) on ``scenarios``: steady state at omega0, PID at rest.

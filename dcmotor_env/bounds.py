@@ -237,14 +237,15 @@ def time_optimal(
     ``dt_s`` [s]: the length of the intervals over which the voltage is constant (default: the plant's
     substep ``plant.dt_s``); the scenario's duration and changes must be on its grid. ``weights``: eq. 21's.
 
-    None where the bound is undefined: no supply limit (the minimum time is then 0); a set-point whose
+    None where the bound is undefined: no supply limit (the minimum time is then 0); a plant type other
+    than the DC motor (the LP models its two states only: not the two-mass drive); a set-point whose
     steady state needs more than the supply or current limit; a transfer that cannot finish before the
     segment ends; a load that changes where the set-point does not.
     """
     plant = get_preset(plant)
     sc = as_scenario(scenario)
     w = mt.check_weights(weights)
-    if plant.voltage_limit_v is None:
+    if plant.voltage_limit_v is None or not isinstance(plant.motor, MotorParams):
         return None
     dt = plant.dt_s if dt_s is None else float(dt_s)
     if not (math.isfinite(dt) and dt > 0.0):
@@ -253,7 +254,7 @@ def time_optimal(
     segments = _segments(sc, dt, n_total)
     if segments is None:
         return None
-    p = plant.motor
+    p = plant.motor  # a MotorParams (checked above)
     for s in segments:
         i_ss = p.steady_current_a(s.setpoint_rad_s, s.load_nm)
         if abs(p.steady_voltage_v(s.setpoint_rad_s, s.load_nm)) > plant.vmax or abs(i_ss) > plant.imax:

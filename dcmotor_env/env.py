@@ -46,7 +46,7 @@ class EnvConfig:
     ) -> EnvConfig:
         j_scale = v.positive("DCMotorPID-v0", "reward_j_scale", reward_j_scale)
         if gain_bounds is None:
-            gb = GainBounds()
+            gb = get_preset(preset).box  # the plant's
         elif isinstance(gain_bounds, GainBounds):
             gb = gain_bounds
         else:

@@ -2,9 +2,10 @@
 
 This is the only copy of the control law and of the motor loop in the package; the env, the vector env,
 :func:`dcmotor_env.simulate`, the GA fitness and the benchmark all call :func:`advance` (through
-``MotorBatch``). The plant is a seam: an object (``dcmotor_env.motor.DCMotor``) with its per-motor
-coefficient records, its drive options record, its columns of the state and the numba functions of its
-substep (``kernel_parts``), which each compiled variant inlines; the compiled function takes the state, the
+``MotorBatch``). The plant is a seam: an object (``dcmotor_env.motor.DCMotor``, or another plant type of
+``motor.plant_types()`` such as ``dcmotor_env.two_mass.TwoMassDrive``) with its per-motor coefficient
+records, its drive options record, its columns of the state and the numba functions of its substep
+(``kernel_parts``), which each compiled variant inlines; the compiled function takes the state, the
 gains, the plant's two records, the law's record (``law_record``), the profiles and the outputs. This
 module is the one reader of the state's layout (the read-outs at the end; the plant's columns through the
 plant).
@@ -49,7 +50,7 @@ from dcmotor_env.metrics import (
     acc_sums,
     acc_window,
 )
-from dcmotor_env.motor import DCMotor, noise_samples, speed_noise
+from dcmotor_env.motor import noise_samples, plant_types, speed_noise
 from dcmotor_env.params import RPM_PER_RAD_S, PlantConfig
 
 # numba keys its on-disk cache by this file's timestamp only: the metrics functions it inlines (and NACC)
@@ -366,11 +367,14 @@ def _make_kernel(plant_type: Any, variant: str, level: int, parallel: bool):  # 
 
     # Each variant gets its own name: numba's on-disk cache is keyed by the function's qualified name and
     # source line, so variants sharing one name would load each other's machine code.
-    plant_file = sys.modules[plant_type.__module__].__file__
-    plant_digest = hashlib.sha256(Path(plant_file).read_bytes()).hexdigest()[:10]  # type: ignore[arg-type]
+    # the plant's digest: of each module whose numba code it inlines (``plant_type.sources``)
+    plant_digest = "_".join(
+        hashlib.sha256(Path(sys.modules[m].__file__).read_bytes()).hexdigest()[:10]  # type: ignore[arg-type]
+        for m in plant_type.sources
+    )
     name = (
-        f"advance_{plant_type.kind}_{variant}_level{level}_{'parallel' if parallel else 'serial'}"
-        f"_{plant_digest}_{_METRICS_DIGEST}"
+        f"advance_{plant_type.kind.replace('-', '_')}_{variant}_level{level}"
+        f"_{'parallel' if parallel else 'serial'}_{plant_digest}_{_METRICS_DIGEST}"
     )
     # the plant's functions are globals of this variant only (not closure cells: numba's cache index would
     # pickle them)
@@ -390,7 +394,7 @@ def _make_kernel(plant_type: Any, variant: str, level: int, parallel: bool):  # 
 #: Compiled on first use (numba compiles a variant on its first call and caches it on disk).
 _KERNELS = {
     (pt.kind, vr, lv, par): _make_kernel(pt, vr, lv, par)
-    for pt in (DCMotor,)
+    for pt in plant_types()
     for vr in pt.variants
     for lv in (0, 1, 2)
     for par in (False, True)

@@ -8,19 +8,23 @@ A plant is one object (:class:`DCMotor`) that the kernel (``dcmotor_env.kernel``
   measured speed), with the steady state a run starts from and named read-outs (``speed_rad_s``,
   ``current_a``, ``measured_speed_rad_s``, ``load_estimate_nm``); nothing outside this module indexes it;
 * the numba functions of one substep (:func:`kernel_parts`), which the kernel inlines into its motor loops:
-  the drive's voltage (supply and current limits), the exact ZOH step with the shaft angle, the encoder and
-  sensor noise, and the divergence test.
+  the drive around the motor (:func:`drive_parts`: the voltage it applies under its supply and current
+  limits, the encoder and sensor noise; the one copy, which every plant type uses) and the motor's own part
+  (the exact ZOH step with the shaft angle, and the divergence test).
 
-A second plant type is another module with the same interface (``make_plant`` picks it from the config);
-the kernel, ``MotorBatch``, the envs and the controllers read the plant through it only.
+A second plant type is another module with the same interface (``make_plant`` picks it by
+``PlantConfig.motor.kind`` among ``plant_types()``); the kernel, ``MotorBatch``, the envs and the controllers
+read the plant through it only. The two-mass drive (``dcmotor_env.two_mass``: this motor driving a load
+through an elastic shaft) is one; docs/plant-types.md says how to add another.
 """
 
 from __future__ import annotations
 
 import math
 from collections import namedtuple
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import SimpleNamespace
+from typing import Any
 
 import numba as nb
 import numpy as np
@@ -88,32 +92,50 @@ def noise_samples(key: np.ndarray, k: np.ndarray) -> np.ndarray:
     return out
 
 
-# -- the kernel's side: one chunk of motors ------------------------------------------------------------
-#: Chunk-local structure of arrays of the plant, ``(f, nkey)``: the rows of ``f`` (NF, width) are these:
-#: state (ci .. cy), coefficients (a11 .. t_v, inv_bv1), the load's constant inputs between events
-#: (f1 .. f3) and the sensor noise (nstd); ``nkey`` the noise keys. One 2-d array of a fixed width (the
-#: kernel's chunk), not one array per field: its rows are then a constant distance apart, so LLVM sees that
-#: the motor loops' stores cannot alias its loads without a runtime check per pair of arrays (with ~20
-#: arrays there were too many, and the drive's loop did not vectorise). (Not a namedtuple: numba 0.68's
-#: parfors share a namedtuple made in a prange body between threads.)
-CHUNK_FIELDS = ("ci", "cw", "cth", "cq", "cy", "a11", "a12", "a21", "a22", "bv1", "bv2", "t_i", "t_w", "t_v",
-                "inv_bv1", "f1", "f2", "f3", "nstd")  # fmt: skip
-(CI, CW, CTH, CQ, CY, A11, A12, A21, A22, BV1, BV2, T_I, T_W, T_V, INV_BV1, F1, F2, F3, NSTD) = range(
-    len(CHUNK_FIELDS)
-)
-NF = len(CHUNK_FIELDS)
+# -- the kernel's side: the drive around any plant type's mechanism ------------------------------------
 #: ``DRIVE_DTYPE``'s fields as plain scalars, read once per kernel call.
 DriveOpts = namedtuple("DriveOpts", "vmax imax counts_per_rad w_per_count w_lim")
+#: The rows of a plant type's chunk (its ``CHUNK_FIELDS``) that the drive uses by name: the armature
+#: current and the motor speed (the mechanism's: the read-outs, the ideal measurement), the motor angle, its
+#: count and the measurement (the encoder's, which the drive loads and stores), 1 / bv1 (the current
+#: regulator's) and the sensor noise's std.
+DRIVE_FIELDS = ("ci", "cw", "cth", "cq", "cy", "inv_bv1", "nstd")
 
 
-def kernel_parts(variant: str) -> SimpleNamespace:
-    """The numba functions the kernel inlines for ``variant`` (``VARIANTS``); each works on motor ``m`` of a
-    chunk (``CHUNK_FIELDS``). ``drive`` and ``noisy`` are compile-time constants, so a variant carries no
-    code it does not need (even untaken, it would keep the motor loops from vectorising)."""
+def drive_parts(
+    variant: str,
+    chunk_fields: Sequence[str],
+    state_names: Sequence[str],
+    mechanism: Callable[[bool], SimpleNamespace],
+) -> SimpleNamespace:
+    """The numba functions the kernel inlines for ``variant`` (``VARIANTS``) of a plant type (its
+    ``kernel_parts``), each on motor ``m`` of a chunk (``chunk_fields``, which include ``DRIVE_FIELDS``):
+    the one copy of the drive (supply and current limits, the anti-windup's test, encoder, sensor noise)
+    around the plant type's ``mechanism(drive)``, njit'd functions on the chunk's rows ``f`` and a motor's
+    record ``mo`` (with fields ``bv1``, ``noise_std``, ``noise_key``):
+
+    * ``load(f, mo, x, b, m, c0)``, ``store(f, x, b, m, c0)``: its state (all of ``state_names`` but the
+      drive's ``angle``, ``count`` and ``measured_speed``) and, on load, its coefficients;
+    * ``set_load(f, mo, m, tl)``: the constant inputs of load torque ``tl`` until the next event;
+    * ``idle_current(f, m)``: the current at the end of this substep with no voltage (the regulator adds
+      ``bv1 V`` to it);
+    * ``step(f, m, v, live, o)``: the exact ZOH substep of ``v`` [V], kept only if ``live`` and not diverged
+      (``ok``; its divergence test); returns ``(ok, th_n, w_n)``, the new motor angle (``drive`` only: from
+      row ``cth``) and speed.
+
+    ``drive`` and ``noisy`` are compile-time constants, so a variant carries no code it does not need (even
+    untaken, it would keep the motor loops from vectorising); so are the row and column numbers below
+    (closure cells of ints, which numba freezes as it does module globals)."""
     if variant not in VARIANTS:
         raise ValueError(f"variant = {variant!r}: must be one of {VARIANTS}")
     noisy = variant == "noisy"
     drive = variant != "ideal"
+    mech = mechanism(drive)
+    mech_load, mech_store, mech_set_load = mech.load, mech.store, mech.set_load
+    idle_current, mech_step = mech.idle_current, mech.step
+    NF = len(chunk_fields)
+    CI, CW, CTH, CQ, CY, INV_BV1, NSTD = (chunk_fields.index(n) for n in DRIVE_FIELDS)
+    S_TH, S_Q, S_Y = (state_names.index(n) for n in ("angle", "count", "measured_speed"))
 
     @nb.njit(inline="always")
     def options(drive_rec):  # type: ignore[no-untyped-def]
@@ -128,47 +150,38 @@ def kernel_parts(variant: str) -> SimpleNamespace:
     @nb.njit(inline="always")
     def load(ch, motors, x, b, m, c0):  # type: ignore[no-untyped-def]
         mo = motors[b]
-        ch[0][CI, m] = x[b, c0 + S_I]
-        ch[0][CW, m] = x[b, c0 + S_W]
-        ch[0][CY, m] = x[b, c0 + S_Y]
-        ch[0][A11, m] = mo.a11
-        ch[0][A12, m] = mo.a12
-        ch[0][A21, m] = mo.a21
-        ch[0][A22, m] = mo.a22
-        ch[0][BV1, m] = mo.bv1
-        ch[0][BV2, m] = mo.bv2
+        f = ch[0]
+        mech_load(f, mo, x, b, m, c0)
         if drive:
-            ch[0][CTH, m] = x[b, c0 + S_TH]
-            ch[0][CQ, m] = x[b, c0 + S_Q]
-            ch[0][T_I, m] = mo.th_i
-            ch[0][T_W, m] = mo.th_w
-            ch[0][T_V, m] = mo.th_v
-            ch[0][INV_BV1, m] = 1.0 / mo.bv1
+            f[CY, m] = x[b, c0 + S_Y]
+            f[CTH, m] = x[b, c0 + S_TH]
+            f[CQ, m] = x[b, c0 + S_Q]
+            f[INV_BV1, m] = 1.0 / mo.bv1
         if noisy:
-            ch[0][NSTD, m] = mo.noise_std
+            f[NSTD, m] = mo.noise_std
             ch[1][m] = mo.noise_key
 
     @nb.njit(inline="always")
     def store(ch, x, b, m, c0):  # type: ignore[no-untyped-def]
-        x[b, c0 + S_I] = ch[0][CI, m]
-        x[b, c0 + S_W] = ch[0][CW, m]
-        x[b, c0 + S_Y] = ch[0][CY, m]
+        f = ch[0]
+        mech_store(f, x, b, m, c0)
         if drive:
-            x[b, c0 + S_TH] = ch[0][CTH, m]
-            x[b, c0 + S_Q] = ch[0][CQ, m]
+            x[b, c0 + S_Y] = f[CY, m]
+            x[b, c0 + S_TH] = f[CTH, m]
+            x[b, c0 + S_Q] = f[CQ, m]
+        else:
+            # the ideal measurement is the true speed, written here: kept in row cy every substep (after the
+            # mechanism's state), it stopped the two-mass drive's ideal loop from vectorising
+            x[b, c0 + S_Y] = f[CW, m]
 
     @nb.njit(inline="always")
     def set_load(ch, motors, b, m, tl):  # type: ignore[no-untyped-def]
         """The load torque ``tl`` [N m] in force until the next event: its constant inputs."""
-        mo = motors[b]
-        ch[0][F1, m] = mo.bt1 * tl
-        ch[0][F2, m] = mo.bt2 * tl
-        if drive:
-            ch[0][F3, m] = mo.th_t * tl
+        mech_set_load(ch[0], motors[b], m, tl)
 
     @nb.njit(inline="always")
     def speed(ch):  # type: ignore[no-untyped-def]
-        """The chunk's true speeds [rad/s] (for the metrics and the records)."""
+        """The chunk's (motor) speeds [rad/s]: what the metrics and the records score."""
         return ch[0][CW]
 
     @nb.njit(inline="always")
@@ -185,9 +198,10 @@ def kernel_parts(variant: str) -> SimpleNamespace:
         """The voltage the drive applies for the PID's ``vu``: the current regulator's cap (the voltages
         that put i at +-imax at the end of this substep), then the supply."""
         if drive:
-            base = ch[0][A11, m] * ch[0][CI, m] + ch[0][A12, m] * ch[0][CW, m] + ch[0][F1, m]
-            v_lo = (-o.imax - base) * ch[0][INV_BV1, m]
-            v_hi = (o.imax - base) * ch[0][INV_BV1, m]
+            f = ch[0]
+            base = idle_current(f, m)
+            v_lo = (-o.imax - base) * f[INV_BV1, m]
+            v_hi = (o.imax - base) * f[INV_BV1, m]
             return min(max(min(max(vu, v_lo), v_hi), -o.vmax), o.vmax)
         return min(max(vu, -o.vmax), o.vmax)
 
@@ -200,29 +214,21 @@ def kernel_parts(variant: str) -> SimpleNamespace:
 
     @nb.njit(inline="always")
     def step(ch, m, v, live, k_next, o):  # type: ignore[no-untyped-def]
-        """One substep of ``v`` [V] from t_k: the state at t_{k+1}, kept only if the motor was ``live`` and
-        has not diverged (returned); the measurement at t_{k+1}."""
-        w = ch[0][CW, m]
-        cur = ch[0][CI, m]
-        if drive:
-            th_n = ch[0][CTH, m] + ch[0][T_I, m] * cur + ch[0][T_W, m] * w + ch[0][T_V, m] * v + ch[0][F3, m]
-        i_n = ch[0][A11, m] * cur + ch[0][A12, m] * w + ch[0][BV1, m] * v + ch[0][F1, m]
-        w_n = ch[0][A21, m] * cur + ch[0][A22, m] * w + ch[0][BV2, m] * v + ch[0][F2, m]
-        # a non-finite value fails these comparisons too
-        ok = live & (abs(w_n) < o.w_lim) & (abs(i_n) < 1e12)
+        """One substep of ``v`` [V] from t_k: the mechanism's state at t_{k+1}, kept only if the motor was
+        ``live`` and has not diverged (returned); the measurement at t_{k+1}."""
+        f = ch[0]
+        # the mechanism keeps its state before the drive its measurement: so both plant types' loops
+        # vectorise (the other way round, the DC motor's drive loop did not)
+        ok, th_n, w_n = mech_step(f, m, v, live, o)
         if drive:
             # the measurement at t_{k+1}: counts over this substep, plus noise
             qn = np.floor(th_n * o.counts_per_rad)
-            y_n = (qn - ch[0][CQ, m]) * o.w_per_count if o.counts_per_rad > 0.0 else w_n
+            y_n = (qn - f[CQ, m]) * o.w_per_count if o.counts_per_rad > 0.0 else w_n
             if noisy:
-                y_n = y_n + ch[0][NSTD, m] * speed_noise(ch[1][m], k_next)
-            ch[0][CTH, m] = th_n if ok else ch[0][CTH, m]
-            ch[0][CQ, m] = qn if ok else ch[0][CQ, m]
-            ch[0][CY, m] = y_n if ok else ch[0][CY, m]
-        else:
-            ch[0][CY, m] = w_n if ok else w
-        ch[0][CI, m] = i_n if ok else cur
-        ch[0][CW, m] = w_n if ok else w
+                y_n = y_n + f[NSTD, m] * speed_noise(ch[1][m], k_next)
+            f[CTH, m] = th_n if ok else f[CTH, m]
+            f[CQ, m] = qn if ok else f[CQ, m]
+            f[CY, m] = y_n if ok else f[CY, m]
         return ok
 
     return SimpleNamespace(
@@ -240,21 +246,102 @@ def kernel_parts(variant: str) -> SimpleNamespace:
     )
 
 
+# -- the DC motor's mechanism --------------------------------------------------------------------------
+#: Chunk-local structure of arrays of the plant, ``(f, nkey)``: the rows of ``f`` (NF, width) are these:
+#: state (ci .. cy), coefficients (a11 .. t_v, inv_bv1), the load's constant inputs between events
+#: (f1 .. f3) and the sensor noise (nstd); ``nkey`` the noise keys. One 2-d array of a fixed width (the
+#: kernel's chunk), not one array per field: its rows are then a constant distance apart, so LLVM sees that
+#: the motor loops' stores cannot alias its loads without a runtime check per pair of arrays (with ~20
+#: arrays there were too many, and the drive's loop did not vectorise). (Not a namedtuple: numba 0.68's
+#: parfors share a namedtuple made in a prange body between threads.)
+CHUNK_FIELDS = ("ci", "cw", "cth", "cq", "cy", "a11", "a12", "a21", "a22", "bv1", "bv2", "t_i", "t_w", "t_v",
+                "inv_bv1", "f1", "f2", "f3", "nstd")  # fmt: skip
+(CI, CW, CTH, CQ, CY, A11, A12, A21, A22, BV1, BV2, T_I, T_W, T_V, INV_BV1, F1, F2, F3, NSTD) = range(
+    len(CHUNK_FIELDS)
+)
+NF = len(CHUNK_FIELDS)
+
+
+def _rigid_rotor(drive: bool) -> SimpleNamespace:
+    """The DC motor's part of the substep (``drive_parts``' ``mechanism``): state (i, w), the 2 x 2 ZOH,
+    and with ``drive`` the motor angle."""
+
+    @nb.njit(inline="always")
+    def load(f, mo, x, b, m, c0):  # type: ignore[no-untyped-def]
+        f[CI, m] = x[b, c0 + S_I]
+        f[CW, m] = x[b, c0 + S_W]
+        f[A11, m] = mo.a11
+        f[A12, m] = mo.a12
+        f[A21, m] = mo.a21
+        f[A22, m] = mo.a22
+        f[BV1, m] = mo.bv1
+        f[BV2, m] = mo.bv2
+        if drive:
+            f[T_I, m] = mo.th_i
+            f[T_W, m] = mo.th_w
+            f[T_V, m] = mo.th_v
+
+    @nb.njit(inline="always")
+    def store(f, x, b, m, c0):  # type: ignore[no-untyped-def]
+        x[b, c0 + S_I] = f[CI, m]
+        x[b, c0 + S_W] = f[CW, m]
+
+    @nb.njit(inline="always")
+    def set_load(f, mo, m, tl):  # type: ignore[no-untyped-def]
+        f[F1, m] = mo.bt1 * tl
+        f[F2, m] = mo.bt2 * tl
+        if drive:
+            f[F3, m] = mo.th_t * tl
+
+    @nb.njit(inline="always")
+    def idle_current(f, m):  # type: ignore[no-untyped-def]
+        return f[A11, m] * f[CI, m] + f[A12, m] * f[CW, m] + f[F1, m]
+
+    @nb.njit(inline="always")
+    def step(f, m, v, live, o):  # type: ignore[no-untyped-def]
+        w = f[CW, m]
+        cur = f[CI, m]
+        th_n = 0.0
+        if drive:
+            th_n = f[CTH, m] + f[T_I, m] * cur + f[T_W, m] * w + f[T_V, m] * v + f[F3, m]
+        i_n = f[A11, m] * cur + f[A12, m] * w + f[BV1, m] * v + f[F1, m]
+        w_n = f[A21, m] * cur + f[A22, m] * w + f[BV2, m] * v + f[F2, m]
+        # a non-finite value fails these comparisons too
+        ok = live & (abs(w_n) < o.w_lim) & (abs(i_n) < 1e12)
+        f[CI, m] = i_n if ok else cur
+        f[CW, m] = w_n if ok else w
+        return ok, th_n, w_n
+
+    return SimpleNamespace(load=load, store=store, set_load=set_load, idle_current=idle_current, step=step)
+
+
+def kernel_parts(variant: str) -> SimpleNamespace:
+    """The numba functions the kernel inlines for ``variant`` (``VARIANTS``): the drive (``drive_parts``)
+    around the rigid rotor."""
+    return drive_parts(variant, CHUNK_FIELDS, STATE_NAMES, _rigid_rotor)
+
+
 # -- the Python side -----------------------------------------------------------------------------------
 class DCMotor:
     """``n`` DC motors of one ``PlantConfig`` (``motor_params`` may differ per motor): the records the kernel
     reads and the read-outs of the plant's state rows (``STATE_NAMES``)."""
 
     kind = "dc"
-    state_names = STATE_NAMES
+    state_names: tuple[str, ...] = STATE_NAMES
     variants = VARIANTS
+    #: the class of this plant's parameters, its records and which of their fields ``_record`` fills
+    params_type: type = MotorParams
+    motor_dtype = MOTOR_DTYPE
+    record_names: tuple[str, ...] = (*COEF_NAMES, "kt", "b", "ra", "ke")
+    #: the modules whose numba code the kernel inlines for this plant: their digests name its variants
+    sources: tuple[str, ...] = (__name__,)
     kernel_parts = staticmethod(kernel_parts)
 
     def __init__(self, config: PlantConfig, n: int) -> None:
         self.config = config
         self.n = n
         self.dt = config.dt_s
-        self.motors = np.zeros(n, dtype=MOTOR_DTYPE)
+        self.motors = np.zeros(n, dtype=self.motor_dtype)
         self.set_params(np.arange(n), [config.motor] * n)
         self.motors["noise_std"] = config.speed_noise_std_rpm * RAD_S_PER_RPM
         self.counts_per_rad = config.encoder_counts_per_rev / (2.0 * np.pi)
@@ -277,17 +364,25 @@ class DCMotor:
             return "drive"
         return "ideal"
 
-    def set_params(self, ids: np.ndarray | Sequence[int], params: Sequence[MotorParams]) -> None:
-        """Give motors ``ids`` the constants ``params`` (their ZOH coefficients on this plant's dt)."""
+    def set_params(
+        self, ids: np.ndarray | Sequence[int], params: Sequence[Any]
+    ) -> None:
+        """Give motors ``ids`` the constants ``params`` (their ZOH coefficients on this plant's dt); each of
+        this plant type's parameter class (``params_type``)."""
+        bad = [p for p in params if not isinstance(p, self.params_type)]
+        if bad:
+            raise ValueError(
+                f"motor params = {bad[0]!r}: must be a {self.params_type.__name__} on a {self.kind!r} plant"
+            )
         ids = np.asarray(ids, dtype=np.int64)
         if len(set(params)) == 1:  # one motor for all (the usual case): one record, broadcast
             rows = np.asarray([self._record(params[0])])
         else:
             rows = np.asarray([self._record(p) for p in params])
-        for i, name in enumerate((*COEF_NAMES, "kt", "b", "ra", "ke")):
+        for i, name in enumerate(self.record_names):
             self.motors[name][ids] = rows[:, i]
 
-    def _record(self, p: MotorParams) -> tuple[float, ...]:
+    def _record(self, p: Any) -> tuple[float, ...]:  # a params_type (set_params checked)
         return (*(float(c) for c in zoh_coefficients(p, self.dt)), p.kt, p.b, p.ra, p.ke)
 
     def set_noise_keys(self, ids: np.ndarray, keys: np.ndarray) -> None:
@@ -298,7 +393,7 @@ class DCMotor:
 
     def take(self, rows: np.ndarray) -> DCMotor:
         """A plant of motors ``rows`` of this one."""
-        out = object.__new__(DCMotor)
+        out = object.__new__(type(self))
         out.__dict__.update(self.__dict__)
         out.motors = self.motors[rows]
         out.n = len(rows)
@@ -352,14 +447,39 @@ class DCMotor:
 
 def load_estimate_nm(config: PlantConfig, omega_rpm: np.ndarray, current_a: np.ndarray) -> np.ndarray:
     """The load torque that would hold speed ``omega_rpm`` at ``current_a`` on ``config``'s motor in steady
-    state, ``Kt i - b w`` (what the gain table reads a condition's load from)."""
+    state, ``Kt i - b w`` (what the gain table reads a condition's load from); on a two-mass drive, whose
+    speeds are equal in steady state, ``Kt i - (b + b_load) w``."""
     m = config.motor
+    if not isinstance(m, MotorParams):
+        return m.steady_load_nm(omega_rpm * RAD_S_PER_RPM, current_a)
     return m.kt * current_a - m.b * omega_rpm * RAD_S_PER_RPM
 
 
+#: every plant type by the kind of its parameters (``params.MOTOR_KINDS``): "module:Class", imported
+#: when first needed, as ``params.MOTOR_KINDS`` (a plant type's module imports this one)
+PLANT_TYPES: dict[str, str] = {
+    "dc": "dcmotor_env.motor:DCMotor",
+    "two-mass": "dcmotor_env.two_mass:TwoMassDrive",
+}
+
+
+def plant_types() -> tuple[type[DCMotor], ...]:
+    """Every plant type (``kind``: that of its parameters, ``params.MOTOR_KINDS``)."""
+    import importlib
+
+    out = []
+    for spec in PLANT_TYPES.values():
+        module, _, name = spec.partition(":")
+        out.append(getattr(importlib.import_module(module), name))
+    return tuple(out)
+
+
 def make_plant(config: PlantConfig, n: int) -> DCMotor:
-    """The plant of ``n`` motors of ``config`` (the DC motor: the one plant type so far)."""
-    return DCMotor(config, n)
+    """The plant of ``n`` motors of ``config``: the type of ``config.motor.kind``."""
+    for pt in plant_types():
+        if pt.kind == config.motor.kind:
+            return pt(config, n)
+    raise ValueError(f"PlantConfig.motor.kind = {config.motor.kind!r}: no plant type has it")
 
 
-__all__ = ["DCMotor", "load_estimate_nm", "make_plant", "noise_samples", "speed_noise"]
+__all__ = ["DCMotor", "load_estimate_nm", "make_plant", "noise_samples", "plant_types", "speed_noise"]

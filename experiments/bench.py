@@ -275,6 +275,19 @@ def table1_layout(runs: Sequence[Run]) -> str:
     return "\n".join(lines)
 
 
+def mismatch_lines(specs: Sequence[ControllerSpec], ctrls: Sequence[Any]) -> list[str]:
+    """A report's line for each learned controller that ran on another plant than the one it was made for
+    (``--allow-plant-mismatch``; without it such a controller is refused before any run)."""
+    from dcmotor_env.params import describe_differences
+
+    return [
+        f"- **plant mismatch** (run with --allow-plant-mismatch): `{s.label}` was made for another plant:"
+        f" {describe_differences(c.plant_mismatch, 'here', 'in the artifact')}"
+        for s, c in zip(specs, ctrls, strict=True)
+        if getattr(c, "plant_mismatch", None)
+    ]
+
+
 def provenance(
     specs: Sequence[ControllerSpec], ctrls: Sequence[Any], source: str, plant: PlantConfig, seed: int
 ) -> list[str]:
@@ -283,8 +296,9 @@ def provenance(
         for s, c in zip(specs, ctrls, strict=True)
     ]
     return [
+        *mismatch_lines(specs, ctrls),
         f"- scenarios: {source}",
-        f"- preset `{plant.name}`: `{json.dumps(plant.to_dict(), sort_keys=True, default=str)}`",
+        f"- plant `{plant.name}`: `{json.dumps(plant.to_dict(), sort_keys=True, default=str)}`",
         f"- seed {seed} (every run: env.reset(seed) and controller.reset(seed))",
         f"- dcmotor-pid {dcmotor_env.__version__}, Python {platform.python_version()},"
         f" numpy {np.__version__}",
@@ -296,7 +310,7 @@ def provenance(
 def run(
     controllers: Sequence[str | ControllerSpec],
     scenarios: ScenarioSet | Sequence[Scenario],
-    preset: str = "paper",
+    preset: str | PlantConfig = "paper",
     out: str | Path = "runs/bench",
     *,
     workers: int | None = None,
@@ -304,12 +318,17 @@ def run(
     seed: int = 0,
     reference: str | None = None,
     references: Sequence[str] = (),
+    allow_plant_mismatch: bool = False,
 ) -> list[Run]:
     """Evaluate, write results.json / results.csv / report.md / figures into ``out``; returns the runs.
-    ``references``: extra yardsticks among ``REFERENCES``."""
+    ``preset``: a preset name or a ``PlantConfig`` (``--plant FILE``). ``references``: extra yardsticks
+    among ``REFERENCES``. ``allow_plant_mismatch``: run learned artifacts made for another plant (the
+    report says which, and in which fields); else they are refused."""
+    from dataclasses import replace
+
     from experiments.figures import performance_profile_figure, scenario_figure
 
-    specs_l = parse_specs(controllers)
+    specs_l = [replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)]
     extra = check_references(references)
     sset = (
         scenarios if isinstance(scenarios, ScenarioSet) else ScenarioSet(list(scenarios), "given scenarios")

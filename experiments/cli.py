@@ -68,7 +68,7 @@ def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
 
     label_args = DataclassArgs(
         LabelConfig,
-        only=("n", "seed", "preset", "shard_size", "low_setpoint_share", "low_setpoint_range_rpm"),
+        only=("n", "seed", "shard_size", "low_setpoint_share", "low_setpoint_range_rpm"),
         rename={"low_setpoint_range_rpm": "low-setpoint-range"},
     )
     ga_args = DataclassArgs(  # agents.ga documents no field of these: the help is given here
@@ -153,7 +153,8 @@ def _train_args() -> tuple[DataclassArgs, DataclassArgs, DataclassArgs]:
 def _sb3_args() -> DataclassArgs:
     from experiments.sb3_config import SB3Config
 
-    return DataclassArgs(SB3Config, rename={"residual_base_path": "residual-base-table"})
+    # its preset: --preset or --plant FILE (_preset)
+    return DataclassArgs(SB3Config, exclude=("preset",), rename={"residual_base_path": "residual-base-table"})
 
 
 @cache
@@ -236,6 +237,13 @@ def label_summary(out: Path, csv_path: Path) -> list[str]:
         f" unstable {lab.get('unstable')},"
         f" Ki on its bound {100 * lab.get('share_ki_on_upper_bound', 0):.0f} %"
     )
+    on = {k: v for k, v in (lab.get("share_on_bounds") or {}).items() if v}
+    if on:
+        shares = ", ".join(f"{k} {100 * v:.0f} %" for k, v in on.items())
+        lines.append(
+            f"  warning: labels on a bound of the plant's gain box ({shares}): the best gains may lie"
+            " outside it (PlantConfig.gain_bounds)"
+        )
     for name, fig in (q.get("audit") or {}).items():
         if name in ("all", "up", "down") and isinstance(fig, dict):
             lines.append(
@@ -281,9 +289,17 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
     from experiments.reproduce import full, run
 
     if a.full:
+        if a.plant:
+            raise ValueError(f"--plant {a.plant}: --full remakes a preset's shipped artifacts; use --preset")
         full(a.work, a.preset)
     else:
-        run(a.out, a.preset, workers=a.workers or None, progress=a.progress)
+        run(
+            a.out,
+            _plant(a),
+            workers=a.workers or None,
+            progress=a.progress,
+            allow_plant_mismatch=a.allow_plant_mismatch,
+        )
     return 0
 
 
@@ -307,7 +323,8 @@ def cmd_label(a: argparse.Namespace) -> int:
     from agents.ga import labeller
 
     label_args, ga_args = _label_args()
-    base = labeller(a.preset)  # the flags' defaults are the same on every plant; these two are not
+    plant = _plant(a)
+    base = labeller(plant)  # the flags' defaults are the same on every plant; these two are not
     ga = ga_args.build(
         a,
         parents_mating=None,  # 40 % of the population given
@@ -315,7 +332,7 @@ def cmd_label(a: argparse.Namespace) -> int:
         seed_points=() if a.no_library else base.seed_points,
         stable_only=not a.allow_unstable,
     )
-    cfg = label_args.build(a, ga=ga)
+    cfg = label_args.build(a, ga=ga, preset=plant)
     path = label.run(
         a.out,
         cfg,
@@ -333,6 +350,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     from agents.training import TrainConfig
     from experiments.train import train
 
+    _dataset_plant(a, a.data)
     train_args, cl_args, box_args = _train_args()
     kw = train_args.values(a)  # --hidden first, then the box, then the closed loop (each checks itself)
     cfg = TrainConfig(**kw, gain_bounds=box_args.build(a), closed_loop=cl_args.build(a))
@@ -391,7 +409,7 @@ def cmd_train_phase(a: argparse.Namespace) -> int:
 def cmd_train_sb3(a: argparse.Namespace) -> int:
     from experiments.train_sb3 import train_sb3
 
-    cfg = _sb3_args().build(a)
+    cfg = _sb3_args().build(a, preset=_plant(a))
     meta = train_sb3(cfg.algo, cfg.timesteps, a.out, progress=a.progress, force=a.force, **cfg.kwargs())
     _print_summary(sb3_summary(meta, a.out))
     return 0
@@ -426,13 +444,14 @@ def cmd_bench(a: argparse.Namespace) -> int:
     bench.run(
         specs,
         sset,
-        a.preset,
+        _plant(a),
         a.out,
         workers=a.workers,
         progress=a.progress,
         seed=a.seed,
         reference=a.reference,
         references=a.references,
+        allow_plant_mismatch=a.allow_plant_mismatch,
     )
     return 0
 
@@ -440,6 +459,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
 def cmd_heldout(a: argparse.Namespace) -> int:
     from experiments.heldout import run
 
+    _dataset_plant(a, a.data)
     run(
         a.data,
         a.controllers,
@@ -449,6 +469,7 @@ def cmd_heldout(a: argparse.Namespace) -> int:
         out=a.out,
         progress=a.progress,
         references=a.references,
+        allow_plant_mismatch=a.allow_plant_mismatch,
     )
     return 0
 
@@ -456,14 +477,15 @@ def cmd_heldout(a: argparse.Namespace) -> int:
 def cmd_robustness(a: argparse.Namespace) -> int:
     from experiments.robustness import run
 
-    run(a.controllers, a.preset, a.out, progress=a.progress)
+    run(a.controllers, _plant(a), a.out, progress=a.progress, allow_plant_mismatch=a.allow_plant_mismatch)
     return 0
 
 
 def cmd_gain_table(a: argparse.Namespace) -> int:
     from experiments.gain_table import run
 
-    print(f"wrote {run(a.out, a.preset, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
+    plant = _plant(a)
+    print(f"wrote {run(a.out, plant, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
     return 0
 
 
@@ -485,8 +507,65 @@ def _progress(p: argparse.ArgumentParser, default: bool = True) -> None:
     )
 
 
-def _preset(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
-    p.add_argument("--preset", default=signature_default(fn, "preset"), choices=PRESETS, help="plant preset")
+def _preset(p: argparse.ArgumentParser, default: Any, *, mismatch: bool = False) -> None:
+    """``--preset`` or ``--plant FILE`` (one of them); ``mismatch``: also ``--allow-plant-mismatch``."""
+    if callable(default):
+        default = signature_default(default, "preset")
+    g = p.add_mutually_exclusive_group()
+    # None here, the default after parsing (main): argparse does not see "--preset paper" beside --plant
+    # when the value is the default's very string
+    g.add_argument("--preset", default=None, choices=PRESETS, help=f"plant preset (default: {default})")
+    p.set_defaults(preset_default=default)
+    g.add_argument(
+        "--plant",
+        metavar="FILE",
+        default=None,
+        help="your plant instead of a preset: a JSON file of PlantConfig.to_dict() (PlantConfig.to_file"
+        " writes one; docs/guide-your-motor.md lists its fields)",
+    )
+    if mismatch:
+        _allow_mismatch(p)
+
+
+def _allow_mismatch(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--allow-plant-mismatch",
+        action="store_true",
+        help="run learned artifacts made for another plant (the report names the fields that differ);"
+        " without it they are refused",
+    )
+
+
+def _plant(a: argparse.Namespace) -> Any:
+    """The run's plant: the ``--plant`` file's ``PlantConfig``, else the ``--preset`` name."""
+    from dcmotor_env.params import PlantConfig
+
+    return PlantConfig.from_file(a.plant) if getattr(a, "plant", None) else a.preset
+
+
+def _dataset_plant(a: argparse.Namespace, data: str) -> None:
+    """``--plant FILE`` of a command whose plant is its dataset's: refused unless the two are the same."""
+    if not a.plant:
+        return
+    from agents.dataset import LabelDataset
+    from dcmotor_env.params import describe_differences
+
+    diffs = _plant(a).differences(LabelDataset.load(data).plant)
+    if diffs:
+        raise ValueError(
+            f"--plant {a.plant}: the plant of --data {data} differs: "
+            + describe_differences(diffs, "in the file", "in the dataset")
+            + " (this command uses the dataset's plant; --plant only checks it)"
+        )
+
+
+def _dataset_plant_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--plant",
+        metavar="FILE",
+        default=None,
+        help="check that the dataset's plant is this plant file's (the command runs on the dataset's)",
+    )
 
 
 def _backend(p: argparse.ArgumentParser, fn: Callable[..., Any]) -> None:
@@ -531,7 +610,7 @@ def parser() -> argparse.ArgumentParser:
     # run options take their defaults from the function they are passed to: written once, there
     rp = add("reproduce", "the paper's three trials: tables, figures and results files", cmd_reproduce)
     rp.add_argument("--out", default=signature_default(reproduce.run, "out"), help="output folder")
-    _preset(rp, reproduce.run)
+    _preset(rp, reproduce.run, mismatch=True)
     rp.add_argument(
         "--workers",
         type=int,
@@ -558,6 +637,9 @@ def parser() -> argparse.ArgumentParser:
     lb.add_argument("--out", required=True, help="dataset folder (rerun the same command to resume)")
     label_args, ga_args = _label_args()
     label_args.add(lb)
+    from agents.dataset import LabelConfig
+
+    _preset(lb, field_default(LabelConfig, "preset"))
     workers = signature_default(label.run, "workers")
     lb.add_argument("--workers", type=int, default=workers, help="parallel workers (default: all cores)")
     _backend(lb, label.run)
@@ -588,6 +670,7 @@ def parser() -> argparse.ArgumentParser:
         help="processes of the closed-loop phase (default: all cores; the weights do not depend on it)",
     )
     _backend(tr, train)
+    _dataset_plant_flag(tr)
     tr.add_argument("--resume", action="store_true", help="continue an interrupted run in --out")
     tr.add_argument("--force", action="store_true", help="overwrite a finished checkpoint in --out")
     _progress(tr, signature_default(train, "progress"))
@@ -596,6 +679,9 @@ def parser() -> argparse.ArgumentParser:
     rl.add_argument("--out", required=True, help="output folder (model.zip, model.json, tb/, monitor/)")
     rl.add_argument("--force", action="store_true", help="overwrite a finished model in --out")
     _sb3_args().add(rl)
+    from experiments.sb3_config import SB3Config
+
+    _preset(rl, field_default(SB3Config, "preset"))
     _progress(rl, SB3_PROGRESS)
 
     bn = add("bench", "run controllers on scenarios: ratio summaries, profile, records", cmd_bench)
@@ -605,7 +691,7 @@ def parser() -> argparse.ArgumentParser:
         required=True,
         help="trials | heldout:N:SEED[:LO-HI] | profiles:N:SEED | load-steps:N:SEED | FILE.json",
     )
-    _preset(bn, bench.run)
+    _preset(bn, bench.run, mismatch=True)
     bn.add_argument("--out", required=True, help="output folder")
     bn.add_argument(
         "--seed",
@@ -641,6 +727,8 @@ def parser() -> argparse.ArgumentParser:
         help="the dataset split's seed",
     )
     _references(ho, heldout.run)
+    _dataset_plant_flag(ho)
+    _allow_mismatch(ho)
     _workers(ho, heldout.run)
     ho.add_argument(
         "--out", default=signature_default(heldout.run, "out"), help="folder for heldout.json and heldout.md"
@@ -649,7 +737,7 @@ def parser() -> argparse.ArgumentParser:
 
     rb = add("robustness", "motor constants +-20 %%, sensor noise and a load step", cmd_robustness)
     _controllers(rb, ["fixed", "ga-oracle", "lstm"])
-    _preset(rb, robustness.run)
+    _preset(rb, robustness.run, mismatch=True)
     rb.add_argument(
         "--out", default=signature_default(robustness.run, "out"), help="folder for robustness.md"
     )
@@ -715,6 +803,8 @@ def interrupted_message(a: argparse.Namespace) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = parser()
     args = ap.parse_args(argv)
+    if getattr(args, "preset", "") is None:
+        args.preset = args.preset_default
     if hasattr(args, "controllers") and args.controllers is None:
         if args.command not in DEFAULT_CONTROLLERS:
             ap.error(f"{args.command}: --controllers is required")

@@ -23,7 +23,7 @@ from agents.dataset import LabelConfig
 from agents.ga import GAConfig, tune_many
 from agents.gain_table import GainTable
 from dcmotor_env.files import atomic_write_text
-from dcmotor_env.params import get_preset
+from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import DEFAULT_DURATION_S, Scenario
 
 OMEGA0_RPM = tuple(np.linspace(500.0, 3000.0, 6).tolist())
@@ -36,7 +36,7 @@ HOLD_S = 0.5
 
 
 def build(
-    preset: str = "paper",
+    preset: str | PlantConfig = "paper",
     *,
     omega0_rpm: Sequence[float] = OMEGA0_RPM,
     setpoint_rpm: Sequence[float] = SETPOINT_RPM,
@@ -69,14 +69,15 @@ def build(
         "seconds": round(time.perf_counter() - t0, 1),
         "package_version": dcmotor_env.__version__,
     }
+    name = get_preset(preset).name
     return GainTable(
-        tuple(omega0_rpm), tuple(setpoint_rpm), tuple(load_torque_nm), gains, preset, meta, gains_change
+        tuple(omega0_rpm), tuple(setpoint_rpm), tuple(load_torque_nm), gains, name, meta, gains_change
     )
 
 
 def run(
     out: str | Path,
-    preset: str = "paper",
+    preset: str | PlantConfig = "paper",
     seed: int = 0,
     *,
     grid: tuple[int, int, int] | None = None,
@@ -90,10 +91,12 @@ def run(
 
     from dcmotor_env.files import output_folder
 
-    lab = LabelConfig(n=1, seed=seed).labeller  # a bad seed is refused here, before --out is created
+    # the plant's labeller; a bad seed is refused here, before --out is created
+    lab = LabelConfig(n=1, seed=seed, preset=preset).labeller
     out = output_folder(out)
+    where = f"--preset {preset}" if isinstance(preset, str) else f"--plant FILE (plant {preset.name!r})"
     cmd = (
-        f"dcmotor gain-table --preset {preset} --seed {seed} --out {out}"
+        f"dcmotor gain-table {where} --seed {seed} --out {out}"
         + ("" if library else " --no-library")
         + ("" if stable else " --allow-unstable")
     )

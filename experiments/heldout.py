@@ -24,7 +24,6 @@ from dcmotor_env import simulate
 from dcmotor_env.evaluation import Run, evaluate
 from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
-from dcmotor_env.params import get_preset
 from experiments import summary as sm
 from experiments.records import dumps
 
@@ -41,7 +40,7 @@ def best_fixed_gains(ds: LabelDataset, train: np.ndarray, n_fit: int, seed: int 
         r = simulate(
             scs,
             np.tile(g, (len(scs), 1)),
-            preset=ds.preset,
+            preset=ds.plant,
             batch=True,
             record="none",
             features=False,
@@ -82,10 +81,21 @@ def run(
     out: str | Path | None = None,
     progress: bool = False,
     references: Sequence[str] = (),
+    allow_plant_mismatch: bool = False,
 ) -> dict[str, dict[str, dict[str, object]]]:
     """The controllers' ratio summaries on the dataset's test conditions against its GA labels (and,
-    with ``references``, against the extra yardsticks of ``experiments.bench.REFERENCES``)."""
-    from experiments.bench import REFERENCE_TITLES, check_references, extra_references, reference_summaries
+    with ``references``, against the extra yardsticks of ``experiments.bench.REFERENCES``), on the plant
+    the dataset records. ``allow_plant_mismatch``: run learned artifacts made for another plant (the
+    report names them and the fields); else they are refused."""
+    from dataclasses import replace
+
+    from experiments.bench import (
+        REFERENCE_TITLES,
+        check_references,
+        extra_references,
+        mismatch_lines,
+        reference_summaries,
+    )
 
     extra = check_references(references)
     for flag, val, lo in (("--n-fit", n_fit, 1), ("--split-seed", split_seed, 0)):
@@ -99,11 +109,15 @@ def run(
     g = best_fixed_gains(ds, split.train, n_fit)
     # the gains exactly (repr), not rounded to 6 digits: heldout.json records these
     fixed = ControllerSpec("fixed-best", "fixed", ",".join(repr(float(x)) for x in g))
-    specs = [fixed, *parse_specs(controllers)]
-    for spec in specs:
+    specs = [
+        fixed,
+        *(replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)),
+    ]
+    built = [s.build(ds.plant) for s in specs]  # a refused artifact stops here, before any run
+    for spec, ctrl in zip(specs, built, strict=True):
         if spec.name not in ("lstm", "ann", "phase"):
             continue
-        meta = spec.build(ds.preset).meta
+        meta = ctrl.meta
         k = training_overlap(meta, ds, test)
         if k is None:
             print(
@@ -117,9 +131,9 @@ def run(
                 f" {meta['dataset']['path']}, split seed {meta['split']['seed']}); its figures would not be"
                 " held out: use that dataset's split or a dataset labelled with another --seed"
             )
-    runs: list[Run] = evaluate(specs, scs, ds.preset, workers=workers, progress=progress)
+    runs: list[Run] = evaluate(specs, scs, ds.plant, workers=workers, progress=progress)
     ref = ds.arrays["objective"][test]
-    plant = get_preset(ds.preset)
+    plant = ds.plant
     oracle = [  # the labels' own runs: the GA's gains, held constant on each condition
         Run(
             "ga-oracle",
@@ -139,7 +153,10 @@ def run(
     )
     print(f"held-out: {len(test)} test conditions of {data}; best single fixed gains {fixed.arg}")
     print(sm.terminal_table(summ, "the GA labels"))
-    md = [sm.markdown_tables(summ, "the GA labels"), ""]
+    stated = mismatch_lines(specs, built)
+    for line in stated:
+        print(f"note: {line[2:]}")
+    md = [*stated, *([""] if stated else []), sm.markdown_tables(summ, "the GA labels"), ""]
     for name, v in refs.items():
         print(f"\nagainst the {name} reference ({v['n_defined']} of {len(test)} conditions where defined):")
         print(sm.terminal_table(v["controllers"], name).split("\nJ/ref:")[0] if v["controllers"] else "-")

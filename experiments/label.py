@@ -39,9 +39,9 @@ from agents.dataset import (
     shard_path,
     write_shard,
 )
-from agents.ga import tune_many
+from agents.ga import on_bounds, tune_many
 from dcmotor_env.files import LOCK_NAME, atomic_write_text, loads_strict
-from dcmotor_env.params import GainBounds, get_preset
+from dcmotor_env.params import get_preset
 from dcmotor_env.plant import limits_free, unstable_count
 from dcmotor_env.procs import check_backend
 
@@ -122,7 +122,7 @@ def pending_shards(out: Path, cfg: LabelConfig) -> list[int]:
     for k in range(cfg.n_shards):
         p = shard_path(out, k)
         if p.exists():
-            read_shard(p, cfg.config_hash(), cfg.shard_range(k))
+            read_shard(p, cfg.config_hash(), cfg.shard_range(k), cfg.plant.box)
         else:
             todo.append(k)
     return todo
@@ -176,7 +176,7 @@ def _run_dask(
 def assemble_csv(out: Path, cfg: LabelConfig) -> Path:
     lines = [",".join(CSV_COLUMNS)]
     for k in range(cfg.n_shards):
-        d = read_shard(shard_path(out, k), cfg.config_hash(), cfg.shard_range(k))
+        d = read_shard(shard_path(out, k), cfg.config_hash(), cfg.shard_range(k), cfg.plant.box)
         for j in range(d["index"].size):
             row = (
                 d["omega0_rpm"][j],
@@ -248,7 +248,9 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progr
         except ValueError:
             pass
     idx = np.unique(np.linspace(0, cfg.n - 1, n_audit).round().astype(int)) if n_audit else np.zeros(0, int)
-    shards = [read_shard(shard_path(out, k), h, cfg.shard_range(k)) for k in range(cfg.n_shards)]
+    shards = [
+        read_shard(shard_path(out, k), h, cfg.shard_range(k), cfg.plant.box) for k in range(cfg.n_shards)
+    ]
     obj = np.concatenate([d["objective"] for d in shards])
     gains = np.concatenate([d["gains"] for d in shards])
     up = np.concatenate([d["setpoint_rpm"] > d["omega0_rpm"] for d in shards])
@@ -260,7 +262,12 @@ def write_quality(out: Path, cfg: LabelConfig, n_audit: int, workers: int, progr
             "median_objective_up": float(np.median(obj[up])) if up.any() else None,
             "median_objective_down": float(np.median(obj[~up])) if (~up).any() else None,
             "diverged": int(np.sum(obj >= 1e6)),
-            "share_ki_on_upper_bound": float(np.mean(gains[:, 1] >= GainBounds().high[1] * (1 - 1e-9))),
+            "share_ki_on_upper_bound": float(np.mean(gains[:, 1] >= plant.box.high[1] * (1 - 1e-9))),
+            # labels with each gain on a bound of the plant's box (agents.ga.on_bounds): the optimum may
+            # lie outside it
+            "share_on_bounds": dict(
+                zip(("kp", "ki", "kd"), map(float, on_bounds(gains, plant.box).mean(axis=0)), strict=True)
+            ),
             # closed loops that grow (on a plant without limits; None where that test does not apply)
             "unstable": unstable_count(plant, gains),
         },

@@ -18,6 +18,7 @@ import numpy as np
 from agents.fixed import NOMINAL_GAINS
 from dcmotor_env import Scenario
 from dcmotor_env.files import atomic_write_text
+from dcmotor_env.params import PlantConfig
 from experiments.records import write_records
 from experiments.summary import drive_table, ratios
 
@@ -75,7 +76,7 @@ PRESET_CONTROLLERS: dict[str, tuple[str, ...]] = {"realistic": (*CONTROLLERS, "p
 #: the shipped phase scheduler's training settings per preset (``PhaseConfig`` fields; None: none shipped)
 SHIPPED_PHASE: dict[str, dict[str, Any] | None] = {
     "paper": None,
-    "realistic": {"hidden": 8, "generations": 1850, "minutes": 60.0, "batch": 700},
+    "realistic": {"hidden": 8, "generations": 1950, "minutes": 60.0, "batch": 700},
 }
 
 
@@ -118,7 +119,7 @@ SHIPPED_RL_STEPS: dict[str, dict[str, int | None]] = {
 }
 
 
-def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
+def rise_time_bound(scenario: Scenario, preset: str | PlantConfig) -> float | None:
     """Rise time with the full supply voltage from t = 0, held back only by the current limit if the
     plant has one (no controller respecting the drive's limits rises faster); None without a voltage
     limit. A proportional gain of 10 per rad/s saturates the supply until the speed is within 2.4 rad/s
@@ -140,16 +141,21 @@ def rise_time_bound(scenario: Scenario, preset: str) -> float | None:
 
 def run(
     out: str | Path = "results",
-    preset: str = "paper",
+    preset: str | PlantConfig = "paper",
     controllers: Sequence[str] | None = None,
     *,
     workers: int | None = 1,
     robustness: bool = True,
     progress: bool = False,
+    allow_plant_mismatch: bool = False,
 ) -> list[dict[str, Any]]:
-    """The three trials for ``controllers`` (registry specs; default ``controllers_for(preset)``) through
-    the evaluation harness (seed 0, so ``dcmotor bench --scenarios trials`` gives the same records);
-    report, figures, results files."""
+    """The three trials for ``controllers`` (registry specs; default ``controllers_for`` the preset closest
+    to the plant) through the evaluation harness (seed 0, so ``dcmotor bench --scenarios trials`` gives
+    the same records); report, figures, results files. ``preset``: a name or a ``PlantConfig``; a learned
+    artifact made for another plant is skipped (the report says why) unless ``allow_plant_mismatch``."""
+    from dataclasses import replace
+
+    from agents.artifacts import PlantMismatch, artifact_preset
     from agents.checkpoint import CheckpointError
     from agents.registry import parse_specs
     from agents.sb3 import SB3LoadError
@@ -166,11 +172,12 @@ def run(
     t0 = time.perf_counter()
     plant = get_preset(preset)
     specs, ctrls, skipped = [], [], []
-    for spec in parse_specs(controllers or controllers_for(preset)):  # shipped: one preset each
+    for spec in parse_specs(controllers or controllers_for(artifact_preset(plant))):  # one preset each
+        spec = replace(spec, allow_plant_mismatch=allow_plant_mismatch)
         try:
             ctrls.append(spec.build(plant))
             specs.append(spec)
-        except (CheckpointError, SB3LoadError) as e:
+        except (CheckpointError, SB3LoadError, PlantMismatch) as e:
             skipped.append(f"`{spec.label}` ({e})")
     trials = [Scenario.trial(k) for k in (1, 2, 3)]
     runs = evaluate(specs, trials, plant, seed=0, workers=workers, progress=progress)
@@ -197,7 +204,7 @@ def run(
         "(agents/checkpoints/). Metrics: docs/metrics.md; Trial 3 is the mean over its five set-point",
         "segments. Objective: eq. 21 with unit weights (lower is better). Records: results.json (strict",
         "JSON, undefined metrics as null) and results.csv.",
-        *([f"Skipped (no checkpoint for this preset): {'; '.join(skipped)}."] if skipped else []),
+        *([f"Skipped (no artifact made for this plant): {'; '.join(skipped)}."] if skipped else []),
         "",
         *provenance(
             specs, ctrls, "the paper's Trials 1-3 (Scenario.trial(1..3), Trial 3 loads seed 0)", plant, 0

@@ -22,6 +22,7 @@ from dcmotor_env import Scenario, get_preset
 from dcmotor_env.evaluation import evaluate, objectives
 from dcmotor_env.files import atomic_write_text, output_folder
 from dcmotor_env.metrics import window_error_rpm
+from dcmotor_env.params import PlantConfig
 
 CASES: dict[str, dict[str, float]] = {
     "nominal": {},
@@ -44,7 +45,7 @@ def scenarios() -> dict[str, list[Scenario]]:
 
 def table(
     controllers: Sequence[tuple[str, Any]],
-    preset: str = "paper",
+    preset: str | PlantConfig = "paper",
     progress: bool = False,
     known: dict[str, dict[str, float]] | None = None,
 ) -> str:
@@ -87,7 +88,7 @@ IAE_RATIO_TARGETS = {1.0: 1.2, 10.0: 3.0}
 
 
 def noise_sweep(
-    controllers: Sequence[tuple[str, Any]], preset: str = "paper", progress: bool = False
+    controllers: Sequence[tuple[str, Any]], preset: str | PlantConfig = "paper", progress: bool = False
 ) -> tuple[str, dict[str, dict[float, dict[str, float]]]]:
     """Trials 1-2 at each ``NOISE_LEVELS_RPM``: eq. 21 (scores the last sample and the peak, so it
     scores noise-driven ripple of the true speed), IAE [rpm s] and its ratio to the noise-free run, and
@@ -138,7 +139,7 @@ def noise_sweep(
 
 
 def tables(
-    controllers: Sequence[tuple[str, Any]], preset: str = "paper", progress: bool = False
+    controllers: Sequence[tuple[str, Any]], preset: str | PlantConfig = "paper", progress: bool = False
 ) -> tuple[str, str]:
     """The robustness table and the noise sweep (Markdown). The table's nominal and 10 rpm cases are the
     sweep's 0 and 10 rpm runs (the same plant and seeds), so they are evaluated once."""
@@ -152,14 +153,26 @@ def tables(
 
 
 def run(
-    controllers: Sequence[str], preset: str = "paper", out: str | Path | None = None, progress: bool = False
+    controllers: Sequence[str],
+    preset: str | PlantConfig = "paper",
+    out: str | Path | None = None,
+    progress: bool = False,
+    allow_plant_mismatch: bool = False,
 ) -> str:
-    specs = parse_specs(controllers)
+    """The robustness tables of ``controllers`` around the plant ``preset`` (a name or a ``PlantConfig``);
+    a learned artifact made for another plant than ``preset`` is refused unless ``allow_plant_mismatch``
+    (its variants here are the point of the suite: it is checked against the nominal plant only)."""
+    from dataclasses import replace
+
+    specs = [replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)]
     plant = get_preset(preset)
     out_dir = output_folder(out) if out is not None else None  # before any work
     built = [(s.label, s.build(plant)) for s in specs]
     t, sweep = tables(built, preset, progress)
-    t = t + "\n\n## Sensor noise\n\n" + sweep
+    from experiments.bench import mismatch_lines
+
+    stated = mismatch_lines(specs, [c for _, c in built])
+    t = "\n".join([*stated, *([""] if stated else []), t]) + "\n\n## Sensor noise\n\n" + sweep
     print(t)
     if out_dir is not None:
         atomic_write_text(out_dir / "robustness.md", "# Robustness\n\n" + t + "\n")

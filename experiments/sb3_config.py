@@ -9,7 +9,7 @@ from typing import Any
 
 from agents.registry import SB3_NAMES
 from agents.sb3 import RESIDUAL_BASES
-from dcmotor_env.params import PRESETS
+from dcmotor_env.params import PRESETS, PlantConfig
 
 #: ``train_sb3``'s progress default: off, one line per evaluation on stderr (on: SB3's progress bar)
 PROGRESS = False
@@ -41,8 +41,8 @@ class SB3Config:
     timesteps: int | None = None
     #: RL Zoo hyperparameter file (None: agents/hyperparams/ALGO.yml)
     conf_file: str | None = None
-    #: plant preset
-    preset: str = field(default="paper", metadata={"choices": tuple(PRESETS)})
+    #: plant preset, or a ``PlantConfig`` (``--plant FILE``)
+    preset: str | PlantConfig = field(default="paper", metadata={"choices": tuple(PRESETS)})
     #: training seed
     seed: int = 0
     #: evaluate every this many steps

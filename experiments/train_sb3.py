@@ -38,7 +38,7 @@ import dcmotor_env
 from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem
 from agents.sb3_vec import INFO_METRICS
 from dcmotor_env.files import atomic_write_text, sha256_file
-from dcmotor_env.params import get_preset
+from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.sb3_config import PROGRESS, SB3Config
 from experiments.summary import geomean
@@ -127,7 +127,7 @@ def train_sb3(
     timesteps: int | None,
     out: str | Path,
     *,
-    preset: str = SB3Config.preset,
+    preset: str | PlantConfig = SB3Config.preset,
     seed: int = SB3Config.seed,
     n_eval: int = SB3Config.n_eval,
     eval_freq: int = SB3Config.eval_freq,
@@ -144,7 +144,9 @@ def train_sb3(
     ``timesteps`` (None: the file's ``n_timesteps``), ``n_envs`` and ``hyperparams`` override it.
     ``residual_base``: learn a residual around that controller (``agents.sb3.RESIDUAL_BASES``; needs
     ``env_kwargs["action_map"] == "residual"``), the table at ``residual_base_path`` (None: the shipped
-    one of the preset). A folder that holds a finished model (``model.json``) is refused unless ``force``."""
+    one of the preset). ``preset``: a name or a ``PlantConfig`` (``--plant FILE``; the model's
+    ``env_kwargs`` then record its ``to_dict()``). A folder that holds a finished model (``model.json``) is
+    refused unless ``force``."""
     if algo not in ALGOS:
         raise ValueError(f"algo = {algo!r}: must be one of {ALGOS}")
     conf = load_conf(algo, conf_file)
@@ -157,7 +159,10 @@ def train_sb3(
         if isinstance(val, bool) or not isinstance(val, int) or val < lo:
             raise ValueError(f"--{name.replace('_', '-')} {val!r}: must be an int >= {lo}")
     hp = {**conf["hyperparams"], **check_hyperparams(algo, hyperparams or {})}
-    ekw = {"preset": preset, **check_env_kwargs(env_kwargs or {})}
+    ekw = {
+        "preset": preset if isinstance(preset, str) else preset.to_dict(),
+        **check_env_kwargs(env_kwargs or {}),
+    }
     if residual_base is not None:
         problem = residual_problem(residual_base, ekw.get("action_map", "log"))
         if problem:

@@ -100,7 +100,9 @@ def test_every_field_is_a_flag_or_deliberately_not() -> None:
         ClosedLoopConfig: {"batch", "popsize", "sigma", "val_every", "n_val", "clip_log_ratio", "n_profiles"},
         LabelConfig: {"weights", "duration_s"},
     }
-    nested = {TrainConfig: {"closed_loop", "gain_bounds"}, LabelConfig: {"ga"}}
+    # LabelConfig.preset: --preset or --plant FILE (experiments.cli._preset), not a generated flag
+    nested = {TrainConfig: {"closed_loop", "gain_bounds"}, LabelConfig: {"ga", "preset"}}
+    given_apart = {"SB3Config": {"preset"}}  # --preset or --plant FILE
     for group in [g for gs in generated().values() for g in gs]:
         if group.cls not in not_flags and group.cls.__name__ not in ("SB3Config", "IntegralGuard"):
             continue
@@ -110,6 +112,7 @@ def test_every_field_is_a_flag_or_deliberately_not() -> None:
                 f.name in flagged
                 or f.name in not_flags.get(group.cls, set())
                 or f.name in nested.get(group.cls, set())
+                or f.name in given_apart.get(group.cls.__name__, set())
             ), f"{group.cls.__name__}.{f.name}: neither a flag nor listed"
 
 
@@ -161,7 +164,14 @@ def test_the_required_flags_alone_build_the_default_configs(
     want = SB3Config(algo="ppo")
     assert a[:2] == (want.algo, want.timesteps) and {x: k[x] for x in want.kwargs()} == want.kwargs()
     # the run options' defaults are the functions' own
-    assert got["train"][1] == {"resume": False, "progress": True, "force": False, "workers": None}
+    assert got["train"][1] == {
+        "resume": False,
+        "progress": True,
+        "force": False,
+        "workers": None,
+        "backend": "loky",
+        "scheduler": None,
+    }
     assert got["label"][1]["audit"] == experiments.label.CLI_AUDIT
 
 
@@ -284,7 +294,11 @@ def test_run_options_take_the_defaults_of_their_function(command: str) -> None:
         if dest not in params or params[dest].default is inspect.Parameter.empty or act.required:
             continue
         want = CLI_OWN.get((command, dest), params[dest].default)
-        assert act.default == want, (command, dest, act.default, want)
+        have = act.default
+        if dest == "preset":  # None beside --plant, resolved after parsing (experiments.cli._preset)
+            assert have is None
+            have = subparser(command).get_default("preset_default")
+        assert have == want, (command, dest, have, want)
         checked += 1
     assert checked, f"{command}: no flag matched a parameter of {mod}.{name}"
 
