@@ -364,9 +364,7 @@ class DCMotor:
             return "drive"
         return "ideal"
 
-    def set_params(
-        self, ids: np.ndarray | Sequence[int], params: Sequence[Any]
-    ) -> None:
+    def set_params(self, ids: np.ndarray | Sequence[int], params: Sequence[Any]) -> None:
         """Give motors ``ids`` the constants ``params`` (their ZOH coefficients on this plant's dt); each of
         this plant type's parameter class (``params_type``)."""
         bad = [p for p in params if not isinstance(p, self.params_type)]
