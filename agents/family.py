@@ -43,6 +43,7 @@ from agents.phase import (
     unflatten,
     weight_shapes,
 )
+from dcmotor_env import validate as v
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.params import PRESETS, MotorParams, PlantConfig, get_preset
 from dcmotor_env.procs import CandidatePool
@@ -120,16 +121,8 @@ class FamilyConfig:
             ("popsize", 4),
             ("val_every", 1),
         )
-        for name, lo in ints:
-            val = getattr(self, name)
-            if isinstance(val, bool) or not isinstance(val, int) or val < lo:
-                raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
-        for name in ("minutes", "sigma", "clip_log_ratio"):
-            val = getattr(self, name)
-            if isinstance(val, bool) or not (
-                isinstance(val, (int, float)) and math.isfinite(val) and val > 0
-            ):
-                raise ValueError(f"{o}.{name} = {val!r}: must be a finite number > 0")
+        v.int_fields(o, self, ints)
+        v.positive_fields(o, self, ("minutes", "sigma", "clip_log_ratio"))
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)

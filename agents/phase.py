@@ -38,6 +38,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from agents import checkpoint as ck
+from dcmotor_env import validate as v
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.controller import GainController, Task
 from dcmotor_env.metrics import RATIO_FLOOR
@@ -112,10 +113,7 @@ class PhaseConfig:
             ("n_val_load_steps", 0),
             ("seed", 0),
         )
-        for name, lo in ints:
-            val = getattr(self, name)
-            if isinstance(val, bool) or not isinstance(val, int) or val < lo:
-                raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
+        v.int_fields(o, self, ints)
         if self.n_val_profiles > self.n_profiles:
             raise ValueError(
                 f"{o}.n_val_profiles = {self.n_val_profiles!r}: must be <= n_profiles ({self.n_profiles})"
@@ -125,12 +123,7 @@ class PhaseConfig:
                 f"{o}.n_val_load_steps = {self.n_val_load_steps!r}: must be <= n_load_steps"
                 f" ({self.n_load_steps})"
             )
-        for name in ("minutes", "sigma", "clip_log_ratio"):
-            val = getattr(self, name)
-            if isinstance(val, bool) or not (
-                isinstance(val, (int, float)) and math.isfinite(val) and val > 0
-            ):
-                raise ValueError(f"{o}.{name} = {val!r}: must be a finite number > 0")
+        v.positive_fields(o, self, ("minutes", "sigma", "clip_log_ratio"))
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -58,3 +58,19 @@ def reject_unknown(owner: str, given: Mapping[str, Any], allowed: set[str] | fro
     unknown = sorted(set(given) - set(allowed))
     if unknown:
         raise ValueError(f"{owner}: unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def int_fields(owner: str, obj: Any, bounds: Sequence[tuple[str, int]]) -> None:
+    """Each field ``name`` of ``obj`` an int (not a bool) >= its ``lo``, for ``(name, lo)`` in ``bounds``."""
+    for name, lo in bounds:
+        val = getattr(obj, name)
+        if isinstance(val, bool) or not isinstance(val, int) or val < lo:
+            raise ValueError(f"{owner}.{name} = {val!r}: must be an int >= {lo}")
+
+
+def positive_fields(owner: str, obj: Any, names: Sequence[str]) -> None:
+    """Each field of ``obj`` in ``names`` a finite number > 0 (not a bool)."""
+    for name in names:
+        val = getattr(obj, name)
+        if isinstance(val, bool) or not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
+            raise ValueError(f"{owner}.{name} = {val!r}: must be a finite number > 0")
