@@ -154,7 +154,7 @@ LONG_TESTS: dict[tuple[str, ...], float] = {
         "tests/test_readme.py::test_readme_objective_table_is_the_main_jobs",
         "tests/test_readme.py::test_readme_table1_is_the_main_jobs",
     ): 85.0,
-    ("tests/dcmotor_env/test_env.py::test_no_nan_over_1e5_random_steps",): 80.0,
+    ("tests/dcmotor_env/test_env.py::test_no_nan_over_3e4_random_steps",): 24.0,
     ("tests/test_readme.py::test_readme_realistic_tables_are_the_main_jobs",): 72.0,
     ("tests/experiments/test_label.py::test_kill_9_then_rerun_equals_uninterrupted",): 47.0,
     ("tests/test_rl_zoo.py::test_rl_zoo_trains_with_the_repo_conf_file[sac]",): 45.0,

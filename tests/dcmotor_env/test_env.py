@@ -242,12 +242,13 @@ def test_reset_options_contract() -> None:
 
 
 @pytest.mark.parametrize("preset", PRESETS)
-def test_no_nan_over_1e5_random_steps(preset: str) -> None:
+def test_no_nan_over_3e4_random_steps(preset: str) -> None:
+    # random actions diverge within a few steps (issue 33): 3e4 steps are thousands of episodes
     env = gym.make("DCMotorPID-v0", preset=preset)
     env.action_space.seed(0)
     env.reset(seed=0)
     bad = 0
-    for _ in range(100_000):
+    for _ in range(30_000):
         obs, r, te, tr, info = env.step(env.action_space.sample())
         bad += (not np.all(np.isfinite(obs))) + (not np.isfinite(r))
         if te or tr:
