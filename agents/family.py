@@ -39,6 +39,7 @@ from agents.phase import (
     log_ratios,
     meta_for,
     score,
+    search,
     start_vector,
     unflatten,
     weight_shapes,
@@ -338,7 +339,6 @@ def train_family(
     the family, its seeds and the nominal plant), ``closed_loop.json`` and ``labels.json`` (the training
     pairs: motor, condition, the GA oracle's gains and J). Returns the results it records.
     ``workers`` / ``backend`` / ``scheduler``: where candidates are scored (``CandidatePool``)."""
-    import cma
 
     from agents import checkpoint as ck
     from dcmotor_env.files import atomic_write_text, output_folder
@@ -369,30 +369,20 @@ def train_family(
         theta0 = start_vector(pcfg, ActionMap().to_gains(median), rng, n_motor)
     pool = CandidatePool(workers, backend, scheduler)
     try:
-        best_theta = theta0.copy()
-        best_val = start_val = float(np.exp(scores("val", theta0[None]).mean()))
-        history: list[tuple[int, float]] = [(0, best_val)]
-        opts = {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
-        es = cma.CMAEvolutionStrategy(theta0, cfg.sigma, opts)
-        g = 0
-        t1 = time.perf_counter()
-        while g < cfg.generations and time.perf_counter() - t1 < 60.0 * cfg.minutes:
-            g += 1
-            cands = np.asarray(es.ask())
-            f = scores("train", cands).mean(axis=1)
-            es.tell(list(cands), f.tolist())
-            if g % cfg.val_every == 0 or g == cfg.generations:
-                v = float(np.exp(scores("val", np.asarray(es.mean)[None]).mean()))
-                history.append((g, v))
-                if v < best_val:
-                    best_val, best_theta = v, np.asarray(es.mean).copy()
-                if progress:
-                    log(f"generation {g}: fitness {np.mean(f):.4f}, validation {v:.4f} (best {best_val:.4f})")
+        best_theta, best_val, start_val, history, g, seconds = search(
+            theta0,
+            cfg,
+            int(rng.integers(1, 2**31 - 1)),
+            lambda c: scores("train", c).mean(axis=1),
+            lambda t: float(np.exp(scores("val", t[None]).mean())),
+            progress,
+            log,
+        )
     finally:
         pool.close()
     results = {
         "generations_run": g,
-        "seconds": round(time.perf_counter() - t1, 1),
+        "seconds": round(seconds, 1),
         "label_seconds": round(label_s, 1),
         "searched": int(theta0.size),
         "n_train_pairs": len(j_train),

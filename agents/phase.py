@@ -513,6 +513,43 @@ def score(pool: CandidatePool, fit: PhaseFitness, thetas: np.ndarray) -> np.ndar
     return np.concatenate(pool.map(_score, calls), axis=0)
 
 
+def search(
+    theta0: np.ndarray,
+    cfg: Any,
+    seed: int,
+    fitness: Callable[[np.ndarray], np.ndarray],
+    validation: Callable[[np.ndarray], float],
+    progress: bool,
+    log: Callable[[str], None],
+) -> tuple[np.ndarray, float, float, list[tuple[int, float]], int, float]:
+    """CMA-ES from ``theta0`` (``cfg``'s popsize, sigma, generations, minutes, val_every; CMA-ES seeded
+    with ``seed``) on ``fitness`` (k candidates -> k values), keeping the mean with the best
+    ``validation``, the start included. Returns the best weights and validation, the start's validation,
+    the validation history, the generations run and the search's seconds."""
+    import cma
+
+    best_theta, best_val = theta0.copy(), validation(theta0)
+    start_val = best_val
+    history: list[tuple[int, float]] = [(0, best_val)]
+    opts = {"popsize": cfg.popsize, "seed": seed, "verbose": -9}
+    es = cma.CMAEvolutionStrategy(theta0, cfg.sigma, opts)
+    g = 0
+    t1 = time.perf_counter()
+    while g < cfg.generations and time.perf_counter() - t1 < 60.0 * cfg.minutes:
+        g += 1
+        cands = np.asarray(es.ask())
+        f = fitness(cands)
+        es.tell(list(cands), f.tolist())
+        if g % cfg.val_every == 0 or g == cfg.generations:
+            v = validation(np.asarray(es.mean))
+            history.append((g, v))
+            if v < best_val:
+                best_val, best_theta = v, np.asarray(es.mean).copy()
+            if progress:
+                log(f"generation {g}: fitness {np.mean(f):.4f}, validation {v:.4f} (best {best_val:.4f})")
+    return best_theta, best_val, start_val, history, g, time.perf_counter() - t1
+
+
 def train_phase(
     data: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -528,7 +565,6 @@ def train_phase(
     test split is never seen); writes ``out``: the checkpoint and ``closed_loop.json``. Returns the
     results it records. ``workers`` / ``backend`` / ``scheduler``: where a generation's candidates are
     scored (``dcmotor_env.procs.CandidatePool``; the weights do not depend on it)."""
-    import cma
 
     from agents.closed_loop import profile_references
     from agents.dataset import LabelDataset
@@ -583,28 +619,11 @@ def train_phase(
     theta0 = start_vector(cfg, ActionMap().to_gains(median), rng)
     pool = CandidatePool(workers, backend, scheduler)
     try:
-        best_theta, best_val = theta0.copy(), validation(theta0)
-        start_val = best_val
-        history: list[tuple[int, float]] = [(0, best_val)]
-        opts = {"popsize": cfg.popsize, "seed": int(rng.integers(1, 2**31 - 1)), "verbose": -9}
-        es = cma.CMAEvolutionStrategy(theta0, cfg.sigma, opts)
-        g = 0
-        t1 = time.perf_counter()
-        while g < cfg.generations and time.perf_counter() - t1 < 60.0 * cfg.minutes:
-            g += 1
-            cands = np.asarray(es.ask())
-            f = fitness(cands)
-            es.tell(list(cands), f.tolist())
-            if g % cfg.val_every == 0 or g == cfg.generations:
-                v = validation(np.asarray(es.mean))
-                history.append((g, v))
-                if v < best_val:
-                    best_val, best_theta = v, np.asarray(es.mean).copy()
-                if progress:
-                    log(f"generation {g}: fitness {np.mean(f):.4f}, validation {v:.4f} (best {best_val:.4f})")
+        best_theta, best_val, start_val, history, g, seconds = search(
+            theta0, cfg, int(rng.integers(1, 2**31 - 1)), fitness, validation, progress, log
+        )
     finally:
         pool.close()
-    seconds = time.perf_counter() - t1
     results = {
         "generations_run": g,
         "seconds": round(seconds, 1),
