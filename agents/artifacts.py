@@ -23,7 +23,7 @@ def shipped_artifact(name: str, preset: str | None) -> str | None:
 
 def base_preset(name: str | None) -> str | None:
     """The preset whose artifacts the plant ``name`` uses: a variant that the robustness suite makes of a
-    preset (``paper:J +20%``) uses the preset's."""
+    preset (``paper:inertia J +20%``) uses the preset's."""
     return None if name is None else name.split(":", 1)[0]
 
 

@@ -46,6 +46,12 @@ class DatasetError(RuntimeError):
     """A dataset folder that cannot be used as it is (other settings, a corrupt shard)."""
 
 
+#: the most conditions a dataset may have (the shipped ones have 1,000)
+MAX_CONDITIONS = 1_000_000
+#: the largest feature a shard may hold: a diverged rollout stops at the plant's speed limit, far below
+MAX_FEATURE = 1e12
+
+
 @dataclass(frozen=True)
 class LabelConfig:
     """Everything that determines the labels (and so goes into the config hash)."""
@@ -73,8 +79,9 @@ class LabelConfig:
     )
 
     def __post_init__(self) -> None:
-        if isinstance(self.n, bool) or not isinstance(self.n, int) or self.n < 1:
-            raise ValueError(f"LabelConfig.n = {self.n!r}: must be an int >= 1")
+        if isinstance(self.n, bool) or not isinstance(self.n, int) or not 1 <= self.n <= MAX_CONDITIONS:
+            # (1e14 conditions would take millennia to label, and their shard list alone fills memory)
+            raise ValueError(f"LabelConfig.n = {self.n!r}: must be an int in [1, {MAX_CONDITIONS}]")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise ValueError(f"LabelConfig.seed = {self.seed!r}: must be an int >= 0")
         if not isinstance(self.shard_size, int) or self.shard_size < 1:
@@ -289,6 +296,8 @@ def check_shard(path: Path, data: dict[str, np.ndarray], bounds: GainBounds | No
     f = data["features"]
     if f.ndim != 3 or f.shape[0] != n or f.shape[2] != len(FEATURE_NAMES) or data["ga_history"].shape[0] != n:
         raise DatasetError(f"{path}: features has shape {f.shape}, must be ({n}, T, {len(FEATURE_NAMES)})")
+    if f.shape[1] < 1:
+        raise DatasetError(f"{path}: features has shape {f.shape}: must hold T >= 1 decisions per condition")
     for key in (*shapes, "features", "ga_history"):
         if data[key].dtype.kind not in "biuf":
             raise DatasetError(f"{path}: {key} has dtype {data[key].dtype}, must be numeric")
@@ -297,6 +306,13 @@ def check_shard(path: Path, data: dict[str, np.ndarray], bounds: GainBounds | No
         if bad.any():
             row = int(data["index"][np.argwhere(bad)[0][0]])
             raise DatasetError(f"{path}: {key} of condition {row} is not finite; delete the shard and rerun")
+    big = np.abs(f) > MAX_FEATURE
+    if big.any():
+        i, t, k = np.argwhere(big)[0]
+        raise DatasetError(
+            f"{path}: feature {FEATURE_NAMES[k]} = {float(f[i, t, k]):.3g} of condition"
+            f" {int(data['index'][i])} at decision {t}: must be at most {MAX_FEATURE:g} in size"
+        )
     box = bounds or GainBounds()
     low, high = np.asarray(box.low), np.asarray(box.high)
     out = (data["gains"] < low - 1e-9) | (data["gains"] > high + 1e-9)
@@ -343,6 +359,31 @@ class Split:
 
     def normalize(self, features: np.ndarray) -> np.ndarray:
         return (np.asarray(features) - self.mean) / self.std
+
+
+def split_indices(n: int, seed: int, test_fraction: float) -> tuple[np.ndarray, np.ndarray]:
+    """The sorted (train, test) condition indices of ``LabelDataset.split`` for ``n`` conditions: a
+    seeded permutation, so they depend on ``n``, the seed and the fraction only."""
+    n_test = max(1, round(test_fraction * n)) if n > 1 else 0
+    perm = np.random.default_rng(np.random.SeedSequence(seed)).permutation(n)
+    return np.sort(perm[n_test:]), np.sort(perm[:n_test])
+
+
+#: how ``condition_hashes`` identifies a condition (recorded beside the hashes in a checkpoint)
+CONDITION_HASH = "sha256[:16] of the JSON list [omega0_rpm, setpoint_rpm, load_torque_nm]"
+
+
+def condition_hashes(conditions: np.ndarray) -> list[str]:
+    """A short hash of each row of ``LabelDataset.conditions`` (omega0 [rpm], set-point [rpm], load
+    [N m]; ``CONDITION_HASH``). A learned checkpoint records those of the conditions it was trained and
+    selected on, so ``dcmotor heldout`` can tell them in any dataset without the training dataset."""
+    rows = np.asarray(conditions, dtype=np.float64).reshape(-1, 3).tolist()
+    return [hashlib.sha256(json.dumps(r).encode()).hexdigest()[:16] for r in rows]
+
+
+def training_record(ds: LabelDataset, train: np.ndarray) -> dict[str, Any]:
+    """A checkpoint's ``training_conditions``: the hashes of ``ds``'s conditions ``train``."""
+    return {"hash": CONDITION_HASH, "sha256_16": condition_hashes(ds.conditions[train])}
 
 
 class LabelDataset:
@@ -427,10 +468,7 @@ class LabelDataset:
         """Seeded split by condition; statistics from the training conditions only; stored in DIR/splits/."""
         if not 0.0 < test_fraction < 1.0:
             raise ValueError(f"test_fraction = {test_fraction!r}: must be in (0, 1)")
-        n = len(self)
-        n_test = max(1, round(test_fraction * n)) if n > 1 else 0
-        perm = np.random.default_rng(np.random.SeedSequence(seed)).permutation(n)
-        test, train = np.sort(perm[:n_test]), np.sort(perm[n_test:])
+        train, test = split_indices(len(self), seed, test_fraction)
         f = self.features[train].reshape(-1, self.features.shape[-1])
         mean = f.mean(axis=0)
         std = np.maximum(f.std(axis=0), 1e-12)

@@ -18,6 +18,7 @@ conditions (docs/results/guard.md); a checkpoint records it in ``target_space.gu
 
 from __future__ import annotations
 
+import importlib
 import os
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -120,6 +121,11 @@ def attach(source: str | os.PathLike[str], out: str | os.PathLike[str], guard: I
     weights, meta = ck.load(source)
     if meta["model_kind"] not in ("lstm", "ann"):
         raise ck.CheckpointError(f"{source}: holds a {meta['model_kind']!r} model, not a learned scheduler")
+    # every check a load makes (model config, weight shapes, features, action map), so that re-saving,
+    # which hashes the fields afresh, never makes a broken checkpoint look clean; by name, as
+    # agents.learned imports this module
+    learned = importlib.import_module("agents.learned")
+    learned.LearnedGainController(weights, meta, Path(source))
     dst = output_folder(out)
     if (dst / ck.META).exists() and dst.resolve() != Path(source).resolve():
         # its results.json and closed_loop.json would stay beside weights they do not describe

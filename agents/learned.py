@@ -106,16 +106,18 @@ class LearnedGainController(GainController):
             raise ck.CheckpointError(
                 f"{path}: field model = {meta.get('model')!r} is invalid ({e})"
             ) from None
-        if self.model_config.kind != self.kind or meta.get("model_kind") != self.kind:
-            raise ck.CheckpointError(f"{path}: holds a {self.model_config.kind!r} model, not {self.kind!r}")
+        # (the base class, of no kind, takes either: ``agents.guard.attach`` checks a checkpoint with it)
+        want = self.kind or self.model_config.kind
+        if self.model_config.kind != want or meta.get("model_kind") != want:
+            raise ck.CheckpointError(f"{path}: holds a {self.model_config.kind!r} model, not {want!r}")
         if self.model_config.n_out != 3:
             raise ck.CheckpointError(
                 f"{path}: field model.n_out = {self.model_config.n_out!r}: must be 3 (the gains)"
             )
         try:
             self.net: NumpyLSTM | NumpyMLP = numpy_model(self.model_config, weights)
-        except KeyError as e:
-            raise ck.CheckpointError(f"{path}: weights do not match the model config (missing {e})") from None
+        except ValueError as e:
+            raise ck.CheckpointError(f"{path}: weights do not match the model config: {e}") from None
         specs = [k for k, v in FEATURE_SPECS.items() if v == meta.get("feature_spec")]
         if not specs:
             raise ck.CheckpointError(f"{path}: unknown feature spec {meta.get('feature_spec')!r}")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -62,17 +62,37 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
-        unknown = set(d) - {"kind", "n_features", "hidden", "n_out", "head", "skip"}
+        """The config a checkpoint records: every field required (a missing ``head`` must not load as the
+        default softplus head under weights trained for another), none unknown, ints as ints."""
+        names = {f.name for f in fields(cls)}
+        unknown, missing = set(d) - names, names - set(d)
         if unknown:
             raise ValueError(f"ModelConfig: unknown key(s) {sorted(unknown)}")
-        return cls(
-            d["kind"],
-            int(d["n_features"]),
-            tuple(d["hidden"]),
-            int(d["n_out"]),
-            d.get("head", "softplus"),
-            d.get("skip", False),
-        )
+        if missing:
+            raise ValueError(f"ModelConfig: missing key(s) {sorted(missing)}")
+        for key in ("n_features", "n_out"):
+            if isinstance(d[key], bool) or not isinstance(d[key], int):
+                raise ValueError(f"ModelConfig.{key} = {d[key]!r}: must be an int")
+        h = d["hidden"]
+        if not isinstance(h, (list, tuple)) or any(isinstance(x, bool) or not isinstance(x, int) for x in h):
+            raise ValueError(f"ModelConfig.hidden = {h!r}: must be a list of ints")
+        return cls(d["kind"], d["n_features"], tuple(h), d["n_out"], d["head"], d["skip"])
+
+    def weight_shapes(self) -> dict[str, tuple[int, ...]]:
+        """The shape of each tensor of ``build_torch(self)``'s state dict (what a checkpoint must hold)."""
+        sizes = (self.n_features, *self.hidden)
+        out: dict[str, tuple[int, ...]] = {}
+        for k, (a, b) in enumerate(itertools.pairwise(sizes)):
+            if self.kind == "lstm":
+                out |= {
+                    f"lstm.{k}.weight_ih_l0": (4 * b, a),
+                    f"lstm.{k}.weight_hh_l0": (4 * b, b),
+                    f"lstm.{k}.bias_ih_l0": (4 * b,),
+                    f"lstm.{k}.bias_hh_l0": (4 * b,),
+                }
+            else:
+                out |= {f"body.{2 * k}.weight": (b, a), f"body.{2 * k}.bias": (b,)}
+        return out | {"head.weight": (self.n_out, self.head_inputs), "head.bias": (self.n_out,)}
 
 
 def build_torch(cfg: ModelConfig) -> Any:
@@ -253,5 +273,22 @@ class StackedNets:
         return _head(self.cfg, h_in @ self.w_out + self.b_out)
 
 
+def check_weights(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> str | None:
+    """Why ``weights`` are not the tensors of ``cfg`` (names, shapes, finite values), or None: numpy would
+    broadcast a tensor of the wrong shape rather than refuse it."""
+    want = cfg.weight_shapes()
+    if set(weights) != set(want):
+        return f"tensors {sorted(weights)}, the model config needs {sorted(want)}"
+    for k, shape in want.items():
+        if tuple(weights[k].shape) != shape:
+            return f"tensor {k} has shape {tuple(weights[k].shape)}, the model config needs {shape}"
+        if not np.all(np.isfinite(weights[k])):
+            return f"tensor {k} holds values that are not finite"
+    return None
+
+
 def numpy_model(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> NumpyLSTM | NumpyMLP:
+    problem = check_weights(cfg, weights)
+    if problem:
+        raise ValueError(problem)
     return NumpyLSTM(cfg, weights) if cfg.kind == "lstm" else NumpyMLP(cfg, weights)

@@ -567,7 +567,7 @@ def train_phase(
     scored (``dcmotor_env.procs.CandidatePool``; the weights do not depend on it)."""
 
     from agents.closed_loop import profile_references
-    from agents.dataset import LabelDataset
+    from agents.dataset import LabelDataset, training_record
     from dcmotor_env.files import atomic_write_text, output_folder
     from dcmotor_env.scenario import load_steps, random_profiles
 
@@ -648,6 +648,7 @@ def train_phase(
         "n_val": int(val_idx.size),
         "n_test": int(split.test.size),
     }
+    meta["training_conditions"] = training_record(ds, split.train)
     ck.save(out_dir, {k: v.astype(np.float64) for k, v in weights.items()}, meta)
     summary = {"config": cfg.to_dict(), **results, "history": history}
     atomic_write_text(out_dir / "closed_loop.json", json.dumps(summary, indent=1, allow_nan=False) + "\n")

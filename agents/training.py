@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -33,7 +34,7 @@ import numpy as np
 
 import dcmotor_env
 from agents.closed_loop import ClosedLoopConfig, finetune_head
-from agents.dataset import LabelDataset, Split
+from agents.dataset import LabelDataset, Split, training_record
 from agents.learned import FEATURE_SPECS
 from agents.models import KINDS, ModelConfig, build_torch
 from dcmotor_env.actions import ActionMap
@@ -46,6 +47,25 @@ ADAPTIVE_HIDDEN = (64, 32)
 #: the constant-gain heads the closed-loop phase may start from (``ClosedLoopConfig.start``), besides
 #: ``"best"`` and ``"imitation"``: the documented fixed PID and the labels' median
 CONSTANT_STARTS = ("fixed", "median-label")
+
+
+#: fewer fitting conditions than this draw ``FewConditionsWarning``
+FEW_CONDITIONS = 50
+#: the largest mean or spread of an input that is standardised (float32, and written to checkpoint.json)
+MAX_INPUT = 1e15
+
+
+class FewConditionsWarning(UserWarning):
+    """A training set too small for the model to generalise (the fit still runs)."""
+
+
+class TrainingDiverged(ValueError):
+    """The training loss became NaN or infinite (a learning rate too large for the data)."""
+
+
+#: the largest hidden layer and the most layers ``TrainConfig`` accepts (the paper's LSTM: 128, 64)
+MAX_HIDDEN = 4096
+MAX_LAYERS = 8
 
 
 @dataclass(frozen=True)
@@ -112,6 +132,12 @@ class TrainConfig:
             or any(isinstance(x, bool) or not isinstance(x, (int, np.integer)) or x < 1 for x in h)
         ):
             raise ValueError(f"TrainConfig.hidden = {h!r}: must be one or more layer sizes, each an int >= 1")
+        if max(h) > MAX_HIDDEN or len(h) > MAX_LAYERS:
+            # refused before torch tries to allocate (4 h)^2 floats
+            raise ValueError(
+                f"TrainConfig.hidden = {tuple(h)!r}: must be at most {MAX_LAYERS} layers of at most"
+                f" {MAX_HIDDEN} units"
+            )
         if not 0 < self.test_fraction < 1:
             raise ValueError(f"TrainConfig.test_fraction = {self.test_fraction!r}: must be in (0, 1)")
         if not isinstance(self.closed_loop, ClosedLoopConfig):
@@ -119,8 +145,8 @@ class TrainConfig:
         starts = ("best", "imitation", *CONSTANT_STARTS)
         if self.closed_loop.start not in starts:  # refused now, not after the imitation phase
             raise ValueError(f"ClosedLoopConfig.start = {self.closed_loop.start!r}: must be one of {starts}")
-        if not (self.lr > 0 and math.isfinite(self.lr)):
-            raise ValueError(f"TrainConfig.lr = {self.lr!r}: must be > 0")
+        if not (0 < self.lr <= 1):  # Adam's steps are about lr: beyond 1 the weights only blow up
+            raise ValueError(f"TrainConfig.lr = {self.lr!r}: must be in (0, 1]")
         if self.recipe not in RECIPES:
             raise ValueError(f"TrainConfig.recipe = {self.recipe!r}: must be one of {RECIPES}")
         if not 0 < self.val_fraction < 1:
@@ -312,6 +338,13 @@ def prepare(cfg: TrainConfig, ds: LabelDataset, data: str, progress: bool = Fals
             f"--data {data}: {len(ds)} conditions leave none to fit on after the test and validation"
             " splits; training needs at least 3 (label more with a larger --n)"
         )
+    if fit_idx.size < FEW_CONDITIONS:
+        warnings.warn(
+            f"--data {data}: {len(ds)} conditions leave {fit_idx.size} to fit on; a model fitted on fewer"
+            f" than {FEW_CONDITIONS} generalises poorly (label more with a larger --n)",
+            FewConditionsWarning,
+            stacklevel=2,
+        )
     raw = ds.features
     if cfg.recipe == "extended":  # set-point (constant) and speed = set-point - error
         sp = np.broadcast_to(ds.conditions[:, 1, None, None] * RAD_S_PER_RPM, raw[..., :1].shape)
@@ -319,8 +352,17 @@ def prepare(cfg: TrainConfig, ds: LabelDataset, data: str, progress: bool = Fals
     elif cfg.recipe == "adaptive":
         raw = label_rollout_inputs(ds, "adaptive", progress)
     flat = raw[split.train].reshape(-1, raw.shape[-1])
-    mean, std = flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-12)
-    x_all = ((raw - mean) / std).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):
+        mean, std = flat.mean(axis=0), np.maximum(flat.std(axis=0), 1e-12)
+        x_all = ((raw - mean) / std).astype(np.float32)
+    bad = ~(np.isfinite(mean) & np.isfinite(std) & (np.abs(mean) < MAX_INPUT) & (std < MAX_INPUT))
+    if bad.any() or not np.all(np.isfinite(x_all)):
+        k = int(np.argmax(bad)) if bad.any() else 0
+        raise ValueError(
+            f"--data {data}: input {k} of recipe {cfg.recipe!r} has mean {mean[k]:.3g} and std {std[k]:.3g}"
+            f" over the training conditions: the inputs must be finite and below {MAX_INPUT:g} in size"
+            " (a label shard with out-of-range features?)"
+        )
     amap = ActionMap(cfg.gain_bounds)
     if cfg.recipe == "paper":
         y_all = ds.gains.astype(np.float32)
@@ -352,6 +394,7 @@ def prepare(cfg: TrainConfig, ds: LabelDataset, data: str, progress: bool = Fals
         "target_space": target_space,
         "feature_spec": FEATURE_SPECS[cfg.recipe],
         "dataset": {"path": str(data), "config_hash": ds.config_hash, "split_hash": ds.split_hash(split)},
+        "training_conditions": training_record(ds, split.train),
         "split": {
             "seed": cfg.split_seed,
             "test_fraction": cfg.test_fraction,
@@ -463,6 +506,11 @@ def imitation(
             idx = perm[b : b + cfg.batch_size]
             opt.zero_grad()
             loss = p.loss_of(idx)
+            if not math.isfinite(loss.item()):
+                raise TrainingDiverged(
+                    f"training diverged at epoch {epoch}: the loss is {loss.item()} (TrainConfig.lr ="
+                    f" {cfg.lr:g}); lower --lr"
+                )
             loss.backward()
             opt.step()
             tot += loss.item() * idx.numel()

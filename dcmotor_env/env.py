@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
@@ -110,17 +111,40 @@ def potential(mb: MotorBatch, weights: np.ndarray, j_scale: float, final: np.nda
     return np.log1p(j_partial / j_scale)
 
 
+class ActionClipWarning(UserWarning):
+    """An action far outside the box [-1, 1]^3 was clipped: most likely gains passed as an action."""
+
+
+#: how far past the box an action may be before ``ActionClipWarning`` (a Gaussian policy's action a
+#: little past the box is normal; gains such as (2.05, 10, 0.009) are not)
+CLIP_WARN_MARGIN = 0.5
+
+
 def check_action(action: Any, n: int | None = None) -> np.ndarray:
-    """Validate and clip an action (3,) or, for a vector env, (n, 3); NaN, inf or a bad shape raise."""
+    """Validate and clip an action (3,) or, for a vector env, (n, 3); NaN, inf, a complex or text value or
+    a bad shape raise ``ValueError``; one far outside the box warns (``ActionClipWarning``)."""
     try:
-        a = np.asarray(action, dtype=np.float64)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "biufO":  # complex (numpy would drop the imaginary part), text, dates
+            raise TypeError
+        a = np.asarray(raw, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ValueError(f"action {action!r}: must be numeric") from None
+        raise ValueError(f"action {action!r:.80}: must be real numbers") from None
     want = (3,) if n is None else (n, 3)
     if a.shape != want:
         raise ValueError(f"action has shape {a.shape}: must be {want}")
     if not np.isfinite(a).all():
         raise ValueError(f"action {a.tolist()}: must be finite (got NaN or inf)")
+    rows = a.reshape(-1, 3)
+    worst = int(np.abs(rows).max(axis=1).argmax())
+    if np.abs(rows[worst]).max() > 1.0 + CLIP_WARN_MARGIN:
+        warnings.warn(
+            f"action {rows[worst].tolist()} is far outside the action box [-1, 1] and was clipped: actions"
+            " are not gains; convert gains with env.unwrapped.gains_to_action(g), or subclass"
+            " dcmotor_env.GainController and return gains from decide_gains",
+            ActionClipWarning,
+            stacklevel=3,
+        )
     return np.minimum(np.maximum(a, -1.0), 1.0)
 
 
@@ -143,8 +167,16 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
     1)`` is a residual of one decade either way around the documented fixed PID (2.05, 10, 0.009), so
     that the action 0 is a stable controller (for reinforcement learning).
     ``env.unwrapped.action_to_gains(a)`` and ``gains_to_action(g)`` convert. Actions outside the box are
-    clipped; NaN, inf or a wrong shape raise ``ValueError``. A float64 action is mapped in float64:
+    clipped, and one far outside it (gains passed as an action) warns, ``ActionClipWarning``; NaN, inf,
+    complex or text values or a wrong shape raise ``ValueError``. A float64 action is mapped in float64:
     ``gains_to_action(g, dtype=np.float64)`` applies the gains ``g`` exactly, not their float32 rounding.
+
+    Random actions (``env.action_space.sample()``) diverge: in 30 of 30 episodes within 1-5 steps on the
+    default map, most of whose box is unstable gains. For reinforcement learning use
+    ``action_map="residual", action_decades=(1, 1, 1), reward_j_scale=1e-3`` (the settings of ``dcmotor
+    train-sb3`` and the shipped PPO), whose action 0 is a stable controller and whose reward counts a 2x
+    better J the same on every kind of step, with a policy that starts near 0 (the shipped PPO's
+    ``log_std_init = -4``): uniform random actions still diverge there, within 1-36 steps (docs/guide-rl.md).
 
     ## Observation Space
 
@@ -212,6 +244,8 @@ class DCMotorPIDEnv(gym.Env[np.ndarray, np.ndarray]):
       ``info["measured_omega_rpm"]``; the ``realistic`` preset now uses them (the ``paper`` preset and its
       trajectories are unchanged; ``info["voltage_v"]`` after reset is now the holding voltage, not 0).
       Scenarios beyond the speed limit or 1000 N m are refused (they overflowed the features before).
+      Complex actions are refused (numpy dropped their imaginary part), and actions far outside the box
+      warn.
     """
 
     metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 100}  # noqa: RUF012

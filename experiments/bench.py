@@ -5,21 +5,27 @@ distribution (docs/metrics.md, "Comparing controllers").
 
 Writes DIR/results.json (strict JSON records), DIR/results.csv, DIR/report.md (the run's provenance,
 ratio summaries per controller and scenario kind, metric medians, for up to 5 scenarios the paper's
-Table 1 layout and one figure per scenario), DIR/profile.png (the Dolan-More performance profile) and
-prints the summary in 100 columns. The reference J_ref of the ratios is ``--reference LABEL`` when given,
-else the scenario file's ``reference_objective`` when it has one, else the ``ga-oracle`` of the run.
-``--references schedule,time-optimal`` adds the ratios to two more yardsticks (``REFERENCES``): the
-schedule oracle (``agents.schedule``: per scenario, the best gain schedule at the decision rate, started
-from the run's ga-oracle gains when it has one) and the time-optimal transfer within the drive's limits
-(``dcmotor_env.bounds``, on the scenarios where it is defined).
+Table 1 layout and one figure per scenario, ``figure_name``), DIR/profile.png (the Dolan-More performance
+profile) and prints the summary in 100 columns. A scenario's index N (the report's ``#N``) is the
+``scenario`` column of results.csv. One run at a time per DIR (``folder_lock``). The reference J_ref of
+the ratios is ``--reference LABEL`` when given, else the scenario file's ``reference_objective`` when it
+has one, else the ``ga-oracle`` of the run. ``--references schedule,time-optimal`` adds the ratios to two
+more yardsticks (``REFERENCES``): the schedule oracle (``agents.schedule``: per scenario, the best gain
+schedule at the decision rate, started from the run's ga-oracle gains when it has one) and the
+time-optimal transfer within the drive's limits (``dcmotor_env.bounds``, on the scenarios where it is
+defined).
 """
 
 from __future__ import annotations
 
+import csv
+import io
 import json
 import math
 import platform
 import re
+import tempfile
+import unicodedata
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,7 +37,7 @@ import dcmotor_env
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env.batch import check_speeds
 from dcmotor_env.evaluation import Run, by_controller, evaluate
-from dcmotor_env.files import atomic_write_text, loads_strict, output_folder
+from dcmotor_env.files import atomic_write_text, folder_lock, loads_strict, output_folder
 from dcmotor_env.metrics import METRIC_KEYS
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import SETPOINT_RANGE_RPM, Scenario, load_steps, random_profiles
@@ -54,6 +60,11 @@ REFERENCE_TITLES = {
 
 #: the files a bench writes into --out (beside its figures)
 OUTPUTS = ("results.json", "results.csv", "summary.json", "report.md")
+#: the per-scenario figures bench writes (``figure_name``), and the ``scenarioN.png`` of earlier versions:
+#: a reused --out loses those of scenarios the new report does not show
+FIGURE_NAME = re.compile(r"scenario-[0-9]{3,}-[a-z0-9-]+\.png|scenario[0-9]+\.png")
+#: the longest slug of a figure name
+SLUG_CHARS = 40
 
 
 @dataclass(frozen=True)
@@ -275,6 +286,51 @@ def table1_layout(runs: Sequence[Run]) -> str:
     return "\n".join(lines)
 
 
+def _slug(text: str) -> str:
+    """Lower-case ASCII letters and digits joined by ``-``: safe in a file name and a Markdown link."""
+    ascii_text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode()
+    return re.sub(r"[^a-z0-9]+", "-", ascii_text.lower()).strip("-")[:SLUG_CHARS].strip("-")
+
+
+def _rpm(x: float) -> str:
+    r = round(x)
+    return f"m{-r}" if r < 0 else str(r)  # a '-' sign would read as a separator
+
+
+def figure_name(sc: Scenario, index: int) -> str:
+    """``scenario-067-step-200-1000rpm.png``: the report's ``#67`` and a slug of the scenario (its name,
+    else its speeds), the same for the same scenario and index; at most ``SLUG_CHARS`` slug characters."""
+    slug = _slug(sc.name or "")
+    if not slug:
+        sp = sc.setpoint_profile
+        if len(sp) == 1:
+            slug = f"step-{_rpm(sc.omega0_rpm)}-{_rpm(sp[0][1])}rpm"
+            slug += "-load-profile" if len(sc.load_profile) > 1 else ""
+        else:
+            slug = f"profile-{len(sp)}seg-from-{_rpm(sc.omega0_rpm)}rpm"
+    return f"scenario-{index:03d}-{slug}.png"
+
+
+def write_results_csv(path: Path, runs: Sequence[Run]) -> None:
+    """``records.write_csv`` of the runs with a first column ``scenario``: the scenario's index N, the
+    report's ``#N`` (``summary.describe``), so a worst case named there is found in the CSV."""
+    seen: dict[str, int] = {}
+    index = []
+    for r in runs:  # the position among the controller's runs, as summary.summarize counts them
+        index.append(seen.get(r.controller, 0))
+        seen[r.controller] = index[-1] + 1
+    with tempfile.TemporaryDirectory() as d:  # write_csv has no extra-column hook: prepend to its output
+        tmp = Path(d) / path.name
+        write_csv(tmp, [r.record() for r in runs])
+        with tmp.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")  # as write_csv's
+    w.writerow(["scenario", *rows[0]])
+    w.writerows([str(i), *row] for i, row in zip(index, rows[1:], strict=True))
+    atomic_write_text(path, buf.getvalue())
+
+
 def mismatch_lines(specs: Sequence[ControllerSpec], ctrls: Sequence[Any]) -> list[str]:
     """A report's line for each learned controller that ran on another plant than the one it was made for
     (``--allow-plant-mismatch``; without it such a controller is refused before any run)."""
@@ -326,8 +382,6 @@ def run(
     report says which, and in which fields); else they are refused."""
     from dataclasses import replace
 
-    from experiments.figures import performance_profile_figure, scenario_figure
-
     specs_l = [replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)]
     extra = check_references(references)
     sset = (
@@ -343,20 +397,42 @@ def run(
     if reference is not None and reference not in [s.label for s in specs_l]:
         raise ValueError(f"--reference {reference!r}: not a controller label of this run")
     out = output_folder(out)
+    # one writer per --out, from before the runs: two benches on one folder mixed their files (#33)
+    with folder_lock(out):
+        return _evaluate_and_write(
+            specs_l, ctrls, sset, plant, out, workers, progress, seed, reference, extra
+        )
+
+
+def _evaluate_and_write(
+    specs_l: Sequence[ControllerSpec],
+    ctrls: Sequence[Any],
+    sset: ScenarioSet,
+    plant: PlantConfig,
+    out: Path,
+    workers: int | None,
+    progress: bool,
+    seed: int,
+    reference: str | None,
+    extra: Sequence[str],
+) -> list[Run]:
+    """``run`` once ``out`` is locked."""
+    from experiments.figures import performance_profile_figure, scenario_figure
+
     src = Path(sset.source)
     for name in OUTPUTS:  # the records would replace the scenarios they came from
         if (out / name).is_file() and src.is_file() and src.samefile(out / name):
             raise ValueError(f"--scenarios {src}: is the run's output {name} in --out {out}; copy it first")
     runs = evaluate(specs_l, sset.scenarios, plant, seed=seed, workers=workers, progress=progress)
     n = len(sset.scenarios)
+    figures = [figure_name(sc, i) for i, sc in enumerate(sset.scenarios)] if n <= MAX_FIGURES else []
     if (out / "report.md").is_file():  # an earlier report's figures of other scenarios, in a reused --out
         for old in out.iterdir():
-            m = re.fullmatch(r"scenario([0-9]+)\.png", old.name)
-            if m and old.is_file() and not (n <= MAX_FIGURES and int(m.group(1)) < n):
+            if FIGURE_NAME.fullmatch(old.name) and old.name not in figures and old.is_file():
                 old.unlink()
     recs = [r.record() for r in runs]
     write_records(out / "results.json", recs)
-    write_csv(out / "results.csv", recs)
+    write_results_csv(out / "results.csv", runs)
     ref, ref_name = reference_of(runs, sset, reference)
     summ = sm.summarize(runs, ref)
     refs = reference_summaries(runs, extra_references(extra, runs, sset.scenarios, plant, seed))
@@ -374,6 +450,8 @@ def run(
         f"# dcmotor bench: {n} scenarios, preset `{plant.name}`",
         "",
         *provenance(specs_l, ctrls, sset.source, plant, seed),
+        "",
+        "Scenario `#N` is row `scenario` = N of results.csv (the N-th scenario, from 0).",
         "",
         "## Objective (eq. 21) against the reference, per scenario kind",
         "",
@@ -407,19 +485,26 @@ def run(
         sm.metric_table(runs, (*METRIC_KEYS[:8], "rise_time_10_90_s", "iae")),
         "",
     ]
-    if n <= MAX_FIGURES:
+    if figures:
         md += ["## Per scenario (the paper's Table 1 layout)", "", table1_layout(runs), ""]
-        for i, sc in enumerate(sset.scenarios):
-            title = sc.name or f"scenario {i}"
-            scenario_figure(
-                out / f"scenario{i}.png", sc, plant, {k: v[i].gains for k, v in groups.items()}, title
-            )
-            md.append(f"![{sm.md_cell(title).replace('[', '(').replace(']', ')')}](scenario{i}.png)")
+        for i, (sc, fig) in enumerate(zip(sset.scenarios, figures, strict=True)):
+            title = sm.describe(sc.to_dict(), i)  # the #N of the tables above
+            scenario_figure(out / fig, sc, plant, {k: v[i].gains for k, v in groups.items()}, title)
+            md.append(f"![{sm.md_cell(title).replace('[', '(').replace(']', ')')}]({fig})")
         md.append("")
+        said = f"drew {n} per-scenario figures: {', '.join(figures)}"
+    else:  # said, or a reader looks for figures the report never had
+        said = (
+            f"drew no per-scenario figures: bench draws them for at most {MAX_FIGURES} scenarios and this"
+            f" run has {n} (no flag changes that); to see some, give their `scenario` objects from"
+            f" results.json (#N is row `scenario` N of results.csv) as --scenarios FILE.json"
+        )
+        md += [f"No per-scenario figures: {said.split(': ', 1)[1]}.", ""]
     atomic_write_text(out / "report.md", "\n".join(md))
     print(sm.terminal_table(summ, ref_name))
     for k, v in refs.items():
         print(f"\nagainst the {k} reference ({v['n_defined']} of {n} scenarios where it is defined):")
         print(sm.terminal_table(v["controllers"], k).split("\nJ/ref:")[0] if v["controllers"] else "-")
+    print(said)
     print(f"wrote {out / 'results.json'}, results.csv, report.md, profile.png")
     return runs

@@ -17,7 +17,9 @@ import argparse
 import json
 import os
 import sys
+import warnings
 from collections.abc import Callable
+from concurrent.futures import BrokenExecutor
 from functools import cache
 from pathlib import Path
 from typing import Any, NoReturn
@@ -202,7 +204,36 @@ def train_summary(res: dict[str, Any], out: str | os.PathLike[str]) -> list[str]
         )
     extra = " and closed_loop.json" if cl else ""
     lines.append(f"full results: {out / 'results.json'}{extra}; TensorBoard logs: {out / 'tb'}")
-    return lines
+    return lines + train_warnings(res)
+
+
+#: a validation loss above this is far worse than predicting the training labels' mean (loss about 1)
+POOR_VAL_LOSS = 10.0
+#: a validation geometric mean J / J_label above this: some conditions never settle (eq. 21 charges
+#: 1000 for each undefined term), or the model is much worse than its labels
+POOR_RATIO = 10.0
+
+
+def train_warnings(res: dict[str, Any]) -> list[str]:
+    """What a newcomer must not miss at the end of ``dcmotor train``: a model that did not learn."""
+    out = []
+    v = res.get("val_loss")
+    if isinstance(v, (int, float)) and v > POOR_VAL_LOSS:
+        out.append(
+            f"warning: validation loss {v:.3g} is far above 1, the loss of predicting the training labels'"
+            " mean: the model did not learn the labels (too few conditions? label more with --n)"
+        )
+    cl = res.get("closed_loop") or {}
+    for name, r in (
+        ("DAgger's validation closed-loop objective", res.get("val_closed_loop_objective")),
+        ("the closed loop's validation geometric mean J / J_label", cl.get("val_geomean_ratio_after")),
+    ):
+        if isinstance(r, (int, float)) and r > POOR_RATIO:
+            out.append(
+                f"warning: {name} is {r:.6g}: conditions that never settle cost 1000 per term in eq. 21;"
+                " check the model with dcmotor bench before using it"
+            )
+    return out
 
 
 def sb3_summary(meta: dict[str, Any], out: str | os.PathLike[str]) -> list[str]:
@@ -810,10 +841,22 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{args.command}: --controllers is required")
         args.controllers = DEFAULT_CONTROLLERS[args.command]
     fn: Callable[[argparse.Namespace], int] = args.fn
+    for flag in ("out", "work", "data", "checkpoint"):
+        value = getattr(args, flag, None)
+        if isinstance(value, str) and not value.strip():  # Path("") is the current folder: never meant
+            print(f"dcmotor {args.command}: --{flag} {value!r}: must name a folder", file=sys.stderr)
+            return 2
     if args.command not in _NO_KERNELS and interactive() and not kernels_cached():
         # only on a terminal: piped or captured, bad input stays one line on stderr
         print("compiling the simulation kernels (once; cached afterwards)...", file=sys.stderr, flush=True)
     from dcmotor_env.procs import Terminated, sigterm_as_interrupt
+
+    def one_line(message: Warning | str, category: type[Warning], *rest: Any, **kw: Any) -> None:
+        # a warning is one line, as errors are (Python's format adds the source line)
+        print(f"dcmotor {args.command}: warning: {message}", file=sys.stderr)
+
+    shown = warnings.showwarning
+    warnings.showwarning = one_line
 
     def last_words(terminated: bool) -> str:
         what = "terminated" if terminated else "interrupted"
@@ -822,14 +865,34 @@ def main(argv: list[str] | None = None) -> int:
     # the watchdog outlives the block: it also ends a clean-up that hangs at interpreter exit
     with sigterm_as_interrupt(last_words) as watchdog:
         try:
-            return fn(args)
+            rc = fn(args)
+            sys.stdout.flush()  # (a closed pipe shows here, not in the interpreter's last flush)
+            return rc
         except user_errors() as e:
             print(f"dcmotor {args.command}: {e}", file=sys.stderr)
+            return 2
+        except BrokenPipeError:
+            # stdout was closed (`| head -1`): the rest of the output was not wanted; quiet, as other
+            # command-line tools, and no second error when the interpreter flushes stdout at exit
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141
+        except BrokenExecutor as e:  # loky's TerminatedWorkerError, a process pool's BrokenProcessPool
+            print(
+                f"dcmotor {args.command}: a worker process died ({type(e).__name__}: killed, or out of"
+                f" memory?); {interrupted_message(args)}",
+                file=sys.stderr,
+            )
+            return 2
+        except OSError as e:  # a folder without write permission, a full disk, a file system gone
+            where = f"{e.filename}: " if e.filename else ""
+            print(f"dcmotor {args.command}: {where}{e.strerror or e}", file=sys.stderr)
             return 2
         except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated)
             watchdog.said = True
             print(last_words(isinstance(e, Terminated)), file=sys.stderr)
             return 143 if isinstance(e, Terminated) else 130
+        finally:
+            warnings.showwarning = shown  # (main is also called in-process, by tests and scripts)
 
 
 if __name__ == "__main__":

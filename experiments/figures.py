@@ -3,7 +3,9 @@
 ``scenario_figure`` re-simulates each controller from the gains it applied every 0.01 s (the same kernel,
 so the same trajectory, now seen every 1e-4 s) and draws what a controls reader checks: the speed against
 the set-point over the whole run, a zoom on the transient after every set-point change, the voltage (its
-axis robust to derivative kicks), the load torque, and the three gains as the steps they were.
+axis robust to derivative kicks), the load torque, and the three gains as the steps they were. A note under
+the title says what the legend's J (eq. 21) rewards (``objective_note``): the lowest J need not be the
+response that looks best (on Trial 3 the GA oracle's has the slowest rise).
 
 Figures are drawn on matplotlib's Agg canvas (no pyplot, no global backend change) and written
 atomically (``dcmotor_env.files.atomic_write``).
@@ -26,9 +28,16 @@ from matplotlib.figure import Figure
 
 from dcmotor_env import render as rd
 from dcmotor_env.files import atomic_write
+from dcmotor_env.metrics import (
+    DIVERGENCE_PENALTY,
+    RISE_BAND,
+    SETTLE_BAND,
+    UNDEFINED_TERM_PENALTY,
+    check_weights,
+)
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
-from dcmotor_env.simulate import SimResult, simulate
+from dcmotor_env.simulate import SimResult, simulate_overview
 
 #: Length of each transient zoom after a set-point change.
 ZOOM_S = 0.06
@@ -89,7 +98,8 @@ def _runs(scenario: Scenario, plant: PlantConfig, schedules: Mapping[str, np.nda
     for k, (label, g) in enumerate(schedules.items()):
         applied = _check_schedule(label, g, n)
         full = np.concatenate([applied, np.repeat(applied[-1:], n - applied.shape[0], axis=0)])
-        sim = simulate(scenario, full, preset=plant, features=False)
+        # a long run's trace as the figure draws it (its extremes and the zooms), not 36 million samples
+        sim = simulate_overview(scenario, full, plant, [(a, b) for a, b, _, _ in _segments(scenario)])
         w, v = sim.omega_rpm.copy(), sim.voltage_v.copy()
         t_div = None
         if sim.diverged:
@@ -139,6 +149,37 @@ def condition_text(scenario: Scenario, plant: PlantConfig) -> str:
     return f"{s_sp}\n{s_tl}; {tail}"
 
 
+def objective_note(
+    plant: PlantConfig, n_segments: int = 1, weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0)
+) -> str:
+    """What J (eq. 21, ``metrics.objective``) rewards, in words a figure can carry: its terms and units as
+    computed for ``plant`` (the last sample's error, or the window mean when it has ``ess_window_s``) and
+    with ``weights``, and what those units make it favour."""
+    w = check_weights(weights)
+    tau = plant.ess_window_s
+    error = (
+        f"|speed error| exponentially weighted to the segment's end, τ = {tau:g} s [rpm]"
+        if tau > 0
+        else "|speed error at the last sample| [rpm]"
+    )
+    names = ("rise time [s]", "settling time [s]", "|overshoot| [% of the set-point]", error)
+    terms = " + ".join(("" if x == 1 else f"{x:g} x ") + n for x, n in zip(w, names, strict=True) if x)
+    mean = f", the mean over the {n_segments} set-point segments" if n_segments > 1 else ""
+    lines = [f"What J rewards: J (eq. 21, lower is better) = {terms or '0'}{mean}."]
+    if w[0] > 0 and w[2] > 0:  # the units are what surprises: a % against seconds
+        lines.append(
+            f"So 1 % of overshoot costs as much as {w[2] / w[0]:g} s of rise time: J favours no overshoot and"
+            " no final error over a fast rise."
+        )
+    lines.append(
+        f"Rise: first sample within {RISE_BAND * 100:g} % of the set-point; settling: within"
+        f" {SETTLE_BAND * 100:g} % from"
+        " then on; an undershoot after the rise costs only settling time. Never rose or settled:"
+        f" {UNDEFINED_TERM_PENALTY:g} per term; diverged: {DIVERGENCE_PENALTY:g}."
+    )
+    return "\n".join(lines)
+
+
 def _segments(scenario: Scenario) -> list[tuple[float, float, float, float]]:
     """(start, end of the zoom, level before, level after) for every set-point segment."""
     sp = scenario.setpoint_profile
@@ -164,8 +205,8 @@ def scenario_figure(
     plant: PlantConfig | str,
     schedules: Mapping[str, np.ndarray],
     title: str | None = None,
-) -> None:
-    """Write a PNG comparing controllers on ``scenario`` under ``plant``.
+) -> Figure:
+    """Write a PNG comparing controllers on ``scenario`` under ``plant``; returns its figure.
 
     ``schedules`` maps a controller label to the (n_applied, 3) gains (Kp, Ki, Kd) it applied every 0.01 s
     control step; gains row k applies over [0.01 k, 0.01 (k + 1)) s. A run that diverged has
@@ -175,7 +216,8 @@ def scenario_figure(
     is stated with its peak), Kp, Ki and Kd as steps (log axes when they span a decade). Then for every
     set-point segment the first ``ZOOM_S`` s after its change, every 1e-4 s: speed, and the voltage on a
     symmetric-log axis (linear over the whole-run panel's range, logarithmic beyond, so kicks are shown
-    whole). The legend gives each run's eq.-21 objective J.
+    whole). The legend gives each run's eq.-21 objective J, and a note under the title what J rewards
+    (``objective_note``).
     """
     pc = get_preset(plant)
     runs = _runs(scenario, pc, schedules)
@@ -251,7 +293,7 @@ def scenario_figure(
     for j, ax in enumerate(ax_g):
         for r in runs:
             t_app = np.arange(r.applied.shape[0]) * pc.control_dt_s
-            tg, g = rd.gain_steps(t_app, r.applied, r.applied.shape[0] * pc.control_dt_s)
+            tg, g = rd.gain_steps(t_app, r.applied, r.applied.shape[0] * pc.control_dt_s, rd.OVERVIEW_ROWS)
             ax.step(tg, g[:, j], where="post", lw=1.0, **style(r))
             if r.diverged and r.t_div_s is not None:
                 k = min(int(r.t_div_s / pc.control_dt_s), r.applied.shape[0] - 1)
@@ -298,8 +340,21 @@ def scenario_figure(
     head = condition_text(scenario, pc)
     lines = head.count("\n") + 1 + (0 if title is None else 1)
     fig.suptitle(head if title is None else f"{title}\n{head}", fontsize=10.5, y=0.995)
+    # under the title: the best J is not the best-looking response, and the legend gives only J
+    note = objective_note(pc, n_seg, runs[0].sim.weights)
+    y_note = 0.995 - 0.0125 * lines - 0.004
+    fig.text(
+        0.5,
+        y_note,
+        note,
+        ha="center",
+        va="top",
+        fontsize=7.5,
+        color="0.15",
+        bbox={"boxstyle": "round,pad=0.35", "fc": "0.96", "ec": "0.65", "lw": 0.6},
+    )
     handles, labels = ax_w.get_legend_handles_labels()
-    y_leg = 0.995 - 0.0125 * lines
+    y_leg = y_note - 0.0085 * (note.count("\n") + 1) - 0.009
     fig.legend(
         handles,
         labels,
@@ -312,6 +367,7 @@ def scenario_figure(
     rows = -(-len(labels) // 3)
     fig.subplots_adjust(left=0.1, right=0.98, bottom=0.035, top=y_leg - 0.012 * rows - 0.012)
     _save(fig, path)
+    return fig
 
 
 def _save(fig: Figure, path: _PathLike) -> None:
@@ -432,6 +488,7 @@ def training_curve_figure(
 
 __all__ = [
     "condition_text",
+    "objective_note",
     "performance_profile",
     "performance_profile_figure",
     "scenario_figure",

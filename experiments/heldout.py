@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.dataset import METRIC_NAMES, DatasetError, LabelDataset
+from agents.dataset import CONDITION_HASH, METRIC_NAMES, DatasetError, LabelDataset, condition_hashes
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import simulate
 from dcmotor_env.evaluation import Run, evaluate
@@ -51,16 +51,31 @@ def best_fixed_gains(ds: LabelDataset, train: np.ndarray, n_fit: int, seed: int 
 
 
 def training_overlap(meta: dict[str, Any], ds: LabelDataset, test: np.ndarray) -> int | None:
-    """How many of ``ds``'s conditions ``test`` a checkpoint (``meta``) was trained or selected on: the
-    training split of the dataset it records, read from its recorded path. None when no dataset of the
-    recorded size is there (nothing to check against). The split is a seeded permutation of the indices,
-    so another ``--split-seed``, or a dataset of the same ``--seed`` and another ``--n``, puts a model's
-    training conditions into the test set."""
-    rec, sp = meta.get("dataset") or {}, meta.get("split") or {}
+    """How many of ``ds``'s conditions ``test`` a checkpoint (``meta``) was trained or selected on. A
+    checkpoint records the hashes of those conditions (``training_conditions``,
+    ``agents.dataset.condition_hashes``; hashed with its other fields, so an edit is refused), which
+    settles it in any dataset. One of an earlier version records only its dataset's path and split: that
+    dataset is read from the path, and None means it is not there (nothing to check against)."""
+    rec = meta.get("training_conditions")
+    if rec is not None:
+        hashes = rec.get("sha256_16") if isinstance(rec, dict) else None
+        if (
+            not isinstance(rec, dict)
+            or rec.get("hash") != CONDITION_HASH
+            or not isinstance(hashes, list)
+            or not all(isinstance(h, str) for h in hashes)
+        ):
+            raise ValueError(
+                f"training_conditions = {rec!r:.80}: must be {{'hash': {CONDITION_HASH!r}, 'sha256_16':"
+                " [hex strings]}"
+            )
+        seen_hashes = set(hashes)
+        return sum(h in seen_hashes for h in condition_hashes(ds.conditions[test]))
+    ds_rec, sp = meta.get("dataset") or {}, meta.get("split") or {}
     try:
         # the usual case is the dataset being tested: it is loaded already
-        same = Path(rec["path"]).resolve() == ds.root.resolve()
-        tds = ds if same else LabelDataset.load(rec["path"])
+        same = Path(ds_rec["path"]).resolve() == ds.root.resolve()
+        tds = ds if same else LabelDataset.load(ds_rec["path"])
         n = int(sp["n_train"]) + int(sp["n_val"]) + int(sp["n_test"])
         if len(tds) != n:
             return None
@@ -127,9 +142,9 @@ def run(
         elif k:
             raise ValueError(
                 f"--controllers {spec.label}: {k} of the {len(test)} test conditions of {data} (split seed"
-                f" {split_seed}) are training conditions of its checkpoint (dataset"
-                f" {meta['dataset']['path']}, split seed {meta['split']['seed']}); its figures would not be"
-                " held out: use that dataset's split or a dataset labelled with another --seed"
+                f" {split_seed}) are conditions its checkpoint was trained or selected on (dataset"
+                f" {(meta.get('dataset') or {}).get('path')}); its figures would not be held out: use that"
+                " dataset's split or a dataset labelled with another --seed"
             )
     runs: list[Run] = evaluate(specs, scs, ds.plant, workers=workers, progress=progress)
     ref = ds.arrays["objective"][test]

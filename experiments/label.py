@@ -305,7 +305,9 @@ def run(
     audit: int = 0,
 ) -> Path:
     """Label ``cfg.n`` conditions into ``out`` (resuming what exists). Returns the path of labels.csv."""
-    out = Path(out)
+    from dcmotor_env.files import folder_lock, output_folder
+
+    out = output_folder(out)  # (before Path: Path("") is the current folder)
     check_backend(backend, scheduler)
     w = workers or os.cpu_count() or 1
     if w < 1:
@@ -313,8 +315,6 @@ def run(
     if isinstance(audit, bool) or not isinstance(audit, (int, np.integer)) or audit < 0:
         # checked before labelling: the audit runs last
         raise ValueError(f"audit = {audit!r}: must be an int >= 0 (conditions to audit)")
-    from dcmotor_env.files import folder_lock
-
     with folder_lock(out):  # one writer: no run ever deletes another's temp shard
         return _run_locked(out, cfg, w, backend, scheduler, progress, on_shard, audit)
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -20,27 +21,43 @@ import numpy as np
 from agents.registry import parse_specs
 from dcmotor_env import Scenario, get_preset
 from dcmotor_env.evaluation import evaluate, objectives
-from dcmotor_env.files import atomic_write_text, output_folder
+from dcmotor_env.files import atomic_write_text, folder_lock, output_folder
 from dcmotor_env.metrics import window_error_rpm
 from dcmotor_env.params import PlantConfig
 
+#: each case names the motor constant it changes: a bare "J +20%" beside eq. 21's J read as the objective.
+#: A case is a plant variant ``PRESET:CASE`` (``case_plant``); ``agents.artifacts.base_preset`` reads
+#: the preset before the ':'.
 CASES: dict[str, dict[str, float]] = {
     "nominal": {},
-    "J +20%": {"j": 1.2},
-    "J -20%": {"j": 0.8},
-    "Ra +20%": {"ra": 1.2},
-    "Ra -20%": {"ra": 0.8},
-    "La +20%": {"la": 1.2},
-    "La -20%": {"la": 0.8},
-    "b +20%": {"b": 1.2},
-    "b -20%": {"b": 0.8},
+    "inertia J +20%": {"j": 1.2},
+    "inertia J -20%": {"j": 0.8},
+    "resistance Ra +20%": {"ra": 1.2},
+    "resistance Ra -20%": {"ra": 0.8},
+    "inductance La +20%": {"la": 1.2},
+    "inductance La -20%": {"la": 0.8},
+    "friction b +20%": {"b": 1.2},
+    "friction b -20%": {"b": 0.8},
     "sensor noise 10 rpm": {"noise_rpm": 10.0},
 }
+#: the case that runs the load-step scenario on the nominal plant
+LOAD_STEP = "load step"
 
 
 def scenarios() -> dict[str, list[Scenario]]:
     step = Scenario(500.0, 1500.0, [[0.0, 0.2], [0.75, 0.5]], 1.5, name="trial1+load-step")
-    return {"trials 1-2": [Scenario.trial(1), Scenario.trial(2)], "load step": [step]}
+    return {"trials 1-2": [Scenario.trial(1), Scenario.trial(2)], LOAD_STEP: [step]}
+
+
+def case_plant(base: PlantConfig, case: str) -> PlantConfig:
+    """The plant of a case (``CASES`` or ``LOAD_STEP``): ``base`` with its factors, named ``BASE:CASE``."""
+    if case not in CASES and case != LOAD_STEP:
+        raise ValueError(f"case {case!r}: not one of {[*CASES, LOAD_STEP]}")
+    factors = dict(CASES.get(case, {}))
+    noise = factors.pop("noise_rpm", 0.0)
+    return base.replace(
+        name=f"{base.name}:{case}", motor=base.motor.scaled(**factors), speed_noise_std_rpm=noise
+    )
 
 
 def table(
@@ -55,13 +72,9 @@ def table(
     known = known or {}
     rows = []
     nominal: dict[str, float] = {}
-    for case, raw in [*CASES.items(), ("load step", {})]:
-        factors = dict(raw)
-        noise = factors.pop("noise_rpm", 0.0)
-        plant = base.replace(
-            name=f"{base.name}:{case}", motor=base.motor.scaled(**factors), speed_noise_std_rpm=noise
-        )
-        scs = scenarios()["load step" if case == "load step" else "trials 1-2"]
+    for case in [*CASES, LOAD_STEP]:
+        plant = case_plant(base, case)
+        scs = scenarios()[LOAD_STEP if case == LOAD_STEP else "trials 1-2"]
         have = known.get(case, {})
         todo = [c for c in controllers if c[0] not in have]
         runs = evaluate(todo, scs, plant, progress=progress) if todo else []
@@ -70,7 +83,7 @@ def table(
             j = have[label] if label in have else float(np.mean(objectives(runs, label)))
             if case == "nominal":
                 nominal[label] = j
-            ref = nominal.get(label) if case not in ("nominal", "load step") else None
+            ref = nominal.get(label) if case not in ("nominal", LOAD_STEP) else None
             cells.append(f"{j:.4g}" + (f" ({j / ref:.2f}x)" if ref else ""))
         rows.append(f"| {case} | " + " | ".join(cells) + " |")
     head = (
@@ -167,15 +180,17 @@ def run(
     specs = [replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)]
     plant = get_preset(preset)
     out_dir = output_folder(out) if out is not None else None  # before any work
-    built = [(s.label, s.build(plant)) for s in specs]
-    t, sweep = tables(built, preset, progress)
-    from experiments.bench import mismatch_lines
+    # one writer per --out, taken before the runs so that a second run fails at once (#33)
+    with folder_lock(out_dir) if out_dir is not None else nullcontext():
+        built = [(s.label, s.build(plant)) for s in specs]
+        t, sweep = tables(built, preset, progress)
+        from experiments.bench import mismatch_lines
 
-    stated = mismatch_lines(specs, [c for _, c in built])
-    t = "\n".join([*stated, *([""] if stated else []), t]) + "\n\n## Sensor noise\n\n" + sweep
-    print(t)
-    if out_dir is not None:
-        atomic_write_text(out_dir / "robustness.md", "# Robustness\n\n" + t + "\n")
+        stated = mismatch_lines(specs, [c for _, c in built])
+        t = "\n".join([*stated, *([""] if stated else []), t]) + "\n\n## Sensor noise\n\n" + sweep
+        print(t)
+        if out_dir is not None:
+            atomic_write_text(out_dir / "robustness.md", "# Robustness\n\n" + t + "\n")
     return t
 
 

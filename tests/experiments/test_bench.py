@@ -337,15 +337,17 @@ def test_bench_scenario_file_with_reference_objective(tmp_path: Path) -> None:
 
 def test_report_tables_keep_their_columns_and_a_reused_out_keeps_no_stale_figures(tmp_path: Path) -> None:
     """A '|' in a scenario's name split report.md's rows into extra columns, and a second run on fewer
-    scenarios left the first run's scenarioN.png beside a report that no longer showed them."""
+    scenarios left the first run's figures beside a report that no longer showed them."""
     out = tmp_path / "o"
     scs = [
         Scenario(0.0, 100.0, 0.1, duration_s=0.1, name="a|b [x]"),
         Scenario(50.0, 20.0, 0.0, duration_s=0.1),
     ]
     bench.run(["fixed", "ga-oracle"], scs, "paper", out, workers=1, progress=False)
-    assert {p.name for p in out.glob("scenario*.png")} == {"scenario0.png", "scenario1.png"}
-    (out / "scenario7.png").write_bytes(b"an earlier run's")  # the name bench writes
+    figs = {"scenario-000-a-b-x.png", "scenario-001-step-50-20rpm.png"}  # bench.figure_name
+    assert {p.name for p in out.glob("scenario*.png")} == figs
+    (out / "scenario-007-step-1-2rpm.png").write_bytes(b"an earlier run's")  # the names bench writes
+    (out / "scenario7.png").write_bytes(b"an earlier version's")  # the names bench wrote before #33
     (out / "scenario-notes.png").write_bytes(b"a user's")
     (out / "scenario\u00b2.png").write_bytes(b"a user's")  # isdigit() but not an int
     (out / "scenario8.png").mkdir()  # not a file bench wrote
@@ -355,17 +357,17 @@ def test_report_tables_keep_their_columns_and_a_reused_out_keeps_no_stale_figure
         if rows:  # every row of a table has the columns of its header
             widths = {len(re.split(r"(?<!\\)\|", r)) for r in rows}
             assert len(widths) == 1, table
-    assert "a\\|b" in report and "![a\\|b (x)](scenario0.png)" in report
+    assert "a\\|b" in report and "![#0 a\\|b (x)](scenario-000-a-b-x.png)" in report
     # GFM reads only \| as an escape inside backticks: a label's backslash must stay single there
     assert summary.md_cell("C:\\r|p", code=True) == "C:\\r\\|p" and summary.md_cell("a\\b") == "a\\\\b"
     bench.run(["fixed"], scs[1:], "paper", out, workers=1, progress=False)
-    kept = {"scenario0.png", "scenario-notes.png", "scenario\u00b2.png", "scenario8.png"}
+    kept = {"scenario-000-step-50-20rpm.png", "scenario-notes.png", "scenario\u00b2.png", "scenario8.png"}
     assert {p.name for p in out.glob("scenario*.png")} == kept
     fresh = tmp_path / "fresh"  # a folder that never held a report: its files are not ours
     fresh.mkdir()
-    (fresh / "scenario3.png").write_bytes(b"a user's")
+    (fresh / "scenario-003-step-1-2rpm.png").write_bytes(b"a user's")
     bench.run(["fixed"], scs[1:], "paper", fresh, workers=1, progress=False)
-    assert (fresh / "scenario3.png").read_bytes() == b"a user's"
+    assert (fresh / "scenario-003-step-1-2rpm.png").read_bytes() == b"a user's"
 
 
 @pytest.mark.parametrize(
@@ -476,7 +478,7 @@ def test_robustness_table(tmp_path: Path) -> None:
     from experiments import robustness
 
     table = robustness.main(["--controllers", "fixed", "--out", str(tmp_path)])
-    assert "J +20%" in table and "load step" in table and (tmp_path / "robustness.md").exists()
+    assert "inertia J +20%" in table and "load step" in table and (tmp_path / "robustness.md").exists()
     # the table reuses the noise sweep's nominal and 10 rpm runs: the same figures as evaluating them
     from agents.fixed import FixedController
 

@@ -158,12 +158,16 @@ def test_heldout_refuses_test_conditions_a_checkpoint_trained_on(data: Path, tmp
     seen = set(ds.split(0).train.tolist())
     k = sum(int(i) in seen for i in other)
     assert k > 0
-    with pytest.raises(ValueError, match=rf"{k} of the {other.size} test conditions .* training conditions"):
+    with pytest.raises(ValueError, match=rf"{k} of the {other.size} test conditions .* trained or selected"):
         run(data, spec, n_fit=4, split_seed=1, workers=1)
     _, meta = ck.load(tmp_path / "m")
     assert training_overlap(meta, ds, other) == k
+    # the checkpoint records its training conditions' hashes: the check needs no dataset (#33)
     gone = {**meta, "dataset": {**meta["dataset"], "path": str(tmp_path / "nowhere")}}
-    assert training_overlap(gone, ds, other) is None  # nothing to check against: a note, not an error
+    assert training_overlap(gone, ds, other) == k
+    # one of an earlier version, without them and without its dataset: a note, not an error
+    old = {key: v for key, v in gone.items() if key != "training_conditions"}
+    assert training_overlap(old, ds, other) is None
 
 
 def test_adaptive_recipe_with_closed_loop_phase(data: Path, tmp_path: Path) -> None:
