@@ -11,7 +11,9 @@ Python env copies. It follows SB3's ``VecEnv`` contract exactly as ``DummyVecEnv
   options (scenario dicts, ``{"scenario": "trial1"}``); later resets draw from each env's own generator;
 - ``infos[i]`` holds the single env's info keys (``time_s``, ``omega_rpm``, ..., ``features``) and, when
   an episode ends, ``metrics`` and ``objective`` plus the ``INFO_METRICS`` as top-level numbers, so that
-  ``VecMonitor(info_keywords=...)`` can record them. ``VecNormalize`` wraps it like any VecEnv.
+  ``VecMonitor(info_keywords=...)`` can record them. ``VecNormalize`` wraps it like any VecEnv;
+- the options of ``DCMotorPID-v0`` are keywords, or ``env_kwargs={...}`` as SB3's ``make_vec_env`` takes
+  them (merged; an option given both ways, or one that is not an option, is a TypeError naming it).
 
 ``residual_base="gain-table"`` (with ``action_map="residual"``): residual learning around a classical
 controller. The action 0 is the gains the shipped gain table (or the one at ``residual_base_path``)
@@ -22,7 +24,8 @@ run on the default action map.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import inspect
+from collections.abc import Mapping, Sequence
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
 
@@ -48,16 +51,62 @@ _STEP_KEYS = (
 )
 
 
+#: what a ``make_vec_env`` habit may pass that is not an env option here, and what to do instead
+_NOT_ENV_OPTIONS = {
+    "n_envs": "give the number of motors as num_envs (the first argument)",
+    "seed": "call .seed(s) before reset() (SB3's VecEnv API: env i gets s + i)",
+    "env_id": "the env is always DCMotorPID-v0",
+    "residual_base": "pass residual_base= to DCMotorSB3VecEnv itself, not in env_kwargs",
+    "residual_base_path": "pass residual_base_path= to DCMotorSB3VecEnv itself, not in env_kwargs",
+}
+
+
+def _env_options() -> tuple[str, ...]:
+    """The options of ``DCMotorPID-v0`` (its vector env's keywords but ``num_envs``)."""
+    params = inspect.signature(DCMotorPIDVectorEnv.__init__).parameters
+    return tuple(k for k in params if k not in ("self", "num_envs"))
+
+
+def merge_env_kwargs(env_kwargs: Mapping[str, Any] | None, direct: Mapping[str, Any]) -> dict[str, Any]:
+    """The env options of ``DCMotorSB3VecEnv(..., env_kwargs={...}, **direct)``: both merged, as SB3's
+    ``make_vec_env(env_kwargs=...)`` users pass them. TypeError naming the keyword for one given both
+    ways, for ``env_kwargs`` that are not a mapping of names, and for a name that is not an option of
+    ``DCMotorPID-v0``."""
+    if env_kwargs is None:
+        env_kwargs = {}
+    if not isinstance(env_kwargs, Mapping) or not all(isinstance(k, str) for k in env_kwargs):
+        raise TypeError(
+            f"DCMotorSB3VecEnv: env_kwargs = {env_kwargs!r:.80}: must be a dict of DCMotorPID-v0 options"
+        )
+    both = sorted(set(env_kwargs) & set(direct))
+    if both:
+        raise TypeError(
+            f"DCMotorSB3VecEnv: {both[0]!r} given both in env_kwargs and as a keyword; give it once"
+        )
+    merged = {**env_kwargs, **direct}
+    options = _env_options()
+    for key in merged:
+        if key not in options:
+            how = "env_kwargs key" if key in env_kwargs else "keyword"
+            hint = _NOT_ENV_OPTIONS.get(key, f"its options: {', '.join(options)}")
+            raise TypeError(f"DCMotorSB3VecEnv: {how} {key!r} is not an option of DCMotorPID-v0; {hint}")
+    return merged
+
+
 class DCMotorSB3VecEnv(VecEnv):
-    """``num_envs`` motors for SB3; ``env_kwargs`` are those of ``DCMotorPID-v0`` (preset, weights, ...)."""
+    """``num_envs`` motors for SB3. The options of ``DCMotorPID-v0`` (preset, action_map, weights, ...)
+    are keywords, or ``env_kwargs={...}`` as with SB3's ``make_vec_env`` (or both, each option once)."""
 
     def __init__(
         self,
         num_envs: int,
         residual_base: str | None = None,
         residual_base_path: str | None = None,
-        **env_kwargs: Any,
+        *,
+        env_kwargs: Mapping[str, Any] | None = None,
+        **kwargs: Any,
     ) -> None:
+        env_kwargs = merge_env_kwargs(env_kwargs, kwargs)
         self.base: GainTableController | None = None
         if residual_base is not None:
             from agents.sb3 import base_task, load_base, residual_problem
@@ -176,4 +225,4 @@ class DCMotorSB3VecEnv(VecEnv):
         return list(indices)
 
 
-__all__ = ["INFO_METRICS", "DCMotorSB3VecEnv"]
+__all__ = ["INFO_METRICS", "DCMotorSB3VecEnv", "merge_env_kwargs"]

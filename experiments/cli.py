@@ -203,8 +203,9 @@ def train_summary(res: dict[str, Any], out: str | os.PathLike[str]) -> list[str]
             f" -> {_g(cl.get('val_geomean_ratio_after'))}"
         )
     extra = " and closed_loop.json" if cl else ""
+    lines += train_warnings(res)
     lines.append(f"full results: {out / 'results.json'}{extra}; TensorBoard logs: {out / 'tb'}")
-    return lines + train_warnings(res)
+    return lines
 
 
 #: a validation loss above this is far worse than predicting the training labels' mean (loss about 1)

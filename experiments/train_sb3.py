@@ -35,9 +35,9 @@ import gymnasium as gym
 import numpy as np
 
 import dcmotor_env
-from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem
+from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem, write_metadata
 from agents.sb3_vec import INFO_METRICS
-from dcmotor_env.files import atomic_write_text, sha256_file
+from dcmotor_env.files import sha256_file
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.sb3_config import PROGRESS, SB3Config
@@ -443,7 +443,8 @@ def _train_sb3_locked(
         },
         "sha256": sha256_file(zip_path),
     }
-    atomic_write_text(out / "model.json", json.dumps(meta, indent=1) + "\n")
+    # sealed (agents.sb3.SEALED hashed), strict JSON, written to a temp file and os.replace'd
+    meta = write_metadata(out / "model.json", meta)
     venv.close()  # flushes and closes the Monitor files
     eval_env.close()
     write_training_curve(out, meta, held)

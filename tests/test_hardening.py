@@ -373,3 +373,20 @@ def test_13_cli_warnings_are_one_line(
     assert main([*argv, "--epochs", "1", "--hidden", "4", "--no-progress"]) == 0
     err = [ln for ln in capsys.readouterr().err.splitlines() if "FewConditions" in ln or "fit on" in ln]
     assert len(err) == 1 and err[0].startswith("dcmotor train: warning: --data"), err
+
+
+# 10, 11. an RL newcomer's first page
+
+
+def test_10_11_the_quick_start_shows_the_rl_settings_and_a_full_speed_sb3_script() -> None:
+    readme = Path("README.md").read_text()
+    quick = readme[readme.index("## Quick start") : readme.index("## Headline results")]
+    for needed in (
+        "torch.set_num_threads(1)",
+        "DCMotorSB3VecEnv(16, env_kwargs=",
+        '"action_map": "residual"',
+        '"reward_j_scale": 1e-3',
+        "random actions diverge",
+    ):
+        assert needed in quick, needed
+    assert "Random actions" in dcmotor_env.DCMotorPIDEnv.__doc__  # type: ignore[operator]

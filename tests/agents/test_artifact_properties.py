@@ -105,3 +105,34 @@ def test_any_change_to_checkpoint_json_is_refused_or_changes_nothing(
     # loaded: only an annotation (results, package_version) may have changed
     assert _what_the_loader_reads(ctrl.meta) == _what_the_loader_reads(original)
     assert ctrl.model_config.to_dict() == original["model"]
+
+
+SHIPPED_PPO = Path("agents/checkpoints/ppo")
+
+
+@pytest.fixture(scope="module")
+def ppo_copy(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    d = tmp_path_factory.mktemp("ppo") / "ppo"
+    shutil.copytree(SHIPPED_PPO, d)
+    return d
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_any_change_to_model_json_is_refused_or_changes_nothing(ppo_copy: Path, data: st.DataObject) -> None:
+    from agents import sb3
+
+    original = json.loads((SHIPPED_PPO / "model.json").read_text())
+    changed = mutate(original, data.draw)
+    (ppo_copy / "model.json").write_text(json.dumps(changed))
+    try:
+        ctrl = sb3.SB3Controller.load(ppo_copy)
+    except sb3.SB3LoadError as e:
+        assert "\n" not in str(e) and str(ppo_copy) in str(e)
+        return
+
+    # loaded: only an annotation (eval, timings, versions) may have changed
+    def kept(m: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in m.items() if k not in sb3.ANNOTATIONS}
+
+    assert kept(ctrl.meta) == kept(original)

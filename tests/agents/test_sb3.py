@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.sb3 import SB3Controller, SB3LoadError
+from agents.sb3 import SB3Controller, SB3LoadError, write_metadata
 from agents.sb3_vec import DCMotorSB3VecEnv
 from dcmotor_env.evaluation import evaluate
 from dcmotor_env.scenario import Scenario
@@ -106,7 +106,7 @@ def _malicious_copy(trained: Path, out: Path, marker: Path, entry: str) -> Path:
             dst.writestr(name, blob)
     meta = json.loads((trained / "model.json").read_text())
     meta["sha256"] = sha256_file(out / "model.zip")
-    (out / "model.json").write_text(json.dumps(meta))
+    write_metadata(out / "model.json", meta)  # sealed again: the seal detects edits, it is no signature
     return out
 
 
@@ -146,10 +146,9 @@ def test_metadata_and_zip_contents_are_validated(trained: Path, tmp_path: Path) 
         with pytest.raises(SB3LoadError, match=match):
             SB3Controller.load(tmp_path)
     (tmp_path / "model.zip").write_bytes(b"not a zip")
-    (tmp_path / "model.json").write_text(
-        json.dumps(
-            {**meta, "sha256": __import__("dcmotor_env.files").files.sha256_file(tmp_path / "model.zip")}
-        )
+    write_metadata(
+        tmp_path / "model.json",
+        {**meta, "sha256": __import__("dcmotor_env.files").files.sha256_file(tmp_path / "model.zip")},
     )
     with pytest.raises(SB3LoadError, match="not an SB3 model zip"):
         SB3Controller.load(tmp_path)
@@ -306,7 +305,7 @@ def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_
     ):
         m = json.loads(good)
         m["residual_base"]["sha256"] = bad
-        (tmp_path / "model.json").write_text(json.dumps(m))
+        write_metadata(tmp_path / "model.json", m)  # sealed: the loader's own checks refuse it
         with pytest.raises(SB3LoadError, match=match):
             SB3Controller.load(tmp_path)
     # one rule (agents.sb3.residual_problem) for the loader, the vector env and training
@@ -317,7 +316,7 @@ def test_residual_base_is_recorded_checked_and_refused_where_it_cannot_work(tmp_
     ):
         m = json.loads(good)
         m[key] = value
-        (tmp_path / "model.json").write_text(json.dumps(m))
+        write_metadata(tmp_path / "model.json", m)
         with pytest.raises(SB3LoadError, match=match):
             SB3Controller.load(tmp_path)
     with pytest.raises(ValueError, match=r"needs the residual action map .* not 'log'"):
