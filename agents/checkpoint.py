@@ -230,6 +230,14 @@ def upgrade(directory: str | os.PathLike[str], data: str | os.PathLike[str] | No
         have = None
     fmt = have if have in OLD_FORMATS else OLD_FORMAT
     meta, blob = _read(d, fmt, f" (only formats {list(OLD_FORMATS)} are upgraded)")
+    # fields that format never wrote: a later file whose format was set back (to be re-hashed as it stands)
+    later = ["contract_sha256", "training_conditions", *(["fields_sha256"] if fmt == OLD_FORMATS[0] else [])]
+    found = [k for k in later if k in meta]
+    if found:
+        raise CheckpointError(
+            f"{meta_path}: format = {fmt!r}, but it holds {found[0]}, which that format never wrote: a later"
+            " checkpoint whose format was edited; restore the file"
+        )
     if fmt == OLD_FORMATS[1]:
         recorded = meta.get("fields_sha256")
         leaves = _leaves(meta, CONTRACT)
@@ -276,6 +284,11 @@ if __name__ == "__main__":
     for arg in args.folders:
         try:
             print(f"upgraded {upgrade(arg, args.data)}")
+            print(
+                f"note: {arg}: fields that its format did not hash were taken as they stand; upgrade only"
+                " a checkpoint you trained",
+                file=sys.stderr,
+            )
         except (CheckpointError, ValueError, RuntimeError) as e:
             print(f"python -m agents.checkpoint: {e}", file=sys.stderr)
             sys.exit(2)

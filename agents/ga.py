@@ -46,6 +46,10 @@ from dcmotor_env.scenario import Scenario, as_scenario
 ENGINES = ("pygad", "vectorized")
 
 
+#: the largest GA settings ``GAConfig`` accepts (the labeller's: population 50, 50 generations, 1-3 restarts)
+GA_LIMITS = {"population": 100_000, "generations": 100_000, "restarts": 1_000, "polish": 100_000}
+
+
 @dataclass(frozen=True)
 class GAConfig:
     """GA settings (defaults: population 50, 50 generations, as the paper's labelling)."""
@@ -88,6 +92,10 @@ class GAConfig:
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, int) or val < lo:
                 raise ValueError(f"{o}.{name} = {val!r}: must be an int >= {lo}")
+        for name, hi in GA_LIMITS.items():  # refused before any allocation or a run of centuries
+            val = getattr(self, name)
+            if isinstance(val, int) and val > hi:
+                raise ValueError(f"{o}.{name} = {val!r}: must be at most {hi}")
         assert self.parents_mating is not None
         if self.parents_mating > self.population:
             raise ValueError(f"{o}.parents_mating = {self.parents_mating}: must be <= population")

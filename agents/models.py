@@ -282,6 +282,8 @@ def check_weights(cfg: ModelConfig, weights: dict[str, np.ndarray]) -> str | Non
     for k, shape in want.items():
         if tuple(weights[k].shape) != shape:
             return f"tensor {k} has shape {tuple(weights[k].shape)}, the model config needs {shape}"
+        if weights[k].dtype not in (np.float32, np.float64):  # training writes float32
+            return f"tensor {k} is {weights[k].dtype}: must be float32 or float64"
         if not np.all(np.isfinite(weights[k])):
             return f"tensor {k} holds values that are not finite"
     return None

@@ -254,7 +254,15 @@ class PhaseScheduler(GainController):
     @classmethod
     def load(cls, path: str | os.PathLike[str] | None = None, *, preset: str | None = None) -> PhaseScheduler:
         weights, meta, d = ck.load_shipped(KIND, path, preset)
-        return cls(weights, meta, d)
+        bad = [k for k, v in weights.items() if v.dtype not in (np.float32, np.float64)]
+        if bad:
+            raise ck.CheckpointError(
+                f"{d}: tensor {bad[0]} is {weights[bad[0]].dtype}: must be float32 or float64"
+            )
+        out = cls(weights, meta, d)
+        if out.k != 1:  # a stack of networks is built in memory (``stacked``), never read from a file
+            raise ck.CheckpointError(f"{d}: weights of {out.k} stacked networks; a checkpoint holds one")
+        return out
 
     @classmethod
     def stacked(cls, ctrls: Sequence[PhaseScheduler]) -> PhaseScheduler | None:

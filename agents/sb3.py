@@ -505,6 +505,12 @@ def main(argv: list[str] | None = None) -> int:
         try:
             meta_p, now = seal_metadata(path)
             print(f"{'sealed' if now else 'already sealed'} {meta_p}")
+            if now:  # nothing recorded what the fields were: sealing trusts them
+                print(
+                    f"note: {meta_p}'s fields were sealed as they stand (an unsealed file records no"
+                    " hash of them): seal only a model.json you trained",
+                    file=sys.stderr,
+                )
         except SB3LoadError as e:
             print(f"python -m agents.sb3: {e}", file=sys.stderr)
             return 2

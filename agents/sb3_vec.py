@@ -33,6 +33,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
+from dcmotor_env.env import check_action
 from dcmotor_env.vector import DCMotorPIDVectorEnv
 
 if TYPE_CHECKING:
@@ -149,7 +150,9 @@ class DCMotorSB3VecEnv(VecEnv):
         return obs
 
     def step_async(self, actions: np.ndarray) -> None:
-        self._actions = np.asarray(actions)
+        # checked as the env checks them (real, finite, the shape, far outside the box warns) before a
+        # residual base turns them into gains
+        self._actions = check_action(actions, self.num_envs)
         if self.base is not None:
             from agents.sb3 import residual_gains
 

@@ -35,6 +35,8 @@ MAX_TORCH_DIRECTORY_BYTES = 1 << 20
 MAX_TORCH_PICKLE_BYTES = 1 << 20
 #: parameters of the recorded architecture (``policy_parameters``): as many float32 as MAX_POLICY_BYTES
 MAX_PARAMS = MAX_POLICY_BYTES // 4
+#: layers of each network in ``net_arch`` (SB3's defaults have 2)
+MAX_NET_LAYERS = 64
 #: ``policy.pth`` holds every float32 parameter: an architecture needing more than this many times its
 #: bytes is not the one the weights were saved from
 PARAM_BYTES_SLACK = 2
@@ -162,6 +164,10 @@ def _layers(value: object, field: str) -> list[int]:
         isinstance(x, int) and not isinstance(x, bool) and x >= 1 for x in value
     ):
         raise SB3LoadError(f"policy_kwargs {field} = {value!r:.80}: must be a list of ints >= 1")
+    if len(value) > MAX_NET_LAYERS:  # (each layer is a torch module: 100,000 of them take a minute)
+        raise SB3LoadError(
+            f"policy_kwargs {field}: {len(value)} layers; the limit is {MAX_NET_LAYERS} (MAX_NET_LAYERS)"
+        )
     return value
 
 

@@ -63,9 +63,13 @@ class TrainingDiverged(ValueError):
     """The training loss became NaN or infinite (a learning rate too large for the data)."""
 
 
-#: the largest hidden layer and the most layers ``TrainConfig`` accepts (the paper's LSTM: 128, 64)
+#: the largest hidden layer, the most layers and the most parameters ``TrainConfig`` accepts (the paper's
+#: LSTM, 128 and 64 units: 0.1 M parameters; 10 M with Adam's state take about 160 MB)
 MAX_HIDDEN = 4096
 MAX_LAYERS = 8
+MAX_PARAMETERS = 10_000_000
+#: seeds are numpy / torch seeds: below 2**63
+MAX_SEED = 2**63 - 1
 
 
 @dataclass(frozen=True)
@@ -120,8 +124,8 @@ class TrainConfig:
         ints |= {"seed": 0, "split_seed": 0, "dagger_rounds": 0}
         for name, lo in ints.items():
             val = getattr(self, name)
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
-                raise ValueError(f"TrainConfig.{name} = {val!r}: must be an int >= {lo}")
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or not lo <= val <= MAX_SEED:
+                raise ValueError(f"TrainConfig.{name} = {val!r}: must be an int in [{lo}, 2**63)")
         if self.kind not in KINDS:
             raise ValueError(f"TrainConfig.kind = {self.kind!r}: must be one of {KINDS}")
         h = self.hidden
@@ -137,6 +141,13 @@ class TrainConfig:
             raise ValueError(
                 f"TrainConfig.hidden = {tuple(h)!r}: must be at most {MAX_LAYERS} layers of at most"
                 f" {MAX_HIDDEN} units"
+            )
+        # the largest inputs (the adaptive recipe's 6) and the LSTM's 4 gates: an upper bound
+        n = sum(math.prod(shape) for shape in ModelConfig("lstm", 6, tuple(h)).weight_shapes().values())
+        if n > MAX_PARAMETERS:
+            raise ValueError(
+                f"TrainConfig.hidden = {tuple(h)!r}: a network of up to {n:,} parameters; at most"
+                f" {MAX_PARAMETERS:,} (the paper's 128, 64 has 0.1 M)"
             )
         if not 0 < self.test_fraction < 1:
             raise ValueError(f"TrainConfig.test_fraction = {self.test_fraction!r}: must be in (0, 1)")

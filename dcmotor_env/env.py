@@ -127,8 +127,10 @@ def check_action(action: Any, n: int | None = None) -> np.ndarray:
         raw = np.asarray(action)
         if raw.dtype.kind not in "biufO":  # complex (numpy would drop the imaginary part), text, dates
             raise TypeError
-        a = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError):
+        with warnings.catch_warnings():  # a complex number inside an object array: an error, not a warning
+            warnings.simplefilter("error", np.exceptions.ComplexWarning)
+            a = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError, np.exceptions.ComplexWarning):
         raise ValueError(f"action {action!r:.80}: must be real numbers") from None
     want = (3,) if n is None else (n, 3)
     if a.shape != want:

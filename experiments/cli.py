@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import sys
+import threading
 import warnings
 from collections.abc import Callable
 from concurrent.futures import BrokenExecutor
@@ -325,13 +326,16 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
             raise ValueError(f"--plant {a.plant}: --full remakes a preset's shipped artifacts; use --preset")
         full(a.work, a.preset)
     else:
-        run(
-            a.out,
-            _plant(a),
-            workers=a.workers or None,
-            progress=a.progress,
-            allow_plant_mismatch=a.allow_plant_mismatch,
-        )
+        from dcmotor_env.files import folder_lock
+
+        with folder_lock(a.out):  # one writer: a bench or a second reproduce on --out is refused
+            run(
+                a.out,
+                _plant(a),
+                workers=a.workers or None,
+                progress=a.progress,
+                allow_plant_mismatch=a.allow_plant_mismatch,
+            )
     return 0
 
 
@@ -489,20 +493,24 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 def cmd_heldout(a: argparse.Namespace) -> int:
+    from contextlib import nullcontext
+
+    from dcmotor_env.files import folder_lock
     from experiments.heldout import run
 
     _dataset_plant(a, a.data)
-    run(
-        a.data,
-        a.controllers,
-        n_fit=a.n_fit,
-        split_seed=a.split_seed,
-        workers=a.workers,
-        out=a.out,
-        progress=a.progress,
-        references=a.references,
-        allow_plant_mismatch=a.allow_plant_mismatch,
-    )
+    with folder_lock(a.out) if a.out else nullcontext():
+        run(
+            a.data,
+            a.controllers,
+            n_fit=a.n_fit,
+            split_seed=a.split_seed,
+            workers=a.workers,
+            out=a.out,
+            progress=a.progress,
+            references=a.references,
+            allow_plant_mismatch=a.allow_plant_mismatch,
+        )
     return 0
 
 
@@ -514,10 +522,12 @@ def cmd_robustness(a: argparse.Namespace) -> int:
 
 
 def cmd_gain_table(a: argparse.Namespace) -> int:
+    from dcmotor_env.files import folder_lock
     from experiments.gain_table import run
 
     plant = _plant(a)
-    print(f"wrote {run(a.out, plant, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
+    with folder_lock(a.out):
+        print(f"wrote {run(a.out, plant, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
     return 0
 
 
@@ -859,6 +869,13 @@ def main(argv: list[str] | None = None) -> int:
     shown = warnings.showwarning
     warnings.showwarning = one_line
 
+    def thread_failed(e: threading.ExceptHookArgs) -> None:
+        # a library's background thread (SB3's TensorBoard writer on a full disk): one line, not a traceback
+        print(f"dcmotor {args.command}: warning: a background thread failed: {e.exc_value}", file=sys.stderr)
+
+    hooked = threading.excepthook
+    threading.excepthook = thread_failed
+
     def last_words(terminated: bool) -> str:
         what = "terminated" if terminated else "interrupted"
         return f"dcmotor {args.command}: {what}; {interrupted_message(args)}"
@@ -892,8 +909,8 @@ def main(argv: list[str] | None = None) -> int:
             watchdog.said = True
             print(last_words(isinstance(e, Terminated)), file=sys.stderr)
             return 143 if isinstance(e, Terminated) else 130
-        finally:
-            warnings.showwarning = shown  # (main is also called in-process, by tests and scripts)
+        finally:  # (main is also called in-process, by tests and scripts)
+            warnings.showwarning, threading.excepthook = shown, hooked
 
 
 if __name__ == "__main__":

@@ -24,13 +24,17 @@ from agents import checkpoint as ck
 from agents import training
 from agents.dataset import LabelDataset, settings_diff
 from agents.training import TrainConfig
-from dcmotor_env.files import atomic_write, atomic_write_text
+from dcmotor_env.files import atomic_write_bytes, atomic_write_text
 
 
 def _atomic_torch_save(obj: Any, path: Path) -> None:
+    import io
+
     import torch
 
-    atomic_write(path, lambda f: torch.save(obj, f))
+    buf = io.BytesIO()  # (torch wraps a full disk's OSError into a RuntimeError; the write raises it as is)
+    torch.save(obj, buf)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _extra_dataset(cfg: TrainConfig, ds: LabelDataset) -> LabelDataset | None:

@@ -390,3 +390,97 @@ def test_10_11_the_quick_start_shows_the_rl_settings_and_a_full_speed_sb3_script
     ):
         assert needed in quick, needed
     assert "Random actions" in dcmotor_env.DCMotorPIDEnv.__doc__  # type: ignore[operator]
+
+
+# what a red-team of the fixes above found
+
+
+def test_2_upgrade_refuses_a_later_checkpoint_whose_format_was_set_back(tmp_path: Path) -> None:
+    """Setting ``format`` back to 1 after deleting the guard made `python -m agents.checkpoint` re-hash
+    the edit as clean."""
+    d = _copy(tmp_path)
+    meta = _meta(d)
+    del meta["target_space"]["guard"]
+    meta["format"] = ck.OLD_FORMAT
+    _write(d, meta)
+    with pytest.raises(ck.CheckpointError, match="which that format never wrote"):
+        ck.upgrade(d)
+    assert _meta(d) == meta  # nothing re-saved
+
+
+def test_2_phase_weights_must_be_one_float_network(tmp_path: Path) -> None:
+    from agents.phase import PhaseScheduler
+
+    src = Path("agents/checkpoints/realistic/phase")
+    for name, edit in (
+        ("stacked", lambda v: np.stack([v, 0.5 * v])),
+        ("float16", lambda v: v.astype(np.float16)),
+    ):
+        d = _copy(tmp_path / name, src)
+        w = {k: edit(v) for k, v in load_file(str(d / ck.WEIGHTS)).items()}
+        save_file(w, str(d / ck.WEIGHTS))
+        meta = _meta(d)
+        meta["weights_sha256"] = ck.hashlib.sha256((d / ck.WEIGHTS).read_bytes()).hexdigest()
+        _write(d, meta)
+        with pytest.raises(ck.CheckpointError, match=r"stacked networks|must be float32 or float64"):
+            PhaseScheduler.load(d)
+
+
+def test_5_complex_values_in_object_arrays_and_through_a_residual_base_are_refused() -> None:
+    from agents.sb3_vec import DCMotorSB3VecEnv
+
+    obj = np.array([np.complex64(0.1 + 0.5j), 0.0, 0.0], dtype=object)
+    with pytest.raises(ValueError, match="must be real numbers"):
+        check_action(obj)
+    rl = {"action_map": "residual", "action_decades": [1, 1, 1]}
+    venv = DCMotorSB3VecEnv(2, residual_base="gain-table", env_kwargs=rl)
+    venv.reset()
+    with pytest.raises(ValueError, match="must be real numbers"):
+        venv.step_async(np.array([[0.1 + 0.5j, 0, 0]] * 2))
+
+
+def test_6_a_net_arch_of_many_layers_is_refused_before_building() -> None:
+    from agents.sb3_zip import MAX_NET_LAYERS, SB3LoadError, policy_parameters
+
+    with pytest.raises(SB3LoadError, match=rf"100000 layers; the limit is {MAX_NET_LAYERS}"):
+        policy_parameters("ppo", {"net_arch": [1] * 100_000}, 5, 3)
+
+
+def test_8_network_and_ga_sizes_and_seeds_are_bounded() -> None:
+    from agents.ga import GAConfig
+
+    with pytest.raises(ValueError, match=r"a network of up to 470,003,715 parameters; at most 10,000,000"):
+        TrainConfig(hidden=(4096,) * 4)
+    with pytest.raises(ValueError, match=r"TrainConfig.seed = .*: must be an int in \[0, 2\*\*63\)"):
+        TrainConfig(seed=10**23)
+    for name in ("population", "generations", "restarts"):
+        with pytest.raises(ValueError, match=rf"GAConfig.{name} = 100000000000: must be at most"):
+            GAConfig(**{name: 10**11})
+
+
+def test_8_label_audit_is_bounded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["label", "--n", "2", "--seed", "0", "--out", str(tmp_path / "d"), "--audit", str(10**14)]
+    assert main([*argv, "--no-progress"]) == 2
+    assert "audit = 100000000000000: must be an int in [0, 1000000]" in capsys.readouterr().err
+    assert not list((tmp_path / "d").glob("shards/*"))
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["reproduce"],
+        ["gain-table", "--preset", "paper"],
+        ["heldout", "--data", "nowhere", "--controllers", "lstm"],
+    ],
+)
+def test_4_every_command_that_writes_a_folder_locks_it(
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dcmotor_env.files import folder_lock
+
+    out = tmp_path / "o"
+    with folder_lock(out):
+        assert main([*argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "another dcmotor process is writing to it" in err
+    assert sorted(p.name for p in out.iterdir()) == [".dcmotor.lock"]
