@@ -142,6 +142,35 @@ def _rows(info: dict[str, Any], rows: slice, n: int) -> dict[str, Any]:
     return {k: v[rows] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) else v for k, v in info.items()}
 
 
+class _Rows:
+    """One value a step; ``array()`` is what ``np.array`` of their list gives, but they are held as arrays
+    of ``CHUNK`` rows, not as a list of 0-d or (3,) arrays at ~100-200 bytes each (35-70 MB per key for
+    a 3,600 s scenario)."""
+
+    CHUNK = 1024
+
+    def __init__(self) -> None:
+        self._done: list[np.ndarray] = []
+        self._rows: list[np.ndarray] = []
+
+    def append(self, value: Any) -> None:
+        self._rows.append(np.asarray(value))
+        if len(self._rows) == self.CHUNK:
+            self._done.append(np.array(self._rows))
+            self._rows = []
+
+    def array(self) -> np.ndarray:
+        parts = [*self._done, np.array(self._rows)] if self._rows else self._done
+        if not parts:
+            return np.array([])
+        return parts[0] if len(parts) == 1 else np.concatenate(parts)
+
+
+def _real_rows(value: Any, real: np.ndarray, n: int) -> Any:
+    """The rows ``real`` of a vector env's per-env info entry (``n`` rows); anything else as it is."""
+    return value[real] if isinstance(value, np.ndarray) and value.shape[:1] == (n,) else value
+
+
 def _episodes(
     m: _Member,
     scs: Sequence[Scenario],
@@ -155,15 +184,22 @@ def _episodes(
     for sc in scs:
         obs, info = env.reset(seed=seed, options=sc.to_dict())
         m.reset(seed, _task(plant, env, sc))
-        gains: list[np.ndarray] = []
-        trace: dict[str, list[Any]] = {k: [] for k in trace_keys}
+        # one row per decision, preallocated: a list of (3,) arrays costs ~200 bytes a step (78 MB for
+        # a 3,600 s scenario) instead of 24
+        n_steps = sc.grid(plant)[0]
+        gains = np.empty((n_steps, 3))
+        trace = {k: _Rows() for k in trace_keys}
+        t = 0
         while True:
             for k in trace_keys:
-                trace[k].append(np.asarray(info[k]))
+                trace[k].append(info[k])
             obs, _, te, tr, info = env.step(m.act(obs, info))
-            gains.append(np.asarray(info["gains"], dtype=np.float64))
+            gains[t] = info["gains"]
+            t += 1
             if te or tr:
                 break
+            if t == n_steps:
+                raise RuntimeError(f"the episode did not end within its scenario's {n_steps} steps")
         runs.append(
             Run(
                 m.label,
@@ -172,8 +208,8 @@ def _episodes(
                 seed,
                 dict(info["metrics"]),
                 float(info["objective"]),
-                np.array(gains),
-                {k: np.array(v) for k, v in trace.items()},
+                gains if t == n_steps else gains[:t].copy(),
+                {k: v.array() for k, v in trace.items()},
             )
         )
     env.close()
@@ -232,25 +268,29 @@ def _batched(
             m.reset(seed, _task(plant, venv, None, padded))
         actors = _actors(members)
         t_max = max(s.grid(plant)[0] for s in block)
-        gains = np.zeros((n_env, t_max, 3))
-        trace = {key: np.zeros((n_env, t_max, *np.shape(info[key])[1:])) for key in trace_keys}
         live = np.zeros(n_env, dtype=bool)
         for j in range(k):
             live[j * BLOCK : j * BLOCK + n] = True
+        # gains and traces of the real envs only, not of the padding copies: a block of one 3,600 s
+        # scenario would otherwise hold 64 copies of its gains (553 MB)
+        real = np.flatnonzero(live)
+        pos = np.cumsum(live) - 1  # env -> its row in ``gains`` and ``trace``
+        gains = np.zeros((real.size, t_max, 3))
+        trace = {key: np.zeros((real.size, t_max, *np.shape(info[key])[1:])) for key in trace_keys}
         length = np.zeros(n_env, dtype=int)
         mets: list[dict[str, Any] | None] = [None] * n_env
         objs = np.zeros(n_env)
         action = np.zeros((n_env, 3))  # float64: holds any controller's action exactly
         for t in range(t_max):
             for key in trace_keys:
-                trace[key][:, t] = info[key]
+                trace[key][:, t] = _real_rows(info[key], real, n_env)
             for m, r in actors:
                 if not live[r].any():  # its episodes have ended: as alone, it is not asked again
                     continue
                 sub = info if r.stop - r.start == n_env else _rows(info, r, n_env)
                 action[r] = m.act(obs[r], sub, r.stop - r.start)
             obs, _, te, tr, info = venv.step(action)
-            gains[:, t] = info["gains"]
+            gains[:, t] = info["gains"][real]
             length[live] = t + 1
             ended = (te | tr) & live
             for e in np.nonzero(ended)[0].tolist():
@@ -272,8 +312,8 @@ def _batched(
                         seed,
                         met,
                         float(objs[e]),
-                        gains[e, : length[e]].copy(),
-                        {key: v[e, : length[e]].copy() for key, v in trace.items()},
+                        gains[pos[e], : length[e]].copy(),
+                        {key: v[pos[e], : length[e]].copy() for key, v in trace.items()},
                     )
                 )
     venv.close()

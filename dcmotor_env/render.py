@@ -20,16 +20,27 @@ GAIN_LABELS = ("Kp [V/(rad/s)]", "Ki [V/rad]", "Kd [V/(rad/s²)]")
 DESPIKE_WIDTH = 5
 
 
+#: gain rows a figure draws of a long run at most (``gain_steps(..., max_rows=)``): 8 per pixel of a
+#: figure 1,000 pixels wide, where a 3,600 s run applies 360,000 (each step drawn is ~100 bytes of
+#: matplotlib's paths, 110 MB per controller)
+OVERVIEW_ROWS = 8_000
+
+
 def gain_steps(
     t_applied_s: Sequence[float] | np.ndarray,
     gains: Sequence[Sequence[float]] | np.ndarray,
     t_end_s: float,
+    max_rows: int | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The (t, gains) series that draws each gain from the time it is applied (``step(where="post")``).
 
     Gains row k applies over [t_applied_s[k], t_applied_s[k + 1]) and the last row until ``t_end_s``;
     the series is t = (t_0, ..., t_{n-1}, t_end), gains = (g_0, ..., g_{n-1}, g_{n-1}): (n + 1,) and
     (n + 1, 3). No gains give empty arrays.
+
+    ``max_rows``: more rows than this are drawn as an overview. Rows equal to the one before are dropped
+    (the steps drawn are the same); if still too many, of ``max_rows // 8`` equal stretches of rows only
+    the first and, per gain, the lowest and the highest are kept, each in force until the next kept one.
     """
     t = np.asarray(t_applied_s, dtype=float).reshape(-1)
     g = np.asarray(gains, dtype=float).reshape(-1, 3)
@@ -39,7 +50,30 @@ def gain_steps(
         return np.zeros(0), np.zeros((0, 3))
     if np.any(np.diff(t) <= 0) or not t_end_s >= t[-1]:
         raise ValueError("application times must increase and end no later than t_end_s")
+    if max_rows is not None and t.shape[0] > max_rows:
+        keep = _step_overview(g, max_rows)
+        t, g = t[keep], g[keep]
     return np.append(t, float(t_end_s)), np.vstack([g, g[-1:]])
+
+
+def _step_overview(g: np.ndarray, max_rows: int) -> np.ndarray:
+    """Indices of the rows of ``g`` (n, 3) that ``gain_steps`` keeps for ``max_rows``."""
+    keep = np.flatnonzero(np.concatenate([[True], np.any(g[1:] != g[:-1], axis=1)]))
+    if keep.size <= max_rows:
+        return keep
+    n = g.shape[0]
+    width = -(-n // max(max_rows // 8, 1))
+    full = n // width * width
+    picks = [np.arange(0, n, width)]
+    for j in range(3):
+        col = g[:, j]
+        if full:
+            blocks = col[:full].reshape(-1, width)
+            base = np.arange(0, full, width)
+            picks += [base + np.argmin(blocks, axis=1), base + np.argmax(blocks, axis=1)]
+        if full < n:
+            picks += [full + np.array([np.argmin(col[full:]), np.argmax(col[full:])])]
+    return np.unique(np.concatenate(picks))
 
 
 def despike(x: Sequence[float] | np.ndarray, width: int = DESPIKE_WIDTH) -> np.ndarray:

@@ -1,7 +1,13 @@
-"""``simulate``: the functional entry point (one scenario; constant, scheduled or batched gains)."""
+"""``simulate``: the functional entry point (one scenario; constant, scheduled or batched gains).
+
+``simulate_overview``: one run's 1e-4 s trace for a figure, with bounded memory: the whole trace of a short
+run, else only what a figure draws of it (the extremes of every stretch, and chosen windows in full).
+"""
 
 from __future__ import annotations
 
+import itertools
+import mmap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -88,9 +94,32 @@ def _gain_schedule(gains: Any, n_b: int, n_steps: int, batch: bool) -> tuple[np.
 
 
 def _profile_trace(p: Sequence[tuple[float, float]], substeps: np.ndarray, dt: float) -> np.ndarray:
+    """The profile's value in force at each of ``substeps`` (0-based substep indices)."""
     starts = np.array([round(t / dt) for t, _ in p])
     vals = np.array([x for _, x in p])
     return vals[np.searchsorted(starts, substeps, side="right") - 1]
+
+
+def _profile_fill(out: np.ndarray, p: Sequence[tuple[float, float]], rec_every: int, dt: float) -> None:
+    """``out[j]`` = the value in force at substep ``(j + 1) * rec_every - 1`` (``_profile_trace`` of those
+    substeps), written segment by segment: no index arrays as long as the trace (4 of them, 1.2 GB for a
+    3,600 s trace of every substep)."""
+    # first sample whose substep is at or after each change (profiles start at t = 0)
+    first = [0] + [-(-(round(t / dt) + 1) // rec_every) - 1 for t, _ in p[1:]]
+    for (_, x), j0, j1 in zip(p, first, [*first[1:], out.shape[0]], strict=True):
+        out[j0:j1] = x
+
+
+def _noise_keys(mb: MotorBatch, noise_seed: int) -> np.ndarray | None:
+    """Motor b's sensor-noise key: from (noise_seed, b) only; None for a noise-free plant."""
+    if not mb.noisy:
+        return None
+    return np.array(
+        [
+            np.random.SeedSequence(noise_seed, spawn_key=(b,)).generate_state(1, np.uint64)[0]
+            for b in range(mb.n)
+        ]
+    )
 
 
 def simulate(
@@ -116,6 +145,10 @@ def simulate(
     ``stats="objective"`` streams only the eq.-21 terms (faster; ``metrics`` is then unavailable).
     ``noise_seed`` seeds the speed-sensor noise of a plant that has some (motor b's stream depends only
     on (noise_seed, b)).
+
+    Memory: ``record="substep"`` keeps speed, current, voltage, set-point and load per motor and the time,
+    in float64: 48 bytes a sample for one motor, 1.7 GB for a 3,600 s run; ``"control"`` a hundredth of
+    that. ``simulate_overview`` draws a long run in a few MB.
     """
     plant = get_preset(preset)
     w = mt.check_weights(weights)
@@ -148,15 +181,7 @@ def simulate(
     if stats not in ("full", "objective"):
         raise ValueError(f"stats = {stats!r}: must be 'full' or 'objective'")
     mb = MotorBatch(plant, n_b, stats=stats)
-    keys = None
-    if mb.noisy:
-        keys = np.array(
-            [
-                np.random.SeedSequence(noise_seed, spawn_key=(b,)).generate_state(1, np.uint64)[0]
-                for b in range(n_b)
-            ]
-        )
-    mb.reset(scens, motor_params=motor_params, noise_keys=keys)
+    mb.reset(scens, motor_params=motor_params, noise_keys=_noise_keys(mb, noise_seed))
     rec_every = 1 if record == "substep" else per
     n_rec = 0 if record == "none" else n_sub // rec_every
     rec = np.zeros((3, n_b, n_rec)) if n_rec else None
@@ -170,11 +195,16 @@ def simulate(
             mb.advance(np.ascontiguousarray(sched[:, c, :]), per, rec, rec_every)
 
     dt = plant.dt_s
-    t = (np.arange(n_rec) + 1) * rec_every * dt
+    steps = np.arange(1, n_rec + 1)
+    steps *= rec_every
+    t = steps * dt
+    del steps
     # the set-point and load in force while each recorded sample's last substep ran
-    j = (np.arange(n_rec) + 1) * rec_every - 1
-    sp = np.array([_profile_trace(s.setpoint_profile, j, dt) for s in scens]).reshape(n_b, n_rec)
-    tl = np.array([_profile_trace(s.load_profile, j, dt) for s in scens]).reshape(n_b, n_rec)
+    sp = np.empty((n_b, n_rec))
+    tl = np.empty((n_b, n_rec))
+    for b, s in enumerate(scens):
+        _profile_fill(sp[b], s.setpoint_profile, rec_every, dt)
+        _profile_fill(tl[b], s.load_profile, rec_every, dt)
     obj = mb.objective(w)
     div = mb.diverged.copy()
     rec_arr = rec if rec is not None else np.zeros((3, n_b, 0))
@@ -197,5 +227,152 @@ def simulate(
         diverged=div if batch else bool(div[0]),
         weights=w,
         batch=batch,
+        _batch=mb,
+    )
+
+
+#: a run of more samples than this gets an overview from ``simulate_overview`` (20 s at 1e-4 s)
+OVERVIEW_MAX_SAMPLES = 200_000
+#: stretches of an overview: about 4 per pixel of a figure 1,000 pixels wide
+OVERVIEW_BINS = 4_000
+#: samples recorded between two folds into the overview (6 MB of speed, current and voltage)
+_FOLD_SAMPLES = 1 << 18
+
+
+class _Overview:
+    """Folds a run's 1e-4 s records into an overview as they are written, one block at a time.
+
+    The kernel writes sample k at index k of its record array, so the array spans the whole run; it is an
+    anonymous memory map whose pages are handed back to the OS once folded (``MADV_DONTNEED``): the
+    resident part stays about one block (without ``madvise``, e.g. on Windows, it is the whole run's
+    24 bytes a sample, as ``simulate``'s)."""
+
+    def __init__(self, n: int, bins: int, windows: Sequence[tuple[float, float]], dt: float) -> None:
+        self.n = n
+        self.width = -(-n // max(int(bins), 1))  # samples per stretch
+        self._map = mmap.mmap(-1, 3 * n * 8)
+        self.rec = np.frombuffer(self._map, dtype=np.float64).reshape(3, 1, n)
+        # samples in the windows (sample j is the state at (j + 1) dt), one more each side
+        idx = [
+            np.arange(max(round(a / dt) - 2, 0), min(round(b / dt), n - 1) + 1) for a, b in windows if a <= b
+        ]
+        self.windows = np.unique(np.concatenate(idx)) if idx else np.zeros(0, dtype=np.int64)
+        self.done = 0  # samples folded
+        self.prev: np.ndarray | None = None  # the last folded sample (w, i, V)
+        self.idx: list[np.ndarray] = []
+        self.vals: list[np.ndarray] = []
+        self.freed = [-(-c * n * 8 // mmap.PAGESIZE) * mmap.PAGESIZE for c in range(3)]
+
+    def fold(self, upto: int) -> None:
+        """Fold the whole stretches among samples [done, upto) (all of them when ``upto`` is the end)."""
+        lo = self.done
+        hi = upto if upto >= self.n else lo + (upto - lo) // self.width * self.width
+        if hi <= lo:
+            return
+        seg = self.rec[:, 0, lo:hi]
+        starts = np.arange(0, hi - lo, self.width)
+        picks = [starts, np.minimum(starts + self.width, hi - lo) - 1]
+        full = (hi - lo) // self.width * self.width
+        for x in seg:  # the extremes of speed, current and voltage in every stretch
+            if full:
+                xs = x[:full].reshape(-1, self.width)
+                base = starts[: xs.shape[0]]
+                picks += [base + np.argmin(xs, axis=1), base + np.argmax(xs, axis=1)]
+            if full < hi - lo:
+                picks += [full + np.array([np.argmin(x[full:]), np.argmax(x[full:])])]
+        # the last change: a diverged motor is frozen at its last finite state, and a figure marks it
+        ext = seg if self.prev is None else np.concatenate([self.prev[:, None], seg], axis=1)
+        moved = np.flatnonzero(np.any(ext[:, 1:] != ext[:, :-1], axis=0))
+        if moved.size:
+            p = int(moved[-1]) - (0 if self.prev is None else 1)  # sample p differs from p + 1
+            picks.append(np.array([q for q in (p, p + 1) if q >= 0]))
+        w = self.windows
+        picks.append(w[np.searchsorted(w, lo) : np.searchsorted(w, hi)] - lo)
+        keep = np.unique(np.concatenate(picks))
+        self.idx.append(keep + lo)
+        self.vals.append(seg[:, keep])  # a copy (fancy indexing): the pages may go below
+        self.prev = seg[:, -1].copy()
+        self.done = hi
+        if hi < self.n:
+            self._release(hi)
+
+    def _release(self, hi: int) -> None:
+        """Hand back the pages of each channel below sample ``hi`` (never a page another channel shares)."""
+        if not hasattr(self._map, "madvise") or not hasattr(mmap, "MADV_DONTNEED"):
+            return
+        for c in range(3):
+            end = (c * self.n + hi) * 8 // mmap.PAGESIZE * mmap.PAGESIZE
+            if end > self.freed[c]:
+                self._map.madvise(mmap.MADV_DONTNEED, self.freed[c], end - self.freed[c])
+                self.freed[c] = end
+
+    def result(self) -> tuple[np.ndarray, np.ndarray]:
+        """Kept sample indices (sorted, distinct) and their (3, k) values (w [rpm], i [A], V [V])."""
+        idx = np.concatenate(self.idx)
+        vals = np.concatenate(self.vals, axis=1)
+        idx, first = np.unique(idx, return_index=True)  # a block's first change may repeat the last one
+        return idx, vals[:, first]
+
+
+def simulate_overview(
+    scenario: Scenario | Mapping[str, Any] | str,
+    gains: Any,
+    preset: str | PlantConfig = "paper",
+    windows: Sequence[tuple[float, float]] = (),
+    *,
+    weights: Sequence[float] = (1.0, 1.0, 1.0, 1.0),
+    noise_seed: int = 0,
+    max_samples: int = OVERVIEW_MAX_SAMPLES,
+    bins: int = OVERVIEW_BINS,
+) -> SimResult:
+    """``simulate(scenario, gains, preset, features=False)`` for a figure, in memory that does not grow with
+    the run: a run of at most ``max_samples`` 1e-4 s samples is exactly that; a longer one keeps only the
+    samples a figure draws of it. Those are, in time order (``t_s`` is then not evenly spaced): of each of
+    ``bins`` equal stretches, its first and last sample and the extremes of speed, current and voltage
+    (so every peak of the whole run is there, at its time); every sample within ``windows`` ((a, b) in s,
+    e.g. the transient after each set-point change); and the first sample of the final stretch where
+    nothing changes (where a diverged motor froze). The metrics and objective are the whole run's, exactly
+    (the kernel streams them), and every kept sample is the one ``simulate`` records.
+
+    ``simulate`` of a 3,600 s run records 36 million samples: 48 bytes each with the set-point, load and
+    time traces (1.7 GB), more than a figure can show; this keeps ~6 MB at a time.
+    """
+    sc = as_scenario(scenario)
+    plant = get_preset(preset)
+    n_steps, n_sub = sc.grid(plant)
+    if n_sub <= max_samples:
+        return simulate(sc, gains, plant, weights=weights, features=False, noise_seed=noise_seed)
+    w = mt.check_weights(weights)
+    sched = _gain_schedule(gains, 1, n_steps, False)[0][0]
+    mb = MotorBatch(plant, 1)
+    mb.reset([sc], noise_keys=_noise_keys(mb, noise_seed))
+    ov = _Overview(n_sub, bins, windows, plant.dt_s)
+    per = plant.substeps_per_control
+    block = max(_FOLD_SAMPLES // per, 1)
+    for c0 in range(0, n_steps, block):
+        c1 = min(c0 + block, n_steps)
+        # equal gains in one kernel call: a run's samples and metrics do not depend on how it is split
+        change = np.flatnonzero(np.any(sched[c0 + 1 : c1] != sched[c0 : c1 - 1], axis=1)) + c0 + 1
+        for a, b in itertools.pairwise([c0, *change.tolist(), c1]):
+            mb.advance(np.ascontiguousarray(sched[a : a + 1]), (b - a) * per, ov.rec, 1)
+        ov.fold(c1 * per)
+    idx, vals = ov.result()
+    del ov
+    dt = plant.dt_s
+    return SimResult(
+        scenario=sc,
+        plant=plant,
+        t_s=(idx + 1) * dt,
+        omega_rpm=vals[0],
+        current_a=vals[1],
+        voltage_v=vals[2],
+        setpoint_rpm=_profile_trace(sc.setpoint_profile, idx, dt),
+        load_torque_nm=_profile_trace(sc.load_profile, idx, dt),
+        gains=sched,
+        features=None,
+        objective=float(mb.objective(w)[0]),
+        diverged=bool(mb.diverged[0]),
+        weights=w,
+        batch=False,
         _batch=mb,
     )
