@@ -124,8 +124,10 @@ class TrainConfig:
         ints |= {"seed": 0, "split_seed": 0, "dagger_rounds": 0}
         for name, lo in ints.items():
             val = getattr(self, name)
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or not lo <= val <= MAX_SEED:
-                raise ValueError(f"TrainConfig.{name} = {val!r}: must be an int in [{lo}, 2**63)")
+            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
+                raise ValueError(f"TrainConfig.{name} = {val!r}: must be an int >= {lo}")
+            if val > MAX_SEED:  # numpy and torch take 64-bit seeds and counts
+                raise ValueError(f"TrainConfig.{name} = {val!r}: must be below 2**63")
         if self.kind not in KINDS:
             raise ValueError(f"TrainConfig.kind = {self.kind!r}: must be one of {KINDS}")
         h = self.hidden

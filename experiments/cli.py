@@ -326,16 +326,13 @@ def cmd_reproduce(a: argparse.Namespace) -> int:
             raise ValueError(f"--plant {a.plant}: --full remakes a preset's shipped artifacts; use --preset")
         full(a.work, a.preset)
     else:
-        from dcmotor_env.files import folder_lock
-
-        with folder_lock(a.out):  # one writer: a bench or a second reproduce on --out is refused
-            run(
-                a.out,
-                _plant(a),
-                workers=a.workers or None,
-                progress=a.progress,
-                allow_plant_mismatch=a.allow_plant_mismatch,
-            )
+        run(
+            a.out,
+            _plant(a),
+            workers=a.workers or None,
+            progress=a.progress,
+            allow_plant_mismatch=a.allow_plant_mismatch,
+        )
     return 0
 
 
@@ -493,24 +490,20 @@ def cmd_bench(a: argparse.Namespace) -> int:
 
 
 def cmd_heldout(a: argparse.Namespace) -> int:
-    from contextlib import nullcontext
-
-    from dcmotor_env.files import folder_lock
     from experiments.heldout import run
 
     _dataset_plant(a, a.data)
-    with folder_lock(a.out) if a.out else nullcontext():
-        run(
-            a.data,
-            a.controllers,
-            n_fit=a.n_fit,
-            split_seed=a.split_seed,
-            workers=a.workers,
-            out=a.out,
-            progress=a.progress,
-            references=a.references,
-            allow_plant_mismatch=a.allow_plant_mismatch,
-        )
+    run(
+        a.data,
+        a.controllers,
+        n_fit=a.n_fit,
+        split_seed=a.split_seed,
+        workers=a.workers,
+        out=a.out,
+        progress=a.progress,
+        references=a.references,
+        allow_plant_mismatch=a.allow_plant_mismatch,
+    )
     return 0
 
 
@@ -522,12 +515,10 @@ def cmd_robustness(a: argparse.Namespace) -> int:
 
 
 def cmd_gain_table(a: argparse.Namespace) -> int:
-    from dcmotor_env.files import folder_lock
     from experiments.gain_table import run
 
     plant = _plant(a)
-    with folder_lock(a.out):
-        print(f"wrote {run(a.out, plant, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
+    print(f"wrote {run(a.out, plant, a.seed, library=not a.no_library, stable=not a.allow_unstable)}")
     return 0
 
 

@@ -89,26 +89,27 @@ def run(
     ``stable=False``: unstable closed loops accepted (``--allow-unstable``)."""
     from dataclasses import replace
 
-    from dcmotor_env.files import output_folder
+    from dcmotor_env.files import folder_lock, output_folder
 
     # the plant's labeller; a bad seed is refused here, before --out is created
     lab = LabelConfig(n=1, seed=seed, preset=preset).labeller
     out = output_folder(out)
-    where = f"--preset {preset}" if isinstance(preset, str) else f"--plant FILE (plant {preset.name!r})"
-    cmd = (
-        f"dcmotor gain-table {where} --seed {seed} --out {out}"
-        + ("" if library else " --no-library")
-        + ("" if stable else " --allow-unstable")
-    )
-    ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
-    axes: dict[str, Any] = {}
-    if grid is not None:
-        axes = {
-            "omega0_rpm": tuple(np.linspace(OMEGA0_RPM[0], OMEGA0_RPM[-1], grid[0]).tolist()),
-            "setpoint_rpm": tuple(np.linspace(SETPOINT_RPM[0], SETPOINT_RPM[-1], grid[1]).tolist()),
-            "load_torque_nm": tuple(np.linspace(LOAD_NM[0], LOAD_NM[-1], grid[2]).tolist()),
-        }
-    table = build(preset, seed=seed, command=cmd, ga=ga, **axes)
-    path = out / "table.json"
-    atomic_write_text(path, json.dumps(table.to_dict(), indent=1, allow_nan=False) + "\n")
-    return path
+    with folder_lock(out):  # one writer per folder: a second run on --out is refused
+        where = f"--preset {preset}" if isinstance(preset, str) else f"--plant FILE (plant {preset.name!r})"
+        cmd = (
+            f"dcmotor gain-table {where} --seed {seed} --out {out}"
+            + ("" if library else " --no-library")
+            + ("" if stable else " --allow-unstable")
+        )
+        ga = replace(lab, seed_points=lab.seed_points if library else (), stable_only=stable)
+        axes: dict[str, Any] = {}
+        if grid is not None:
+            axes = {
+                "omega0_rpm": tuple(np.linspace(OMEGA0_RPM[0], OMEGA0_RPM[-1], grid[0]).tolist()),
+                "setpoint_rpm": tuple(np.linspace(SETPOINT_RPM[0], SETPOINT_RPM[-1], grid[1]).tolist()),
+                "load_torque_nm": tuple(np.linspace(LOAD_NM[0], LOAD_NM[-1], grid[2]).tolist()),
+            }
+        table = build(preset, seed=seed, command=cmd, ga=ga, **axes)
+        path = out / "table.json"
+        atomic_write_text(path, json.dumps(table.to_dict(), indent=1, allow_nan=False) + "\n")
+        return path

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +23,7 @@ from agents.dataset import CONDITION_HASH, METRIC_NAMES, DatasetError, LabelData
 from agents.registry import ControllerSpec, parse_specs
 from dcmotor_env import simulate
 from dcmotor_env.evaluation import Run, evaluate
-from dcmotor_env.files import atomic_write_text, output_folder
+from dcmotor_env.files import atomic_write_text, folder_lock, output_folder
 from dcmotor_env.metrics import DIVERGENCE_PENALTY
 from experiments import summary as sm
 from experiments.records import dumps
@@ -118,78 +119,86 @@ def run(
             raise ValueError(f"{flag} {val!r}: must be an int >= {lo}")
     ds = LabelDataset.load(data)
     out_dir = output_folder(out) if out is not None else None  # before any work
-    split = ds.split(split_seed)
-    test = split.test
-    scs = ds.scenarios(test)
-    g = best_fixed_gains(ds, split.train, n_fit)
-    # the gains exactly (repr), not rounded to 6 digits: heldout.json records these
-    fixed = ControllerSpec("fixed-best", "fixed", ",".join(repr(float(x)) for x in g))
-    specs = [
-        fixed,
-        *(replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)),
-    ]
-    built = [s.build(ds.plant) for s in specs]  # a refused artifact stops here, before any run
-    for spec, ctrl in zip(specs, built, strict=True):
-        if spec.name not in ("lstm", "ann", "phase"):
-            continue
-        meta = ctrl.meta
-        k = training_overlap(meta, ds, test)
-        if k is None:
-            print(
-                f"note: {spec.label}: its training dataset ({(meta.get('dataset') or {}).get('path')}) is not"
-                " there, so whether it saw these test conditions is not checked"
-            )
-        elif k:
-            raise ValueError(
-                f"--controllers {spec.label}: {k} of the {len(test)} test conditions of {data} (split seed"
-                f" {split_seed}) are conditions its checkpoint was trained or selected on (dataset"
-                f" {(meta.get('dataset') or {}).get('path')}); its figures would not be held out: use that"
-                " dataset's split or a dataset labelled with another --seed"
-            )
-    runs: list[Run] = evaluate(specs, scs, ds.plant, workers=workers, progress=progress)
-    ref = ds.arrays["objective"][test]
-    plant = ds.plant
-    oracle = [  # the labels' own runs: the GA's gains, held constant on each condition
-        Run(
-            "ga-oracle",
-            "labels",
-            sc,
-            0,
-            {**{k: float(ds.metric(k)[i]) for k in METRIC_NAMES}, "diverged": bool(j >= DIVERGENCE_PENALTY)},
-            float(j),
-            np.tile(ds.gains[i], (sc.grid(plant)[0], 1)),
-        )
-        for i, sc, j in zip(test, scs, ref, strict=True)
-    ]
-    summ = sm.summarize(oracle + runs, ref)
-    # the schedule search starts from the labels' gains (the GA oracle of these conditions)
-    refs = reference_summaries(
-        oracle + runs, extra_references(extra, runs, scs, plant, 0, constant_gains=ds.gains[test])
-    )
-    print(f"held-out: {len(test)} test conditions of {data}; best single fixed gains {fixed.arg}")
-    print(sm.terminal_table(summ, "the GA labels"))
-    stated = mismatch_lines(specs, built)
-    for line in stated:
-        print(f"note: {line[2:]}")
-    md = [*stated, *([""] if stated else []), sm.markdown_tables(summ, "the GA labels"), ""]
-    for name, v in refs.items():
-        print(f"\nagainst the {name} reference ({v['n_defined']} of {len(test)} conditions where defined):")
-        print(sm.terminal_table(v["controllers"], name).split("\nJ/ref:")[0] if v["controllers"] else "-")
-        md += [
-            f"## Against {REFERENCE_TITLES[name].split(' (')[0]}",
-            "",
-            f"{v['n_defined']} of {len(test)} conditions.",
-            "",
-            sm.markdown_tables(v["controllers"], REFERENCE_TITLES[name]) if v["controllers"] else "-",
-            "",
+    # one writer per folder: a second run on --out is refused
+    with folder_lock(out_dir) if out_dir is not None else nullcontext():
+        split = ds.split(split_seed)
+        test = split.test
+        scs = ds.scenarios(test)
+        g = best_fixed_gains(ds, split.train, n_fit)
+        # the gains exactly (repr), not rounded to 6 digits: heldout.json records these
+        fixed = ControllerSpec("fixed-best", "fixed", ",".join(repr(float(x)) for x in g))
+        specs = [
+            fixed,
+            *(replace(s, allow_plant_mismatch=allow_plant_mismatch) for s in parse_specs(controllers)),
         ]
-    if out_dir is not None:
-        body: dict[str, Any] = {"fixed_gains": g, "controllers": summ}
-        if refs:
-            body["references"] = {k: {"title": REFERENCE_TITLES[k], **v} for k, v in refs.items()}
-        atomic_write_text(out_dir / "heldout.json", dumps(body))
-        atomic_write_text(out_dir / "heldout.md", "\n".join(md))
-    return summ
+        built = [s.build(ds.plant) for s in specs]  # a refused artifact stops here, before any run
+        for spec, ctrl in zip(specs, built, strict=True):
+            if spec.name not in ("lstm", "ann", "phase"):
+                continue
+            meta = ctrl.meta
+            k = training_overlap(meta, ds, test)
+            rec_path = (meta.get("dataset") or {}).get("path")
+            if k is None:
+                print(
+                    f"note: {spec.label}: its training dataset ({rec_path}) is not there, so whether it"
+                    " saw these test conditions is not checked"
+                )
+            elif k:
+                raise ValueError(
+                    f"--controllers {spec.label}: {k} of the {len(test)} test conditions of {data} (split"
+                    f" seed {split_seed}) are conditions its checkpoint was trained or selected on (dataset"
+                    f" {rec_path}); its figures would not be held out: use that dataset's split or a"
+                    " dataset labelled with another --seed"
+                )
+        runs: list[Run] = evaluate(specs, scs, ds.plant, workers=workers, progress=progress)
+        ref = ds.arrays["objective"][test]
+        plant = ds.plant
+        oracle = [  # the labels' own runs: the GA's gains, held constant on each condition
+            Run(
+                "ga-oracle",
+                "labels",
+                sc,
+                0,
+                {
+                    **{k: float(ds.metric(k)[i]) for k in METRIC_NAMES},
+                    "diverged": bool(j >= DIVERGENCE_PENALTY),
+                },
+                float(j),
+                np.tile(ds.gains[i], (sc.grid(plant)[0], 1)),
+            )
+            for i, sc, j in zip(test, scs, ref, strict=True)
+        ]
+        summ = sm.summarize(oracle + runs, ref)
+        # the schedule search starts from the labels' gains (the GA oracle of these conditions)
+        refs = reference_summaries(
+            oracle + runs, extra_references(extra, runs, scs, plant, 0, constant_gains=ds.gains[test])
+        )
+        print(f"held-out: {len(test)} test conditions of {data}; best single fixed gains {fixed.arg}")
+        print(sm.terminal_table(summ, "the GA labels"))
+        stated = mismatch_lines(specs, built)
+        for line in stated:
+            print(f"note: {line[2:]}")
+        md = [*stated, *([""] if stated else []), sm.markdown_tables(summ, "the GA labels"), ""]
+        for name, v in refs.items():
+            print(
+                f"\nagainst the {name} reference ({v['n_defined']} of {len(test)} conditions where defined):"
+            )
+            print(sm.terminal_table(v["controllers"], name).split("\nJ/ref:")[0] if v["controllers"] else "-")
+            md += [
+                f"## Against {REFERENCE_TITLES[name].split(' (')[0]}",
+                "",
+                f"{v['n_defined']} of {len(test)} conditions.",
+                "",
+                sm.markdown_tables(v["controllers"], REFERENCE_TITLES[name]) if v["controllers"] else "-",
+                "",
+            ]
+        if out_dir is not None:
+            body: dict[str, Any] = {"fixed_gains": g, "controllers": summ}
+            if refs:
+                body["references"] = {k: {"title": REFERENCE_TITLES[k], **v} for k, v in refs.items()}
+            atomic_write_text(out_dir / "heldout.json", dumps(body))
+            atomic_write_text(out_dir / "heldout.md", "\n".join(md))
+        return summ
 
 
 def main(argv: list[str] | None = None) -> dict[str, dict[str, dict[str, object]]]:

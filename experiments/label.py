@@ -313,10 +313,11 @@ def run(
     w = workers or os.cpu_count() or 1
     if w < 1:
         raise ValueError(f"workers = {workers!r}: must be >= 1")
-    good = isinstance(audit, (int, np.integer)) and not isinstance(audit, bool)
-    if not good or not 0 <= audit <= MAX_CONDITIONS:
-        # checked before labelling: the audit runs last (at most --n conditions: more repeat them)
-        raise ValueError(f"audit = {audit!r}: must be an int in [0, {MAX_CONDITIONS}] (conditions to audit)")
+    if isinstance(audit, bool) or not isinstance(audit, (int, np.integer)) or audit < 0:
+        # checked before labelling: the audit runs last
+        raise ValueError(f"audit = {audit!r}: must be an int >= 0 (conditions to audit)")
+    if audit > MAX_CONDITIONS:  # (more than --n repeat conditions)
+        raise ValueError(f"audit = {audit!r}: must be at most {MAX_CONDITIONS} (conditions to audit)")
     with folder_lock(out):  # one writer: no run ever deletes another's temp shard
         return _run_locked(out, cfg, w, backend, scheduler, progress, on_shard, audit)
 

@@ -161,7 +161,7 @@ def run(
     from agents.sb3 import SB3LoadError
     from dcmotor_env import get_preset
     from dcmotor_env.evaluation import by_controller, evaluate
-    from dcmotor_env.files import output_folder
+    from dcmotor_env.files import folder_lock, output_folder
     from experiments.bench import provenance
     from experiments.figures import scenario_figure
     from experiments.records import write_csv
@@ -169,109 +169,115 @@ def run(
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 0):
         raise ValueError(f"--workers {workers!r}: must be an int >= 0 (0: all cores)")  # before --out is made
     out = output_folder(out)
-    t0 = time.perf_counter()
-    plant = get_preset(preset)
-    specs, ctrls, skipped = [], [], []
-    for spec in parse_specs(controllers or controllers_for(artifact_preset(plant))):  # one preset each
-        spec = replace(spec, allow_plant_mismatch=allow_plant_mismatch)
-        try:
-            ctrls.append(spec.build(plant))
-            specs.append(spec)
-        except (CheckpointError, SB3LoadError, PlantMismatch) as e:
-            skipped.append(f"`{spec.label}` ({e})")
-    trials = [Scenario.trial(k) for k in (1, 2, 3)]
-    runs = evaluate(specs, trials, plant, seed=0, workers=workers, progress=progress)
-    recs = [r.record() for r in runs]
-    write_records(out / "results.json", recs)
-    write_csv(out / "results.csv", recs)
-    groups = by_controller(runs)
-    names = list(groups)
-    for k, sc in enumerate(trials):
-        scenario_figure(
-            out / f"trial{k + 1}.png",
-            sc,
-            plant,
-            {n: groups[n][k].gains for n in names},
-            f"Trial {k + 1}",
-        )
-    summary = {n: {f"trial{k + 1}": groups[n][k].metrics for k in range(3)} for n in names}
-    md = [
-        "# dcmotor-pid: the paper's three trials",
-        "",
-        f"Controllers: `fixed` = constant gains {FIXED_GAINS}; `ga-oracle` = the GA tuned on each trial",
-        "itself (constant gains); `lstm` / `ann` / `ppo` / `sac` (and `phase`, the phase scheduler,",
-        "realistic only) = the shipped checkpoints",
-        "(agents/checkpoints/). Metrics: docs/metrics.md; Trial 3 is the mean over its five set-point",
-        "segments. Objective: eq. 21 with unit weights (lower is better). Records: results.json (strict",
-        "JSON, undefined metrics as null) and results.csv.",
-        *([f"Skipped (no artifact made for this plant): {'; '.join(skipped)}."] if skipped else []),
-        "",
-        *provenance(
-            specs, ctrls, "the paper's Trials 1-3 (Scenario.trial(1..3), Trial 3 loads seed 0)", plant, 0
-        ),
-        "",
-        "## Objective (eq. 21)",
-        "",
-    ]
-    # eq. 21 per controller and trial: the report's first table and the command's summary
-    objective_table = ["| controller | Trial 1 | Trial 2 | Trial 3 |", "|---|---|---|---|"]
-    for name in names:
-        objective_table.append(f"| {name} | " + " | ".join(fmt(r.objective) for r in groups[name]) + " |")
-    md += objective_table
-    if "ga-oracle" in groups:
-        ref = [r.objective for r in groups["ga-oracle"]]
-        md += [
+    with folder_lock(out):  # one writer per folder: a second run on --out is refused
+        t0 = time.perf_counter()
+        plant = get_preset(preset)
+        specs, ctrls, skipped = [], [], []
+        for spec in parse_specs(controllers or controllers_for(artifact_preset(plant))):  # one preset each
+            spec = replace(spec, allow_plant_mismatch=allow_plant_mismatch)
+            try:
+                ctrls.append(spec.build(plant))
+                specs.append(spec)
+            except (CheckpointError, SB3LoadError, PlantMismatch) as e:
+                skipped.append(f"`{spec.label}` ({e})")
+        trials = [Scenario.trial(k) for k in (1, 2, 3)]
+        runs = evaluate(specs, trials, plant, seed=0, workers=workers, progress=progress)
+        recs = [r.record() for r in runs]
+        write_records(out / "results.json", recs)
+        write_csv(out / "results.csv", recs)
+        groups = by_controller(runs)
+        names = list(groups)
+        for k, sc in enumerate(trials):
+            scenario_figure(
+                out / f"trial{k + 1}.png",
+                sc,
+                plant,
+                {n: groups[n][k].gains for n in names},
+                f"Trial {k + 1}",
+            )
+        summary = {n: {f"trial{k + 1}": groups[n][k].metrics for k in range(3)} for n in names}
+        md = [
+            "# dcmotor-pid: the paper's three trials",
             "",
-            "Ratio to the GA oracle (J / J_oracle per trial):",
+            f"Controllers: `fixed` = constant gains {FIXED_GAINS}; `ga-oracle` = the GA tuned on each trial",
+            "itself (constant gains); `lstm` / `ann` / `ppo` / `sac` (and `phase`, the phase scheduler,",
+            "realistic only) = the shipped checkpoints",
+            "(agents/checkpoints/). Metrics: docs/metrics.md; Trial 3 is the mean over its five set-point",
+            "segments. Objective: eq. 21 with unit weights (lower is better). Records: results.json (strict",
+            "JSON, undefined metrics as null) and results.csv.",
+            *([f"Skipped (no artifact made for this plant): {'; '.join(skipped)}."] if skipped else []),
             "",
-            "| controller | Trial 1 | Trial 2 | Trial 3 |",
+            *provenance(
+                specs, ctrls, "the paper's Trials 1-3 (Scenario.trial(1..3), Trial 3 loads seed 0)", plant, 0
+            ),
+            "",
+            "## Objective (eq. 21)",
+            "",
         ]
-        md.append("|---|---|---|---|")
+        # eq. 21 per controller and trial: the report's first table and the command's summary
+        objective_table = ["| controller | Trial 1 | Trial 2 | Trial 3 |", "|---|---|---|---|"]
         for name in names:
-            md.append(
-                f"| {name} | "
-                + " | ".join(f"{x:.3g}" for x in ratios([r.objective for r in groups[name]], ref))
-                + " |"
-            )
-    md += ["", "## Peak voltage and current", "", drive_table(runs)]
-    bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
-    if all(b is not None for b in bounds.values()):
-        md += [
-            "",
-            "Reference: the physical rise-time bound, full supply voltage from t = 0"
-            + (" within the current limit: " if plant.current_limit_a is not None else ": ")
-            + ", ".join(f"Trial {k} {1e3 * b:.1f} ms" for k, b in bounds.items() if b is not None)
-            + " (rise times of the controllers: "
-            + "; ".join(
-                f"{n} " + ", ".join(f"{1e3 * summary[n][f'trial{k}']['rise_time_s']:.1f}" for k in (1, 2))
-                for n in names
-            )
-            + " ms).",
-        ]
-    for name in names:
-        md += ["", f"## Table 1 layout: `{name}` beside the paper's LSTM", "", table1(summary[name], name)]
-    if robustness:
-        from experiments.robustness import tables
+            objective_table.append(f"| {name} | " + " | ".join(fmt(r.objective) for r in groups[name]) + " |")
+        md += objective_table
+        if "ga-oracle" in groups:
+            ref = [r.objective for r in groups["ga-oracle"]]
+            md += [
+                "",
+                "Ratio to the GA oracle (J / J_oracle per trial):",
+                "",
+                "| controller | Trial 1 | Trial 2 | Trial 3 |",
+            ]
+            md.append("|---|---|---|---|")
+            for name in names:
+                md.append(
+                    f"| {name} | "
+                    + " | ".join(f"{x:.3g}" for x in ratios([r.objective for r in groups[name]], ref))
+                    + " |"
+                )
+        md += ["", "## Peak voltage and current", "", drive_table(runs)]
+        bounds = {k: rise_time_bound(Scenario.trial(k), preset) for k in (1, 2)}
+        if all(b is not None for b in bounds.values()):
+            md += [
+                "",
+                "Reference: the physical rise-time bound, full supply voltage from t = 0"
+                + (" within the current limit: " if plant.current_limit_a is not None else ": ")
+                + ", ".join(f"Trial {k} {1e3 * b:.1f} ms" for k, b in bounds.items() if b is not None)
+                + " (rise times of the controllers: "
+                + "; ".join(
+                    f"{n} " + ", ".join(f"{1e3 * summary[n][f'trial{k}']['rise_time_s']:.1f}" for k in (1, 2))
+                    for n in names
+                )
+                + " ms).",
+            ]
+        for name in names:
+            md += [
+                "",
+                f"## Table 1 layout: `{name}` beside the paper's LSTM",
+                "",
+                table1(summary[name], name),
+            ]
+        if robustness:
+            from experiments.robustness import tables
 
-        pairs = list(zip([s.label for s in specs], ctrls, strict=True))
-        rob, sweep = tables(pairs, preset, progress)
-        md += [
-            "",
-            "## Robustness (the same controllers, motor constants off nominal, sensor noise, a load step)",
-            "",
-            rob,
-            "",
-            "## Sensor noise: eq. 21, IAE and the window-mean error",
-            "",
-            sweep,
-        ]
-    md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
-    atomic_write_text(out / "report.md", "\n".join(md))
-    print("\n".join(objective_table))  # the rest (provenance, ratios, bounds) is in report.md
-    print(
-        f"wrote {out / 'results.json'}, {out / 'report.md'} and figures in {time.perf_counter() - t0:.1f} s"
-    )
-    return recs
+            pairs = list(zip([s.label for s in specs], ctrls, strict=True))
+            rob, sweep = tables(pairs, preset, progress)
+            md += [
+                "",
+                "## Robustness (the same controllers, motor constants off nominal, sensor noise,"
+                " a load step)",
+                "",
+                rob,
+                "",
+                "## Sensor noise: eq. 21, IAE and the window-mean error",
+                "",
+                sweep,
+            ]
+        md += ["", *[f"![Trial {k}](trial{k}.png)" for k in (1, 2, 3)], ""]
+        atomic_write_text(out / "report.md", "\n".join(md))
+        print("\n".join(objective_table))  # the rest (provenance, ratios, bounds) is in report.md
+        took = time.perf_counter() - t0
+        print(f"wrote {out / 'results.json'}, {out / 'report.md'} and figures in {took:.1f} s")
+        return recs
 
 
 def full(

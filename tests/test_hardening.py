@@ -451,7 +451,7 @@ def test_8_network_and_ga_sizes_and_seeds_are_bounded() -> None:
 
     with pytest.raises(ValueError, match=r"a network of up to 470,003,715 parameters; at most 10,000,000"):
         TrainConfig(hidden=(4096,) * 4)
-    with pytest.raises(ValueError, match=r"TrainConfig.seed = .*: must be an int in \[0, 2\*\*63\)"):
+    with pytest.raises(ValueError, match=r"TrainConfig.seed = .*: must be below 2\*\*63"):
         TrainConfig(seed=10**23)
     for name in ("population", "generations", "restarts"):
         with pytest.raises(ValueError, match=rf"GAConfig.{name} = 100000000000: must be at most"):
@@ -461,7 +461,7 @@ def test_8_network_and_ga_sizes_and_seeds_are_bounded() -> None:
 def test_8_label_audit_is_bounded(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     argv = ["label", "--n", "2", "--seed", "0", "--out", str(tmp_path / "d"), "--audit", str(10**14)]
     assert main([*argv, "--no-progress"]) == 2
-    assert "audit = 100000000000000: must be an int in [0, 1000000]" in capsys.readouterr().err
+    assert "audit = 100000000000000: must be at most 1000000" in capsys.readouterr().err
     assert not list((tmp_path / "d").glob("shards/*"))
 
 
@@ -470,15 +470,16 @@ def test_8_label_audit_is_bounded(tmp_path: Path, capsys: pytest.CaptureFixture[
     [
         ["reproduce"],
         ["gain-table", "--preset", "paper"],
-        ["heldout", "--data", "nowhere", "--controllers", "lstm"],
+        ["heldout", "--data", "DATA", "--controllers", "fixed"],
     ],
 )
 def test_4_every_command_that_writes_a_folder_locks_it(
-    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    argv: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str], small_label: Path
 ) -> None:
     from dcmotor_env.files import folder_lock
 
     out = tmp_path / "o"
+    argv = [str(small_label) if a == "DATA" else a for a in argv]
     with folder_lock(out):
         assert main([*argv, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip()

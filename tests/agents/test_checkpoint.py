@@ -121,7 +121,7 @@ def test_schema_types_removed_fields_and_old_format(tmp_path: Path) -> None:
 def test_a_format_1_checkpoint_is_refused_with_the_upgrade_command_and_upgrades(tmp_path: Path) -> None:
     d = make(tmp_path)
     meta = json.loads((d / ck.META).read_text())
-    old = {k: v for k, v in meta.items() if k != "fields_sha256"}
+    old = {k: v for k, v in meta.items() if k not in ("fields_sha256", "contract_sha256")}
     old["format"] = ck.OLD_FORMAT
     (d / ck.META).write_text(json.dumps(old))
     with pytest.raises(ck.CheckpointError, match=r"re-save it with `python -m agents\.checkpoint"):
