@@ -125,12 +125,11 @@ def check_action(action: Any, n: int | None = None) -> np.ndarray:
     a bad shape raise ``ValueError``; one far outside the box warns (``ActionClipWarning``)."""
     try:
         raw = np.asarray(action)
-        if raw.dtype.kind not in "biufO":  # complex (numpy would drop the imaginary part), text, dates
+        # complex (numpy would drop the imaginary part, also of a complex inside an object array), text
+        if raw.dtype.kind not in "biufO" or (raw.dtype.kind == "O" and any(map(np.iscomplexobj, raw.flat))):
             raise TypeError
-        with warnings.catch_warnings():  # a complex number inside an object array: an error, not a warning
-            warnings.simplefilter("error", np.exceptions.ComplexWarning)
-            a = np.asarray(raw, dtype=np.float64)
-    except (TypeError, ValueError, np.exceptions.ComplexWarning):
+        a = np.asarray(raw, dtype=np.float64)
+    except (TypeError, ValueError):
         raise ValueError(f"action {action!r:.80}: must be real numbers") from None
     want = (3,) if n is None else (n, 3)
     if a.shape != want:
