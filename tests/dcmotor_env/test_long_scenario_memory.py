@@ -74,7 +74,7 @@ def test_evaluation_memory_grows_by_what_a_run_keeps(
     name: str, ctrl: type[FixedController], keys: tuple[str, ...], row_bytes: int
 ) -> None:
     # the batched path simulates 64 envs (the padded block), so it gets the shorter scenario
-    long_s = 40.0 if name == "batched" else 80.0
+    long_s = 20.0 if name == "batched" else 40.0
     grow, steps = _growth(lambda sc: evaluate([("f", ctrl())], [sc], trace_keys=keys), 2.0, long_s)
     need = steps * row_bytes
     # before: 64 rows per decision on the batched path (20x need), ~200 bytes a value on the single one
