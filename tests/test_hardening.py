@@ -485,3 +485,30 @@ def test_4_every_command_that_writes_a_folder_locks_it(
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and "another dcmotor process is writing to it" in err
     assert sorted(p.name for p in out.iterdir()) == [".dcmotor.lock"]
+
+
+def test_7_a_failing_background_thread_is_one_line(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """SB3's TensorBoard writer thread on a full disk printed a thread traceback."""
+    import threading
+
+    import experiments.cli
+
+    def writer_fails(a: object) -> int:
+        def boom() -> None:
+            raise OSError(28, "No space left on device")
+
+        t = threading.Thread(target=boom)
+        t.start()
+        t.join()
+        return 0
+
+    monkeypatch.setattr(experiments.cli, "cmd_gain_table", writer_fails)
+    hook = threading.excepthook
+    assert main(["gain-table", "--out", "unused"]) == 0
+    err = capsys.readouterr().err.strip()
+    assert (
+        err == "dcmotor gain-table: warning: a background thread failed: [Errno 28] No space left on device"
+    )
+    assert threading.excepthook is hook  # restored after the command
