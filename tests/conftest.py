@@ -148,14 +148,13 @@ def copy_dataset(src: Path, dst: Path) -> Path:
 # numba cache (rough, from --durations).
 LONG_TESTS: dict[tuple[str, ...], float] = {
     ("tests/dcmotor_env/test_kernel.py::test_cached_variants_do_not_collide",): 110.0,  # compiles, cold
-    ("tests/experiments/test_bench.py::test_reproduce_full_pipeline_small",): 130.0,
+    ("tests/experiments/test_bench.py::test_reproduce_full_pipeline_small",): 60.0,
     (  # paper_main_job and paper_bench_trials
         "tests/test_readme.py::test_bench_and_reproduce_agree_record_for_record",
         "tests/test_readme.py::test_readme_objective_table_is_the_main_jobs",
         "tests/test_readme.py::test_readme_table1_is_the_main_jobs",
     ): 85.0,
     ("tests/dcmotor_env/test_env.py::test_no_nan_over_3e4_random_steps",): 24.0,
-    ("tests/test_cli_flags.py::test_reproduce_ends_with_a_summary_of_at_most_ten_lines",): 23.0,
     ("tests/agents/test_phase.py::test_train_phase_writes_a_checkpoint_the_bench_loads",): 20.0,
     ("tests/test_readme.py::test_readme_realistic_tables_are_the_main_jobs",): 72.0,
     ("tests/experiments/test_label.py::test_kill_9_then_rerun_equals_uninterrupted",): 47.0,

@@ -304,8 +304,14 @@ def test_run_options_take_the_defaults_of_their_function(command: str) -> None:
 
 
 def test_reproduce_ends_with_a_summary_of_at_most_ten_lines(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    from functools import partial
+
+    from experiments import reproduce
+
+    # the robustness tables (most of the job's time) print nothing; the main job's tests check them
+    monkeypatch.setattr(reproduce, "run", partial(reproduce.run, robustness=False))
     assert cli.main(["reproduce", "--out", str(tmp_path / "r")]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert len(out) <= 10 and "report.md" in out[-1], out

@@ -505,7 +505,8 @@ def test_reproduce_full_pipeline_small(tmp_path: Path, monkeypatch: pytest.Monke
 
     def trials_run(*args, **kwargs):  # the trials on the artifacts made (recorded, then run)
         trials_calls.append((args, kwargs))
-        return real_run(*args, **kwargs)
+        # without the robustness tables (13 of the test's 38 s alone; the main job's tests check them)
+        return real_run(*args, **{**kwargs, "robustness": False})
 
     monkeypatch.setattr(reproduce, "run", trials_run)
     recs = full(tmp_path, scale=scale)
@@ -522,8 +523,8 @@ def test_reproduce_full_pipeline_small(tmp_path: Path, monkeypatch: pytest.Monke
     assert ANNController.load(tmp_path / "ann").guard is None
     before = (tmp_path / "lstm" / "model.safetensors").stat().st_mtime_ns
     # every step's output exists: nothing is retrained. No step that makes an artifact may be called (each
-    # refuses), and the trials are asked for on the same artifacts as before; their evaluation (with
-    # robustness, the first call's) is not repeated: its result was checked above
+    # refuses), and the trials are asked for on the same artifacts as before; their evaluation (the
+    # first call's) is not repeated: its result was checked above
     from agents import guard
     from experiments import gain_table, train, train_sb3
 
