@@ -143,7 +143,7 @@ def load(
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Read a checkpoint folder; ``expect`` maps metadata keys to required values (e.g. preset)."""
     d = Path(directory)
-    meta, blob = _read(d, FORMAT)
+    meta, blob = _read(d, (FORMAT,))
     validate_meta(meta, d / META)
     weights = _weights(d, meta, blob)
     for key, want in (expect or {}).items():
@@ -176,8 +176,8 @@ def load_shipped(
     return weights, meta, d
 
 
-def _read(d: Path, fmt: str, note: str = "") -> tuple[dict[str, Any], bytes]:
-    """The folder's metadata (a JSON object of format ``fmt``) and its weights file's bytes."""
+def _read(d: Path, fmts: tuple[str, ...], note: str = "") -> tuple[dict[str, Any], bytes]:
+    """The folder's metadata (a JSON object of one of the formats ``fmts``) and its weights file's bytes."""
     meta_path, w_path = d / META, d / WEIGHTS
     for p in (meta_path, w_path):
         if not p.is_file():
@@ -188,9 +188,10 @@ def _read(d: Path, fmt: str, note: str = "") -> tuple[dict[str, Any], bytes]:
     except (OSError, ValueError) as e:
         raise CheckpointError(f"{meta_path}: not valid JSON ({e})") from None
     have = meta.get("format") if isinstance(meta, dict) else None
-    if have != fmt:
+    if have not in fmts:
+        want = repr(fmts[0]) if len(fmts) == 1 else f"one of {list(fmts)}"
         hint = f"; re-save it with `python -m agents.checkpoint {d}`" if have in OLD_FORMATS else note
-        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {fmt!r}{hint}")
+        raise CheckpointError(f"{meta_path}: format = {have!r}: must be {want}{hint}")
     return meta, blob
 
 
@@ -224,12 +225,8 @@ def upgrade(directory: str | os.PathLike[str], data: str | os.PathLike[str] | No
     then recorded (``training_conditions``, as training records them now)."""
     d = Path(directory)
     meta_path = d / META
-    try:
-        have = loads_strict(meta_path.read_text()).get("format")
-    except (OSError, ValueError, AttributeError):
-        have = None
-    fmt = have if have in OLD_FORMATS else OLD_FORMAT
-    meta, blob = _read(d, fmt, f" (only formats {list(OLD_FORMATS)} are upgraded)")
+    meta, blob = _read(d, OLD_FORMATS, " (only these are upgraded)")
+    fmt = meta["format"]
     # fields that format never wrote: a later file whose format was set back (to be re-hashed as it stands)
     later = ["contract_sha256", "training_conditions", *(["fields_sha256"] if fmt == OLD_FORMATS[0] else [])]
     found = [k for k in later if k in meta]

@@ -54,7 +54,7 @@ from agents.sb3_zip import (
     read_entry,
 )
 from dcmotor_env.actions import ActionMap
-from dcmotor_env.files import atomic_write_text, loads_strict, sha256_file
+from dcmotor_env.files import atomic_write_text, loads_strict, non_finite, sha256_file
 from dcmotor_env.params import PRESETS, get_preset, plant_mismatch
 
 if TYPE_CHECKING:
@@ -332,18 +332,6 @@ def _check_zip_digest(p: Path, meta_p: Path, meta: dict[str, Any]) -> None:
         )
 
 
-def _non_finite(v: Any, path: str = "") -> tuple[str, float] | None:
-    """The dotted path and value of the first NaN or infinity in ``v``, or None."""
-    if isinstance(v, float) and not np.isfinite(v):
-        return path, v
-    items = v.items() if isinstance(v, dict) else enumerate(v) if isinstance(v, (list, tuple)) else ()
-    for k, x in items:
-        found = _non_finite(x, f"{path}.{k}" if path else str(k))
-        if found is not None:
-            return found
-    return None
-
-
 def write_metadata(meta_p: str | os.PathLike[str], meta: dict[str, Any]) -> dict[str, Any]:
     """Write ``model.json`` ``meta_p`` sealed (``SEALED`` hashed; a seal in ``meta`` is made anew): strict
     JSON (NaN or infinity is a ValueError), to a temp file then ``os.replace``d. Returns what was written
@@ -355,7 +343,7 @@ def write_metadata(meta_p: str | os.PathLike[str], meta: dict[str, Any]) -> dict
                 f"model.json field {key!r}: must be one of SEALED or ANNOTATIONS (agents.sb3), which"
                 " decides whether it is hashed"
             )
-    bad = _non_finite(meta)
+    bad = non_finite(meta)
     if bad is not None:
         raise ValueError(f"model.json field {bad[0]} = {bad[1]!r}: must be finite (strict JSON)")
     body = json.loads(json.dumps(meta, allow_nan=False))  # hashed as the loader will read it
@@ -373,16 +361,11 @@ def seal_metadata(path: str | os.PathLike[str]) -> tuple[Path, bool]:
     p, meta_p = _model_paths(Path(path))
     meta = _read_meta(meta_p)
     if any(k in meta for k in SEAL_FIELDS):
-        check_seal(meta, SEALED, meta_p, SB3LoadError)
-        SB3Controller._from_meta(p, meta_p, meta)
+        SB3Controller._from_meta(p, meta_p, meta)  # the seal first: an edit is refused, never re-sealed
         return meta_p, False
-    _unknown_fields(meta, meta_p)
-    if not isinstance(meta.get("sha256"), str) or not _SHA256.match(meta["sha256"]):
-        raise SB3LoadError(f"{meta_p}: sha256 = {meta.get('sha256')!r:.80}: must be 64 hex digits")
-    _check_zip_digest(p, meta_p, meta)
-    sealed = {**meta, **seal(meta, SEALED)}
-    SB3Controller._from_meta(p, meta_p, sealed)  # the whole load, before anything is written
-    atomic_write_text(meta_p, json.dumps(sealed, indent=1, allow_nan=False) + "\n")
+    # the whole load (known fields, the zip's sha256, every check) on the sealed fields, before writing
+    SB3Controller._from_meta(p, meta_p, {**meta, **seal(meta, SEALED)})
+    write_metadata(meta_p, meta)
     return meta_p, True
 
 

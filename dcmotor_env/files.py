@@ -41,6 +41,28 @@ def loads_strict(text: str | bytes) -> Any:
         raise ValueError("nested too deeply") from None
 
 
+def non_finite(value: Any, path: str = "") -> tuple[str, float] | None:
+    """The dotted path and value of the first NaN or infinity in a JSON-like ``value`` (dicts, lists,
+    tuples of numbers), or None: what strict JSON cannot write, named before a writer refuses it."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return path, value
+    if isinstance(value, dict):
+        items: Any = value.items()
+    else:
+        items = enumerate(value) if isinstance(value, (list, tuple)) else ()
+    for k, x in items:
+        found = non_finite(x, f"{path}.{k}" if path else str(k))
+        if found is not None:
+            return found
+    return None
+
+
+def blank_folder(out: str | os.PathLike[str], flag: str = "--out") -> None:
+    """ValueError for a blank folder name: ``Path("")`` is the current folder, never what was meant."""
+    if not str(out).strip():
+        raise ValueError(f"{flag} {str(out)!r}: must name a folder")
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -84,8 +106,7 @@ LOCK_NAME = ".dcmotor.lock"
 def output_folder(out: str | os.PathLike[str], flag: str = "--out") -> Path:
     """Create ``out`` (and its parents) before any work, or say in one line, naming ``flag``, why it
     cannot be."""
-    if not str(out).strip():  # Path("") is the current folder: never what an empty --out meant
-        raise ValueError(f"{flag} {str(out)!r}: must name a folder")
+    blank_folder(out, flag)
     p = Path(out)
     try:
         p.mkdir(parents=True, exist_ok=True)

@@ -843,10 +843,15 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"{args.command}: --controllers is required")
         args.controllers = DEFAULT_CONTROLLERS[args.command]
     fn: Callable[[argparse.Namespace], int] = args.fn
+    from dcmotor_env.files import blank_folder
+
     for flag in ("out", "work", "data", "checkpoint"):
         value = getattr(args, flag, None)
-        if isinstance(value, str) and not value.strip():  # Path("") is the current folder: never meant
-            print(f"dcmotor {args.command}: --{flag} {value!r}: must name a folder", file=sys.stderr)
+        try:  # before any command turns it into Path(""), the current folder
+            if isinstance(value, str):
+                blank_folder(value, f"--{flag}")
+        except ValueError as e:
+            print(f"dcmotor {args.command}: {e}", file=sys.stderr)
             return 2
     if args.command not in _NO_KERNELS and interactive() and not kernels_cached():
         # only on a terminal: piped or captured, bad input stays one line on stderr

@@ -37,7 +37,7 @@ import numpy as np
 import dcmotor_env
 from agents.sb3 import ALGOS, POLICY, algo_class, residual_problem, write_metadata
 from agents.sb3_vec import INFO_METRICS
-from dcmotor_env.files import sha256_file
+from dcmotor_env.files import non_finite, sha256_file
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.sb3_config import PROGRESS, SB3Config
@@ -211,16 +211,6 @@ def probe_model(algo: str, hp: dict[str, Any], env_kwargs: dict[str, Any], n_env
         ) from None
 
 
-def _non_finite(v: Any) -> bool:
-    if isinstance(v, float):
-        return not math.isfinite(v)
-    if isinstance(v, dict):
-        return any(_non_finite(x) for x in v.values())
-    if isinstance(v, (list, tuple)):
-        return any(_non_finite(x) for x in v)
-    return False
-
-
 def check_env_kwargs(kw: dict[str, Any]) -> dict[str, Any]:
     """Env options for training (``action_map``, ``action_decades``, ``weights``, ``gain_bounds``,
     ``reward_j_scale``), validated by building the env once (``preset`` has its own argument)."""
@@ -250,7 +240,7 @@ def check_hyperparams(algo: str, hp: dict[str, Any]) -> dict[str, Any]:
                 f"--hyperparams {key}: not a {algo.upper()} argument; accepted: {sorted(accepted)}"
             )
     for key, val in hp.items():
-        if _non_finite(val):  # JSON's NaN and Infinity: training ran on and produced NaN actions
+        if non_finite(val) is not None:  # JSON's NaN and Infinity: training ran on and produced NaN actions
             raise ValueError(f"--hyperparams {key}:{json.dumps(val)}: must hold finite numbers only")
         if isinstance(val, str) and val.startswith("lin_"):
             if key not in SCHEDULED:
