@@ -18,13 +18,10 @@ defined).
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import math
 import platform
 import re
-import tempfile
 import unicodedata
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -319,16 +316,7 @@ def write_results_csv(path: Path, runs: Sequence[Run]) -> None:
     for r in runs:  # the position among the controller's runs, as summary.summarize counts them
         index.append(seen.get(r.controller, 0))
         seen[r.controller] = index[-1] + 1
-    with tempfile.TemporaryDirectory() as d:  # write_csv has no extra-column hook: prepend to its output
-        tmp = Path(d) / path.name
-        write_csv(tmp, [r.record() for r in runs])
-        with tmp.open(newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")  # as write_csv's
-    w.writerow(["scenario", *rows[0]])
-    w.writerows([str(i), *row] for i, row in zip(index, rows[1:], strict=True))
-    atomic_write_text(path, buf.getvalue())
+    write_csv(path, [r.record() for r in runs], scenario_index=index)
 
 
 def mismatch_lines(specs: Sequence[ControllerSpec], ctrls: Sequence[Any]) -> list[str]:

@@ -72,8 +72,13 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def write_csv(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any]]) -> None:
-    """One row per record: controller, spec, seed, kind, objective, the scenario fields, every metric."""
+def write_csv(
+    path: str | os.PathLike[str],
+    records: Sequence[Mapping[str, Any]],
+    scenario_index: Sequence[int] | None = None,
+) -> None:
+    """One row per record: controller, spec, seed, kind, objective, the scenario fields, every metric;
+    ``scenario_index``: a first column ``scenario``, each record's scenario index (bench's ``#N``)."""
     # per-segment metrics are in results.json only; a metric named like a scenario field (the measured
     # duration of a diverged run, a profile's mean set-point) gets the prefix "metric_"
     skip = {*METRIC_KEYS, "segments"}
@@ -83,8 +88,10 @@ def write_csv(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any]]
     cols = ["controller", "spec", "seed", "kind", "objective", *SCENARIO_COLUMNS, *names]
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(cols)
-    for r in records:
+    first = [] if scenario_index is None else ["scenario"]
+    w.writerow([*first, *cols])
+    index = [None] * len(records) if scenario_index is None else list(scenario_index)
+    for r, i in zip(records, index, strict=True):
         sc = r["scenario"]
         row: dict[str, Any] = {
             **{k: r.get(k) for k in ("controller", "spec", "seed", "kind", "objective")},
@@ -92,5 +99,5 @@ def write_csv(path: str | os.PathLike[str], records: Sequence[Mapping[str, Any]]
             "scenario_seed": sc.get("seed"),
             **{n: plain(r["metrics"].get(k)) for n, k in zip(names, metric_cols, strict=True)},
         }
-        w.writerow([_cell(plain(row[c])) for c in cols])
+        w.writerow([*([] if i is None else [str(i)]), *(_cell(plain(row[c])) for c in cols)])
     atomic_write_text(path, buf.getvalue())
