@@ -50,6 +50,23 @@ ENGINES = ("pygad", "vectorized")
 GA_LIMITS = {"population": 100_000, "generations": 100_000, "restarts": 1_000, "polish": 100_000}
 
 
+def _check_hops(hops: object) -> tuple[tuple[float, int, int], ...]:
+    """``GAConfig.hops`` as a tuple of (radius, points, starts), or a ValueError naming the rule."""
+    rule = (
+        "must be (radius, points, starts) triples: radius in (0, 1], points in [1, 100000], starts in"
+        " [1, points]"
+    )
+    try:
+        out = tuple((float(r), p, k) for r, p, k in hops)  # type: ignore[attr-defined]
+    except (TypeError, ValueError):
+        raise ValueError(f"GAConfig.hops = {hops!r}: {rule}") from None
+    for r, p, k in out:
+        ok_int = all(isinstance(x, int) and not isinstance(x, bool) for x in (p, k))
+        if not (math.isfinite(r) and 0.0 < r <= 1.0 and ok_int and 1 <= p <= 100_000 and 1 <= k <= p):
+            raise ValueError(f"GAConfig.hops = {hops!r}: {rule}")
+    return out
+
+
 @dataclass(frozen=True)
 class GAConfig:
     """GA settings (defaults: population 50, 50 generations, as the paper's labelling)."""
@@ -83,6 +100,14 @@ class GAConfig:
     #: searched again (same seeds) with unstable gains counted as diverging. The second search only where
     #: needed, so that every other condition keeps exactly the unconstrained search's result
     stable_only: bool = False
+    #: basin hops after the restarts, in turn, on every condition but an upward step: for each
+    #: (radius, points, starts), the ``points`` points of a fixed Sobol design in the box of half-width
+    #: ``radius`` (action coordinates) around the best gains, Nelder-Mead from the ``starts`` best
+    #: distinct of them, then a compass search. On a drive's braking steps eq. 21's optimum is one of a
+    #: chain of narrow basins a few hundredths apart, separated by walls several times higher, that a
+    #: local search from one of them does not cross; on upward steps the polish already lands within
+    #: 1.10x of differential evolution (docs/results/labels.md)
+    hops: tuple[tuple[float, int, int], ...] = ()
 
     def __post_init__(self) -> None:
         o = "GAConfig"
@@ -130,6 +155,7 @@ class GAConfig:
         object.__setattr__(self, "seed_points", pts)
         if not isinstance(self.stable_only, bool):
             raise ValueError(f"{o}.stable_only = {self.stable_only!r}: must be a bool")
+        object.__setattr__(self, "hops", _check_hops(self.hops))
         for name in ("polish_step", "polish_separation"):
             val = getattr(self, name)
             if isinstance(val, bool) or not isinstance(val, (int, float)) or not 0.0 < val <= 1.0:
@@ -140,6 +166,10 @@ class GAConfig:
         d["seed_points"] = [list(q) for q in self.seed_points]  # as JSON reads it back
         if not self.stable_only:  # absent, as before the option: the config hashes of older datasets hold
             del d["stable_only"]
+        if self.hops:
+            d["hops"] = [list(h) for h in self.hops]
+        else:  # likewise without hops (the paper preset's labeller)
+            del d["hops"]
         return d
 
     def step_at(self, generation: int) -> float:
@@ -293,8 +323,11 @@ DRIVE_LIBRARY: tuple[tuple[float, float, float], ...] = (
 )
 
 #: The labeller on a drive (``labeller``): the same search from the drive's library, its polish from
-#: points 0.1 apart instead of 0.25.
-DRIVE_LABELLER = replace(LABELLER, seed_points=DRIVE_LIBRARY, polish_separation=0.1)
+#: points 0.1 apart instead of 0.25, then two basin hops (48 points in a box of half-width 0.12, 32 in
+#: one of 0.06) on every condition but an upward step.
+DRIVE_LABELLER = replace(
+    LABELLER, seed_points=DRIVE_LIBRARY, polish_separation=0.1, hops=((0.12, 48, 3), (0.06, 32, 2))
+)
 
 
 def labeller(plant: str | PlantConfig) -> GAConfig:
@@ -425,6 +458,50 @@ def polish_many(
     return compass_many(fit, np.arange(c_n), best_u, best_j, 0.02, 1e-4)
 
 
+def upward_step(sc: Scenario) -> bool:
+    """A single set-point above the initial speed."""
+    return sc.is_step and sc.setpoint_at(0.0) > sc.omega0_rpm
+
+
+def basin_hop(
+    fit: Fitness, best: list[GAResult], radius: float, points: int, starts: int, iterations: int
+) -> None:
+    """A basin hop (``GAConfig.hops``) from ``best[c]``, the result on ``fit``'s condition c, for every
+    condition but an upward step; ``best[c]`` is replaced where the hop finds lower J."""
+    cond = np.array([c for c, sc in enumerate(fit.scenarios) if not upward_step(sc)], dtype=np.int64)
+    if cond.size == 0:
+        return
+    import warnings
+
+    from scipy.stats import qmc
+
+    with warnings.catch_warnings():  # a design that is not a power of 2 is still well spread
+        warnings.simplefilter("ignore", UserWarning)
+        # a fixed design (seed 0): no draw from any condition's stream, the same for every grouping
+        design = qmc.Sobol(3, scramble=True, seed=0).random(points) * 2.0 - 1.0
+    amap = fit.action_map
+    u0 = amap.to_action(np.array([best[c].gains for c in cond]), dtype=np.float64)
+    j0 = np.array([best[c].objective for c in cond])
+    cand = np.clip(u0[:, None, :] + radius * design[None], -1.0, 1.0)
+    jc = fit.pairs(np.repeat(cond, points), cand.reshape(-1, 3)).reshape(cond.size, -1)
+    m_i, p_i = [], []
+    for m in range(cond.size):
+        for i in distinct_best(cand[m], jc[m], starts, 0.02):
+            m_i.append(m)
+            p_i.append(i)
+    mi, pi = np.array(m_i, dtype=np.int64), np.array(p_i, dtype=np.int64)
+    u_p, j_p = nelder_mead_many(fit, cond[mi], cand[mi, pi], jc[mi, pi], 0.02, iterations)
+    u, j = u0.copy(), j0.copy()
+    for q in range(mi.size):  # in rank order: ties keep the better-ranked start
+        if j_p[q] < j[mi[q]]:
+            u[mi[q]], j[mi[q]] = u_p[q], j_p[q]
+    u, j = compass_many(fit, cond, u, j, 0.01, 1e-4)
+    for m, c in enumerate(cond):
+        if j[m] < best[c].objective:
+            b = best[c]
+            best[c] = GAResult(amap.to_gains(u[m]), float(j[m]), b.history, b.evaluations)
+
+
 def initial_population(rng: np.random.Generator, p: int) -> np.ndarray:
     """``p`` points spread over the action box: a scrambled Sobol sequence (better coverage of the few
     basins than uniform draws), seeded from ``rng``."""
@@ -498,7 +575,10 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
 
     p = cfg.population
     history: list[float] = []
-    init = with_seed_points(initial_population(np.random.default_rng(ss.spawn(1)[0]), p), cfg, fit.action_map)
+    # ss's first child, built rather than spawned: spawning advances ss's counter, so the same SeedSequence
+    # object passed twice gave two different GA runs
+    first = np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, 0), pool_size=ss.pool_size)
+    init = with_seed_points(initial_population(np.random.default_rng(first), p), cfg, fit.action_map)
     seen_u: list[np.ndarray] = []
     seen_j: list[np.ndarray] = []
 
@@ -741,6 +821,14 @@ def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSeq
         for i, x in enumerate(res):
             if x.objective < best[i].objective:
                 best[i] = GAResult(x.gains, x.objective, x.history, x.evaluations)
+    for radius, points, starts in cfg.hops:
+        if len(fits) == 1:
+            basin_hop(fits[0], best, radius, points, starts, cfg.polish_iterations)
+        else:  # pygad: one fitness per condition
+            for i, f in enumerate(fits):
+                one = [best[i]]
+                basin_hop(f, one, radius, points, starts, cfg.polish_iterations)
+                best[i] = one[0]
     total = sum(f.evaluations for f in fits) // max(1, len(seeds))
     for b in best:
         b.evaluations = total

@@ -77,7 +77,7 @@ def _label_args() -> tuple[DataclassArgs, DataclassArgs]:
     ga_args = DataclassArgs(  # agents.ga documents no field of these: the help is given here
         GAConfig,
         only=("engine", "population", "generations", "polish", "restarts"),
-        base=LABELLER,  # the labeller; cmd_label takes the preset's library and polish spacing
+        base=LABELLER,  # the labeller; cmd_label takes the preset's library, polish spacing and hops
         metadata={"engine": {"choices": ENGINES}},
         help={
             "engine": "GA engine",
@@ -357,11 +357,12 @@ def cmd_label(a: argparse.Namespace) -> int:
 
     label_args, ga_args = _label_args()
     plant = _plant(a)
-    base = labeller(plant)  # the flags' defaults are the same on every plant; these two are not
+    base = labeller(plant)  # the flags' defaults are the same on every plant; these fields are not
     ga = ga_args.build(
         a,
         parents_mating=None,  # 40 % of the population given
         polish_separation=base.polish_separation,
+        hops=base.hops,
         seed_points=() if a.no_library else base.seed_points,
         stable_only=not a.allow_unstable,
     )

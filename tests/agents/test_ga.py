@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.optimize import differential_evolution
 
-from agents.ga import Fitness, GAConfig, tune, tune_many
+from agents.ga import ENGINES, Fitness, GAConfig, tune, tune_many
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
@@ -58,6 +58,12 @@ def test_ga_is_seeded_and_leaves_global_rngs_alone() -> None:
     assert not np.array_equal(a.gains, c.gains)
     assert np.array_equal(np.random.get_state()[1], before_np)  # noqa: NPY002
     assert random.getstate() == before_py
+    # the same SeedSequence object twice, the same run: pygad's start spawned a child from it, which
+    # advanced its counter, so the second call drew another start population
+    for engine in ENGINES:
+        ss = np.random.SeedSequence(5)
+        x, y = (tune("trial1", config=dataclasses.replace(cfg, engine=engine), seed=ss) for _ in range(2))
+        assert np.array_equal(x.gains, y.gains), engine
 
 
 def test_ga_copes_with_mostly_diverging_population() -> None:

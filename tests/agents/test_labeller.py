@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agents.ga import LABELLER, GAConfig, compass_many, nelder_mead_many, tune, tune_many
+from agents.ga import DRIVE_LABELLER, LABELLER, GAConfig, compass_many, nelder_mead_many, tune, tune_many
 from agents.gain_table import GainTable, GainTableController, GainTableError, load_table
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.actions import ActionMap
@@ -65,9 +65,33 @@ def test_labeller_config_validation() -> None:
         ({"polish": -1}, "polish"),
         ({"restarts": 0}, "restarts"),
         ({"polish_step": 2}, "step"),
+        ({"hops": ((0, 4, 1),)}, r"hops = \(\(0, 4, 1\),\): must be \(radius, points, starts\)"),
+        ({"hops": ((0.1, 4, 5),)}, r"starts in \[1, points\]"),
+        ({"hops": ((0.1, 4.0, 1),)}, "hops"),
+        ({"hops": "abc"}, "hops = 'abc'"),
     ):
         with pytest.raises(ValueError, match=needle):
             GAConfig(**kwargs)
+
+
+def test_basin_hops_cross_to_the_better_braking_basin_and_leave_the_paper_labeller_as_it_was() -> None:
+    # condition 41 of a realistic --seed 777 dataset, 1674 -> 126 rpm: the drive's labeller without hops
+    # ended at J = 0.0384, 1.34x differential evolution's 0.0286 (benchmarks.label_quality), in a basin
+    # next to the optimum's; the hops cross over
+    from agents.dataset import LabelConfig, condition
+
+    sc, ss = condition(777, 41, LabelConfig(n=100, seed=777, preset="realistic").duration_s)
+    assert tune(sc, "realistic", config=replace(DRIVE_LABELLER, hops=()), seed=ss).objective > 1.2 * 0.0286
+    assert tune(sc, "realistic", config=DRIVE_LABELLER, seed=ss).objective <= 1.1 * 0.0286
+    # pygad (one fitness per condition) hops too: more evaluations, never a worse result
+    plain = GAConfig(population=16, generations=2, engine="pygad")
+    a, b = (tune(sc, "realistic", config=c, seed=ss) for c in (plain, replace(plain, hops=((0.12, 16, 1),))))
+    assert b.evaluations > a.evaluations and b.objective <= a.objective
+    # the paper labeller has none, and its settings (so the hashes of its datasets) are unchanged
+    assert LABELLER.hops == () and "hops" not in LABELLER.to_dict()
+    cfg = LabelConfig(n=3, seed=1, preset="realistic")
+    back = LabelConfig.from_settings(json.loads(json.dumps(cfg.settings())))
+    assert back == cfg and back.ga.hops == DRIVE_LABELLER.hops and back.config_hash() == cfg.config_hash()
 
 
 def test_library_points_start_every_population_so_the_result_is_never_worse_than_them() -> None:
