@@ -471,14 +471,8 @@ def basin_hop(
     cond = np.array([c for c, sc in enumerate(fit.scenarios) if not upward_step(sc)], dtype=np.int64)
     if cond.size == 0:
         return
-    import warnings
-
-    from scipy.stats import qmc
-
-    with warnings.catch_warnings():  # a design that is not a power of 2 is still well spread
-        warnings.simplefilter("ignore", UserWarning)
-        # a fixed design (seed 0): no draw from any condition's stream, the same for every grouping
-        design = qmc.Sobol(3, scramble=True, seed=0).random(points) * 2.0 - 1.0
+    # a fixed design (seed 0): no draw from any condition's stream, the same for every grouping
+    design = sobol(points, 0) * 2.0 - 1.0
     amap = fit.action_map
     u0 = amap.to_action(np.array([best[c].gains for c in cond]), dtype=np.float64)
     j0 = np.array([best[c].objective for c in cond])
@@ -502,22 +496,25 @@ def basin_hop(
             best[c] = GAResult(amap.to_gains(u[m]), float(j[m]), b.history, b.evaluations)
 
 
+def sobol(n: int, seed: int | np.random.Generator) -> np.ndarray:
+    """The first ``n`` points of a scrambled 3-D Sobol sequence in [0, 1)^3: ``qmc.Sobol.random(n)``,
+    drawn as the next power of 2 and cut, so that a count that is not one (still well spread) raises no
+    warning. A ``warnings.catch_warnings`` block here instead reset Python's once-per-message registry
+    on every call, so that each ``tune`` printed the same GainBoxWarning again."""
+    from scipy.stats import qmc
+
+    return qmc.Sobol(3, scramble=True, seed=seed).random_base2(max(0, (n - 1).bit_length()))[:n]
+
+
 def initial_population(rng: np.random.Generator, p: int) -> np.ndarray:
     """``p`` points spread over the action box: a scrambled Sobol sequence (better coverage of the few
     basins than uniform draws), seeded from ``rng``."""
-    import warnings
-
-    from scipy.stats import qmc
-
-    with warnings.catch_warnings():  # a population that is not a power of 2 is still well spread
-        warnings.simplefilter("ignore", UserWarning)
-        # scipy spawns a child of the Generator's SeedSequence (advancing its spawn counter, so a second
-        # run from the same SeedSequence object would differ): give it a fresh copy to spawn from
-        sq = rng.bit_generator.seed_seq
-        assert isinstance(sq, np.random.SeedSequence)
-        fresh = np.random.SeedSequence(sq.entropy, spawn_key=sq.spawn_key, pool_size=sq.pool_size)
-        own = np.random.Generator(type(rng.bit_generator)(fresh))
-        return qmc.Sobol(3, scramble=True, seed=own).random(p) * 2.0 - 1.0
+    # scipy spawns a child of the Generator's SeedSequence (advancing its spawn counter, so a second run
+    # from the same SeedSequence object would differ): give it a fresh copy to spawn from
+    sq = rng.bit_generator.seed_seq
+    assert isinstance(sq, np.random.SeedSequence)
+    fresh = np.random.SeedSequence(sq.entropy, spawn_key=sq.spawn_key, pool_size=sq.pool_size)
+    return sobol(p, np.random.Generator(type(rng.bit_generator)(fresh))) * 2.0 - 1.0
 
 
 def with_seed_points(pop: np.ndarray, cfg: GAConfig, action_map: ActionMap) -> np.ndarray:

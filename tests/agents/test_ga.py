@@ -11,7 +11,7 @@ from agents.ga import ENGINES, Fitness, GAConfig, tune, tune_many
 from dcmotor_env import Scenario, simulate
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
-from dcmotor_env.params import PlantConfig, get_preset
+from dcmotor_env.params import GainBounds, PlantConfig, get_preset
 
 
 def de_reference(sc: Scenario) -> float:
@@ -186,3 +186,30 @@ def test_the_labeller_refuses_a_growing_loop_that_has_not_diverged_yet() -> None
     assert not drive.stable_only
     assert "stable_only" not in loose_cfg.to_dict() and LABELLER.to_dict()["stable_only"] is True
     assert tune_many([], [], config=replace(LABELLER, engine="pygad")) == []
+
+
+def test_gain_box_warning_is_shown_once_per_message_however_many_tunes() -> None:
+    # Regression: the start population's Sobol draw ran under warnings.catch_warnings, which resets the
+    # once-per-message registry, so bench printed the same warning again for every scenario it tuned
+    import warnings
+
+    from scipy.stats import qmc
+
+    from agents.ga import GainBoxWarning, sobol, warn_on_bounds
+
+    def warn() -> None:  # the warning names the caller of the caller: one place for every call
+        warn_on_bounds([np.array([1.0, 10.0, 0.01])], GainBounds(), "here")
+
+    cfg = GAConfig(population=12, generations=2)
+    tune("trial1", "realistic", config=cfg)  # numba loads its kernels under catch_warnings: first
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("default")  # Python's own rule: the first of each message and place
+        for seed in range(3):
+            warn()
+            tune("trial1", "realistic", config=cfg, seed=seed)
+    mine = [w for w in seen if issubclass(w.category, GainBoxWarning) and str(w.message).startswith("here:")]
+    assert len(mine) == 1, [str(w.message) for w in seen]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        want = qmc.Sobol(3, scramble=True, seed=0).random(48)
+    assert np.array_equal(sobol(48, 0), want)  # the points scipy gives, without its warning
