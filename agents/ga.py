@@ -39,6 +39,7 @@ from dcmotor_env import metrics as mt
 from dcmotor_env.actions import ActionMap
 from dcmotor_env.batch import MotorBatch
 from dcmotor_env.controller import GainController
+from dcmotor_env.evaluation import scenario_kind
 from dcmotor_env.params import GainBounds, PlantConfig, get_preset
 from dcmotor_env.plant import closed_loop_stable, limits_free
 from dcmotor_env.scenario import Scenario, as_scenario
@@ -458,19 +459,15 @@ def polish_many(
     return compass_many(fit, np.arange(c_n), best_u, best_j, 0.02, 1e-4)
 
 
-def upward_step(sc: Scenario) -> bool:
-    """A single set-point above the initial speed."""
-    return sc.is_step and sc.setpoint_at(0.0) > sc.omega0_rpm
-
-
 def basin_hop(
     fit: Fitness, best: list[GAResult], radius: float, points: int, starts: int, iterations: int
-) -> None:
-    """A basin hop (``GAConfig.hops``) from ``best[c]``, the result on ``fit``'s condition c, for every
-    condition but an upward step; ``best[c]`` is replaced where the hop finds lower J."""
-    cond = np.array([c for c, sc in enumerate(fit.scenarios) if not upward_step(sc)], dtype=np.int64)
+) -> list[GAResult]:
+    """``best`` (the result on each of ``fit``'s conditions) after a basin hop (``GAConfig.hops``) on
+    every condition but an upward step: a condition's result where the hop finds lower J."""
+    cond = np.array([c for c, sc in enumerate(fit.scenarios) if scenario_kind(sc) != "up"], dtype=np.int64)
+    best = list(best)
     if cond.size == 0:
-        return
+        return best
     # a fixed design (seed 0): no draw from any condition's stream, the same for every grouping
     design = sobol(points, 0) * 2.0 - 1.0
     amap = fit.action_map
@@ -494,6 +491,7 @@ def basin_hop(
         if j[m] < best[c].objective:
             b = best[c]
             best[c] = GAResult(amap.to_gains(u[m]), float(j[m]), b.history, b.evaluations)
+    return best
 
 
 def sobol(n: int, seed: int | np.random.Generator) -> np.ndarray:
@@ -504,6 +502,11 @@ def sobol(n: int, seed: int | np.random.Generator) -> np.ndarray:
     from scipy.stats import qmc
 
     return qmc.Sobol(3, scramble=True, seed=seed).random_base2(max(0, (n - 1).bit_length()))[:n]
+
+
+def child(ss: np.random.SeedSequence, k: int) -> np.random.SeedSequence:
+    """Child ``k`` of ``ss``, as a fresh ``ss``'s ``spawn`` would make it, without advancing any counter."""
+    return np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, k), pool_size=ss.pool_size)
 
 
 def initial_population(rng: np.random.Generator, p: int) -> np.ndarray:
@@ -574,8 +577,7 @@ def _tune_pygad(fit: Fitness, cfg: GAConfig, ss: np.random.SeedSequence) -> GARe
     history: list[float] = []
     # ss's first child, built rather than spawned: spawning advances ss's counter, so the same SeedSequence
     # object passed twice gave two different GA runs
-    first = np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, 0), pool_size=ss.pool_size)
-    init = with_seed_points(initial_population(np.random.default_rng(first), p), cfg, fit.action_map)
+    init = with_seed_points(initial_population(np.random.default_rng(child(ss, 0)), p), cfg, fit.action_map)
     seen_u: list[np.ndarray] = []
     seen_j: list[np.ndarray] = []
 
@@ -788,12 +790,7 @@ def _search(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequen
 def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSequence]) -> list[GAResult]:
     """``cfg.restarts`` independent runs per condition (restart r seeded by the condition's seed, or its
     r-th spawn when restarting); the best result of each condition (ties: the earlier run)."""
-    runs = [
-        seeds
-        if cfg.restarts == 1
-        else [np.random.SeedSequence(s.entropy, spawn_key=(*s.spawn_key, r)) for s in seeds]
-        for r in range(cfg.restarts)
-    ]
+    runs = [seeds if cfg.restarts == 1 else [child(s, r) for s in seeds] for r in range(cfg.restarts)]
     if cfg.engine == "pygad":
         per_run = [[_tune_pygad(f, cfg, x) for f, x in zip(fits, ss, strict=True)] for ss in runs]
     else:
@@ -820,12 +817,12 @@ def _restarted(fits: list[Fitness], cfg: GAConfig, seeds: list[np.random.SeedSeq
                 best[i] = GAResult(x.gains, x.objective, x.history, x.evaluations)
     for radius, points, starts in cfg.hops:
         if len(fits) == 1:
-            basin_hop(fits[0], best, radius, points, starts, cfg.polish_iterations)
+            best = basin_hop(fits[0], best, radius, points, starts, cfg.polish_iterations)
         else:  # pygad: one fitness per condition
-            for i, f in enumerate(fits):
-                one = [best[i]]
-                basin_hop(f, one, radius, points, starts, cfg.polish_iterations)
-                best[i] = one[0]
+            best = [
+                basin_hop(f, [b], radius, points, starts, cfg.polish_iterations)[0]
+                for f, b in zip(fits, best, strict=True)
+            ]
     total = sum(f.evaluations for f in fits) // max(1, len(seeds))
     for b in best:
         b.evaluations = total

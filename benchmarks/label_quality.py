@@ -32,6 +32,7 @@ from agents.dataset import LabelConfig, condition
 from agents.de import DE_SEEDS, reference_many
 from agents.ga import GAConfig, labeller, tune_many
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.evaluation import scenario_kind
 from dcmotor_env.files import atomic_write_text, loads_strict
 from dcmotor_env.params import get_preset
 from dcmotor_env.plant import limits_free, unstable_count
@@ -117,7 +118,7 @@ def run(
     scs, j_best, _ = reference(
         n, seed, preset, workers=workers, cache=cache, stable_only=stable_only, de_seeds=de_seeds
     )
-    up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
+    up = np.array([scenario_kind(s) == "up" for s in scs])
     fig = ratio_figures(j_label, j_best, up)
     fig["reference"] = "stable gains" if stable_only and limits_free(plant) else "any gains"
     fig["unstable_labels"] = unstable_count(plant, np.array([r.gains for r in res]))

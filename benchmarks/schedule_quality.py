@@ -22,6 +22,7 @@ import numpy as np
 
 from agents.schedule import ScheduleConfig, ScheduleFitness, tune_schedules
 from dcmotor_env.actions import ActionMap
+from dcmotor_env.evaluation import scenario_kind
 from dcmotor_env.params import PlantConfig, get_preset
 from dcmotor_env.scenario import Scenario
 from experiments.summary import ratio_figures
@@ -76,7 +77,7 @@ def run(n: int, seed: int, preset: str, workers: int = 2, bench_seed: int = 0) -
     j_de = np.array(
         parallel(workers)(delayed(de_schedule)(s, plant, cfg.phases, i) for i, s in enumerate(scs))
     )
-    up = np.array([s.setpoint_at(0.0) > s.omega0_rpm for s in scs])
+    up = np.array([scenario_kind(s) == "up" for s in scs])
     out = ratio_figures(j_s, j_de, up)
     for k, m in (("all", np.ones(n, bool)), ("up", up), ("down", ~up)):
         if k in out:
